@@ -1,0 +1,1 @@
+# Generated package marker (scripts/gen_stubs.py). Do not edit.

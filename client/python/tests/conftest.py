@@ -1,0 +1,60 @@
+"""Fixtures that run the real Rust server (``a2r-server``) on a tiny random model.
+
+The binaries are looked up in ``$A2R_BIN_DIR`` or ``<repo>/target/release/``; where they are
+missing the fixtures fail (build them with ``cargo build --release --workspace``).
+"""
+
+from __future__ import annotations
+
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import VideoFactory, find_binary, start_server, stop_server
+
+from adapt2reward_client import RewardClient
+
+
+@pytest.fixture(scope="session")
+def model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny random model (seed 7): T=4, failure pools for closing/opening drawer (K=3)."""
+    a2r = find_binary("a2r")
+    out = tmp_path_factory.mktemp("model") / "tiny"
+    cmd = [str(a2r), "init-model", "--tiny", "--out", str(out), "--seed", "7"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    if result.returncode != 0:
+        pytest.fail(
+            f"{' '.join(cmd)} failed with {result.returncode}:\n{result.stdout}\n{result.stderr}",
+            pytrace=False,
+        )
+    if not out.is_dir():
+        pytest.fail(f"{' '.join(cmd)} exited 0 but wrote no model to {out}", pytrace=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def server_address(model_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """Address ``127.0.0.1:PORT`` of a server with default limits."""
+    server = start_server(model_dir, tmp_path_factory.mktemp("server"))
+    yield server.address
+    stop_server(server)
+
+
+@pytest.fixture(scope="session")
+def client(server_address: str) -> Iterator[RewardClient]:
+    with RewardClient(server_address) as c:
+        yield c
+
+
+@pytest.fixture
+def rng(request: pytest.FixtureRequest) -> np.random.Generator:
+    """A generator seeded from the test's name, so every test is reproducible."""
+    seed = sum(request.node.name.encode())
+    return np.random.default_rng(seed)
+
+
+@pytest.fixture
+def make_video(rng: np.random.Generator) -> VideoFactory:
+    return VideoFactory(rng)

@@ -1,0 +1,291 @@
+//! Rust client of the adapt2reward gRPC service: connect, wait for health, read the model's
+//! info and limits, and score videos, split into requests that fit the server's limits.
+pub mod video;
+
+use std::time::{Duration, Instant};
+
+use adapt2reward_proto::v1::reward_service_client::RewardServiceClient;
+use adapt2reward_proto::v1::{
+    GetModelInfoRequest, ModelInfo, ScoreRequest, ScoreResponse, TrajectoryScore,
+};
+use tonic::transport::{Channel, Endpoint};
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+use tonic_health::pb::HealthCheckRequest;
+
+pub use adapt2reward_proto::v1 as proto;
+pub use video::{segment_middle_indices, Video};
+
+/// Client errors.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("cannot connect to {addr}: {message}")]
+    Connect { addr: String, message: String },
+    #[error("{}: {}", .0.code(), .0.message())]
+    Status(#[from] tonic::Status),
+    #[error("video: {0}")]
+    Video(String),
+    #[error("server not SERVING after {0:?}")]
+    Timeout(Duration),
+    #[error("{0}")]
+    Limits(String),
+}
+
+/// Largest message the client sends or accepts by default (the server's limit applies too).
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
+/// Bytes kept free in each request for protobuf framing.
+const MESSAGE_HEADROOM: usize = 64 * 1024;
+
+/// Scores of a batch, with what the server said about it.
+#[derive(Debug, Clone)]
+pub struct ScoreBatch {
+    pub scores: Vec<TrajectoryScore>,
+    pub model_id: String,
+    /// Summed over the requests the batch was split into.
+    pub queue_time_us: u64,
+    pub compute_time_us: u64,
+    pub requests: usize,
+}
+
+/// A connection to one server.
+#[derive(Clone)]
+pub struct RewardClient {
+    addr: String,
+    channel: Channel,
+    info: Option<ModelInfo>,
+    max_message_bytes: usize,
+    /// Send only the frames the server samples (same rule), saving bandwidth. On by default.
+    pub sample_client_side: bool,
+}
+
+fn uri(addr: &str) -> String {
+    if addr.contains("://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    }
+}
+
+impl RewardClient {
+    /// Connects lazily (the first call connects), so it works while the server starts.
+    pub fn connect_lazy(addr: &str) -> Result<Self, ClientError> {
+        let channel = Endpoint::from_shared(uri(addr))
+            .map_err(|e| ClientError::Connect {
+                addr: addr.into(),
+                message: e.to_string(),
+            })?
+            .connect_timeout(Duration::from_secs(5))
+            .connect_lazy();
+        Ok(Self {
+            addr: addr.to_string(),
+            channel,
+            info: None,
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+            sample_client_side: true,
+        })
+    }
+
+    /// Connects now.
+    pub async fn connect(addr: &str) -> Result<Self, ClientError> {
+        let channel = Endpoint::from_shared(uri(addr))
+            .map_err(|e| ClientError::Connect {
+                addr: addr.into(),
+                message: e.to_string(),
+            })?
+            .connect_timeout(Duration::from_secs(5))
+            .connect()
+            .await
+            .map_err(|e| ClientError::Connect {
+                addr: addr.into(),
+                message: e.to_string(),
+            })?;
+        Ok(Self {
+            addr: addr.to_string(),
+            channel,
+            info: None,
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+            sample_client_side: true,
+        })
+    }
+
+    pub fn address(&self) -> &str {
+        &self.addr
+    }
+
+    /// The generated gRPC client, for calls this wrapper does not cover.
+    pub fn raw(&self) -> RewardServiceClient<Channel> {
+        RewardServiceClient::new(self.channel.clone())
+            .max_decoding_message_size(self.max_message_bytes)
+            .max_encoding_message_size(self.max_message_bytes)
+    }
+
+    /// `grpc.health.v1` status of the whole server (service "").
+    pub async fn health(&self) -> Result<ServingStatus, ClientError> {
+        let mut h = HealthClient::new(self.channel.clone());
+        let r = h
+            .check(HealthCheckRequest {
+                service: String::new(),
+            })
+            .await?;
+        Ok(ServingStatus::try_from(r.into_inner().status).unwrap_or(ServingStatus::Unknown))
+    }
+
+    /// Polls health until SERVING or `timeout`.
+    pub async fn wait_for_health(&self, timeout: Duration) -> Result<(), ClientError> {
+        let start = Instant::now();
+        loop {
+            if let Ok(ServingStatus::Serving) = self.health().await {
+                return Ok(());
+            }
+            if start.elapsed() >= timeout {
+                return Err(ClientError::Timeout(timeout));
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// The model's info and the server's limits (fetched once).
+    pub async fn info(&mut self) -> Result<ModelInfo, ClientError> {
+        if let Some(i) = &self.info {
+            return Ok(i.clone());
+        }
+        let i = self
+            .raw()
+            .get_model_info(GetModelInfoRequest {})
+            .await?
+            .into_inner();
+        self.info = Some(i.clone());
+        Ok(i)
+    }
+
+    /// Scores `videos` against `instruction`; returns one score per video, in order.
+    pub async fn score(
+        &mut self,
+        instruction: &str,
+        videos: &[Video],
+    ) -> Result<Vec<TrajectoryScore>, ClientError> {
+        Ok(self.score_batch(instruction, videos).await?.scores)
+    }
+
+    /// As `score`, with the server's metadata.
+    pub async fn score_batch(
+        &mut self,
+        instruction: &str,
+        videos: &[Video],
+    ) -> Result<ScoreBatch, ClientError> {
+        let info = self.info().await?;
+        let t = info.frames_per_trajectory as usize;
+        let videos: Vec<Video> = if self.sample_client_side {
+            videos.iter().map(|v| v.sampled(t)).collect()
+        } else {
+            videos.to_vec()
+        };
+        let limits = info.limits.unwrap_or_default();
+        let chunks = split(&videos, &limits, self.max_message_bytes)?;
+        let mut out = ScoreBatch {
+            scores: Vec::with_capacity(videos.len()),
+            model_id: info.model_id.clone(),
+            queue_time_us: 0,
+            compute_time_us: 0,
+            requests: 0,
+        };
+        let mut raw = self.raw();
+        for range in chunks {
+            let req = ScoreRequest {
+                instruction: instruction.to_string(),
+                trajectories: videos[range].iter().map(Video::to_trajectory).collect(),
+                request_id: String::new(),
+            };
+            let r: ScoreResponse = raw.score_trajectories(req).await?.into_inner();
+            if let Some(m) = r.metadata {
+                out.queue_time_us += m.queue_time_us;
+                out.compute_time_us += m.compute_time_us;
+                out.model_id = m.model_id;
+            }
+            out.scores.extend(r.scores);
+            out.requests += 1;
+        }
+        Ok(out)
+    }
+}
+
+/// Splits videos into consecutive ranges that respect the server's limits.
+pub fn split(
+    videos: &[Video],
+    limits: &proto::ServerLimits,
+    client_max_bytes: usize,
+) -> Result<Vec<std::ops::Range<usize>>, ClientError> {
+    let max_traj = (limits.max_trajectories_per_request as usize).max(1);
+    let max_frames = if limits.max_frames_per_request == 0 {
+        usize::MAX
+    } else {
+        limits.max_frames_per_request as usize
+    };
+    let server_bytes = if limits.max_message_bytes == 0 {
+        usize::MAX
+    } else {
+        limits.max_message_bytes as usize
+    };
+    let max_bytes = server_bytes
+        .min(client_max_bytes)
+        .saturating_sub(MESSAGE_HEADROOM);
+    let mut out = Vec::new();
+    let (mut start, mut frames, mut bytes) = (0usize, 0usize, 0usize);
+    for (i, v) in videos.iter().enumerate() {
+        let (vf, vb) = (v.len(), v.byte_len() + 64 + 16 * v.len());
+        if vf > max_frames || vb > max_bytes {
+            return Err(ClientError::Limits(format!(
+                "video {i} alone ({vf} frames, {vb} bytes) exceeds the server's limits"
+            )));
+        }
+        if i > start
+            && (i - start >= max_traj || frames + vf > max_frames || bytes + vb > max_bytes)
+        {
+            out.push(start..i);
+            start = i;
+            frames = 0;
+            bytes = 0;
+        }
+        frames += vf;
+        bytes += vb;
+    }
+    if start < videos.len() {
+        out.push(start..videos.len());
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn packed(frames: usize) -> Video {
+        Video::Packed {
+            frames,
+            height: 2,
+            width: 2,
+            data: vec![0; frames * 12],
+        }
+    }
+
+    #[test]
+    fn split_by_trajectories_frames_and_bytes() {
+        let videos: Vec<Video> = (0..5).map(|_| packed(4)).collect();
+        let mut limits = proto::ServerLimits {
+            max_message_bytes: 0,
+            max_trajectories_per_request: 2,
+            max_frames_per_trajectory: 100,
+            max_frames_per_request: 1000,
+            max_frame_pixels: 100,
+            max_frame_side: 10,
+        };
+        let r = split(&videos, &limits, usize::MAX).expect("split");
+        assert_eq!(r, vec![0..2, 2..4, 4..5]);
+        limits.max_trajectories_per_request = 100;
+        limits.max_frames_per_request = 12;
+        let r = split(&videos, &limits, usize::MAX).expect("split");
+        assert_eq!(r, vec![0..3, 3..5]);
+        limits.max_frames_per_request = 3;
+        assert!(split(&videos, &limits, usize::MAX).is_err());
+    }
+}

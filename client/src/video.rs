@@ -1,0 +1,275 @@
+//! Videos from disk for the client: a folder of PNG/JPEG frames (in name order) or a `.npy`
+//! uint8 array of shape (T, H, W, 3); and the server's frame sampling rule.
+use std::path::Path;
+
+use adapt2reward_proto::v1::{frame, Frame, PackedFrames, Trajectory};
+
+use crate::ClientError;
+
+/// The server's sampling rule: frame `floor((2i + 1) n / (2t))` for `i < t`.
+pub fn segment_middle_indices(n: usize, t: usize) -> Vec<usize> {
+    if n == 0 || t == 0 {
+        return Vec::new();
+    }
+    (0..t).map(|i| ((2 * i + 1) * n) / (2 * t)).collect()
+}
+
+/// A video as the client holds it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Video {
+    /// Encoded frames (PNG or JPEG bytes), in order.
+    Encoded(Vec<Vec<u8>>),
+    /// RGB8 frames of one size: `data` is T·H·W·3 bytes.
+    Packed {
+        frames: usize,
+        height: usize,
+        width: usize,
+        data: Vec<u8>,
+    },
+}
+
+impl Video {
+    pub fn len(&self) -> usize {
+        match self {
+            Video::Encoded(f) => f.len(),
+            Video::Packed { frames, .. } => *frames,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Payload bytes.
+    pub fn byte_len(&self) -> usize {
+        match self {
+            Video::Encoded(f) => f.iter().map(Vec::len).sum(),
+            Video::Packed { data, .. } => data.len(),
+        }
+    }
+
+    /// Only the frames the server would sample (`t` per trajectory), in order.
+    pub fn sampled(&self, t: usize) -> Video {
+        let idx = segment_middle_indices(self.len(), t);
+        match self {
+            Video::Encoded(f) => Video::Encoded(idx.iter().map(|&i| f[i].clone()).collect()),
+            Video::Packed {
+                height,
+                width,
+                data,
+                ..
+            } => {
+                let size = height * width * 3;
+                let mut out = Vec::with_capacity(idx.len() * size);
+                for &i in &idx {
+                    out.extend_from_slice(&data[i * size..(i + 1) * size]);
+                }
+                Video::Packed {
+                    frames: idx.len(),
+                    height: *height,
+                    width: *width,
+                    data: out,
+                }
+            }
+        }
+    }
+
+    /// The wire form.
+    pub fn to_trajectory(&self) -> Trajectory {
+        match self {
+            Video::Encoded(f) => Trajectory {
+                frames: f
+                    .iter()
+                    .map(|b| Frame {
+                        image: Some(frame::Image::Encoded(b.clone())),
+                    })
+                    .collect(),
+                packed: None,
+            },
+            Video::Packed {
+                frames,
+                height,
+                width,
+                data,
+            } => Trajectory {
+                frames: Vec::new(),
+                packed: Some(PackedFrames {
+                    frames: *frames as u32,
+                    height: *height as u32,
+                    width: *width as u32,
+                    rgb8: data.clone(),
+                }),
+            },
+        }
+    }
+
+    /// Loads a folder of PNG/JPEG frames or a `.npy` file.
+    pub fn load(path: &Path) -> Result<Video, ClientError> {
+        if path.is_dir() {
+            load_dir(path)
+        } else if path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("npy"))
+        {
+            let bytes = std::fs::read(path)
+                .map_err(|e| ClientError::Video(format!("{}: {e}", path.display())))?;
+            parse_npy(&bytes).map_err(|m| ClientError::Video(format!("{}: {m}", path.display())))
+        } else {
+            Err(ClientError::Video(format!(
+                "{}: expected a folder of PNG/JPEG frames or a .npy file",
+                path.display()
+            )))
+        }
+    }
+}
+
+fn load_dir(dir: &Path) -> Result<Video, ClientError> {
+    let err = |m: String| ClientError::Video(format!("{}: {m}", dir.display()));
+    let mut names: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| err(e.to_string()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .map(|e| matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+                .unwrap_or(false)
+        })
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        return Err(err("no .png/.jpg/.jpeg frames".into()));
+    }
+    let frames = names
+        .iter()
+        .map(|p| std::fs::read(p).map_err(|e| err(format!("{}: {e}", p.display()))))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Video::Encoded(frames))
+}
+
+/// Parses a `.npy` uint8 array of shape (T, H, W, 3), C order.
+pub fn parse_npy(bytes: &[u8]) -> Result<Video, String> {
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        return Err("not a .npy file".into());
+    }
+    let major = bytes[6];
+    let (hlen, start) = match major {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
+        _ => return Err(format!("unsupported .npy version {major}")),
+    };
+    let header = bytes
+        .get(start..start + hlen)
+        .and_then(|h| std::str::from_utf8(h).ok())
+        .ok_or("truncated .npy header")?;
+    let descr = header
+        .split("'descr':")
+        .nth(1)
+        .and_then(|s| s.split('\'').nth(1))
+        .ok_or("no descr in .npy header")?;
+    if !matches!(descr, "|u1" | "<u1" | ">u1" | "u1") {
+        return Err(format!("dtype {descr}, expected uint8 (|u1)"));
+    }
+    if header.contains("'fortran_order': True") {
+        return Err("Fortran-order arrays are not supported".into());
+    }
+    let shape_str = header
+        .split("'shape':")
+        .nth(1)
+        .and_then(|s| s.split('(').nth(1))
+        .and_then(|s| s.split(')').next())
+        .ok_or("no shape in .npy header")?;
+    let shape: Vec<usize> = shape_str
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|e| format!("bad shape {shape_str:?}: {e}"))
+        })
+        .collect::<Result<_, _>>()?;
+    let [t, h, w, c] = shape.as_slice() else {
+        return Err(format!("shape {shape:?}, expected (T, H, W, 3)"));
+    };
+    if *c != 3 {
+        return Err(format!("shape {shape:?}: last dimension must be 3 (RGB)"));
+    }
+    let data = &bytes[start + hlen..];
+    let need = t * h * w * 3;
+    if data.len() != need {
+        return Err(format!(
+            "{} data bytes for shape {shape:?}, expected {need}",
+            data.len()
+        ));
+    }
+    Ok(Video::Packed {
+        frames: *t,
+        height: *h,
+        width: *w,
+        data: data.to_vec(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn npy(shape: &str, descr: &str, data: &[u8]) -> Vec<u8> {
+        let mut header =
+            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(' ');
+        }
+        header.push('\n');
+        let mut out = b"\x93NUMPY\x01\x00".to_vec();
+        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        out.extend_from_slice(header.as_bytes());
+        out.extend_from_slice(data);
+        out
+    }
+
+    #[test]
+    fn npy_round_trip_and_errors() {
+        let data: Vec<u8> = (0..2 * 3 * 4 * 3).map(|i| i as u8).collect();
+        let v = parse_npy(&npy("(2, 3, 4, 3)", "|u1", &data)).expect("parse");
+        assert_eq!(
+            v,
+            Video::Packed {
+                frames: 2,
+                height: 3,
+                width: 4,
+                data: data.clone()
+            }
+        );
+        assert!(parse_npy(&npy("(2, 3, 4, 3)", "<f4", &data))
+            .unwrap_err()
+            .contains("uint8"));
+        assert!(parse_npy(&npy("(2, 3, 4)", "|u1", &data[..24]))
+            .unwrap_err()
+            .contains("expected (T, H, W, 3)"));
+        assert!(parse_npy(&npy("(2, 3, 4, 3)", "|u1", &data[..10]))
+            .unwrap_err()
+            .contains("expected 72"));
+    }
+
+    #[test]
+    fn sampling_matches_the_server_rule() {
+        assert_eq!(segment_middle_indices(60, 4), vec![7, 22, 37, 52]);
+        let data: Vec<u8> = (0..10u8).flat_map(|i| [i, i, i]).collect();
+        let v = Video::Packed {
+            frames: 10,
+            height: 1,
+            width: 1,
+            data,
+        };
+        match v.sampled(4) {
+            Video::Packed { frames, data, .. } => {
+                assert_eq!(frames, 4);
+                assert_eq!(data, vec![1, 1, 1, 3, 3, 3, 6, 6, 6, 8, 8, 8]);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+}

@@ -1,0 +1,60 @@
+//! Server settings: command-line flags with environment-variable fallbacks.
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::{Parser, ValueEnum};
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+/// adapt2reward gRPC server.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "a2r-server", version, about)]
+pub struct ServerArgs {
+    /// Address to listen on (port 0 picks a free port; see --bound-addr-file).
+    #[arg(long, env = "A2R_ADDR", default_value = "0.0.0.0:50051")]
+    pub addr: SocketAddr,
+    /// Model directory [default: $A2R_HOME/models/default].
+    #[arg(long, env = "A2R_MODEL_DIR")]
+    pub model_dir: Option<PathBuf>,
+    /// Directory searched for backbone files a model does not hold [default: $A2R_HOME/backbones].
+    #[arg(long, env = "A2R_BACKBONES")]
+    pub backbones: Option<PathBuf>,
+    /// Write the bound address (host:port) to this file once listening.
+    #[arg(long, env = "A2R_BOUND_ADDR_FILE")]
+    pub bound_addr_file: Option<PathBuf>,
+    /// Largest gRPC message accepted and sent, in bytes.
+    #[arg(long, env = "A2R_MAX_MESSAGE_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_message_bytes: usize,
+    /// Most trajectories in one request.
+    #[arg(long, env = "A2R_MAX_TRAJECTORIES", default_value_t = 1024)]
+    pub max_trajectories: u32,
+    /// Most frames in one trajectory.
+    #[arg(long, env = "A2R_MAX_FRAMES_PER_TRAJECTORY", default_value_t = 4096)]
+    pub max_frames_per_trajectory: u32,
+    /// Most frames across all trajectories of one request.
+    #[arg(long, env = "A2R_MAX_FRAMES_PER_REQUEST", default_value_t = 65536)]
+    pub max_frames_per_request: u32,
+    /// Largest frame, in pixels.
+    #[arg(long, env = "A2R_MAX_FRAME_PIXELS", default_value_t = 4096 * 4096)]
+    pub max_frame_pixels: u64,
+    /// Largest frame side, in pixels.
+    #[arg(long, env = "A2R_MAX_FRAME_SIDE", default_value_t = 8192)]
+    pub max_frame_side: u32,
+    /// Requests admitted at once; more fail at once with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "A2R_MAX_CONCURRENT_REQUESTS", default_value_t = 64)]
+    pub max_concurrent_requests: usize,
+    /// Inference threads, each with its own copy of the model.
+    #[arg(long, env = "A2R_INFERENCE_THREADS", default_value_t = 1)]
+    pub inference_threads: usize,
+    /// Longest a drain on SIGTERM/SIGINT waits for in-flight calls, in seconds.
+    #[arg(long, env = "A2R_SHUTDOWN_GRACE_SECONDS", default_value_t = 30)]
+    pub shutdown_grace_seconds: u64,
+    /// Log format.
+    #[arg(long, env = "A2R_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}

@@ -1,0 +1,148 @@
+//! Request validation: every bad input becomes INVALID_ARGUMENT with a message naming the
+//! problem (and the trajectory and frame it is in). Only the frames the model samples are
+//! decoded; every frame's size and header are checked.
+use adapt2reward::preprocess::{check_frame, FrameLimits, FrameRef};
+use adapt2reward::sampling::segment_middle_indices;
+use adapt2reward_proto::v1::{frame, ScoreRequest, Trajectory};
+use tonic::Status;
+
+/// Limits applied to each request.
+#[derive(Debug, Clone, Copy)]
+pub struct RequestLimits {
+    pub max_trajectories: u32,
+    pub max_frames_per_trajectory: u32,
+    pub max_frames_per_request: u32,
+    pub frame: FrameLimits,
+}
+
+/// A checked trajectory: the frames the model will look at.
+pub struct SampledTrajectory<'a> {
+    pub frames: Vec<FrameRef<'a>>,
+}
+
+fn frame_count(t: &Trajectory) -> usize {
+    match &t.packed {
+        Some(p) => p.frames as usize,
+        None => t.frames.len(),
+    }
+}
+
+fn frame_at(t: &Trajectory, i: usize) -> Result<FrameRef<'_>, String> {
+    if let Some(p) = &t.packed {
+        let size = p.height as usize * p.width as usize * 3;
+        let start = i * size;
+        return Ok(FrameRef::Raw {
+            width: p.width,
+            height: p.height,
+            rgb: &p.rgb8[start..start + size],
+        });
+    }
+    match &t.frames[i].image {
+        Some(frame::Image::Encoded(b)) => Ok(FrameRef::Encoded(b)),
+        Some(frame::Image::Raw(r)) => Ok(FrameRef::Raw {
+            width: r.width,
+            height: r.height,
+            rgb: &r.rgb8,
+        }),
+        None => Err("frame has neither `encoded` nor `raw` image".into()),
+    }
+}
+
+fn check_trajectory(t: &Trajectory, limits: &RequestLimits) -> Result<usize, String> {
+    if t.packed.is_some() && !t.frames.is_empty() {
+        return Err("has both `frames` and `packed`; send one".into());
+    }
+    let n = frame_count(t);
+    if n == 0 {
+        return Err("has no frames".into());
+    }
+    if n > limits.max_frames_per_trajectory as usize {
+        return Err(format!(
+            "has {n} frames, more than the limit of {}",
+            limits.max_frames_per_trajectory
+        ));
+    }
+    if let Some(p) = &t.packed {
+        limits
+            .frame
+            .check(p.width, p.height)
+            .map_err(|e| format!("packed frames: {}", strip(&e)))?;
+        let expected = p.frames as u64 * p.height as u64 * p.width as u64 * 3;
+        if p.rgb8.len() as u64 != expected {
+            return Err(format!(
+                "packed buffer of shape (T={}, H={}, W={}) needs {expected} bytes of RGB8, got {}",
+                p.frames,
+                p.height,
+                p.width,
+                p.rgb8.len()
+            ));
+        }
+    }
+    Ok(n)
+}
+
+fn strip(e: &adapt2reward::Error) -> String {
+    let s = e.to_string();
+    s.strip_prefix("invalid input: ").unwrap_or(&s).to_string()
+}
+
+/// Validates a request and returns, per trajectory, the frames to preprocess.
+pub fn validate<'a>(
+    req: &'a ScoreRequest,
+    frames_per_trajectory: usize,
+    limits: &RequestLimits,
+) -> Result<Vec<SampledTrajectory<'a>>, Status> {
+    if req.instruction.trim().is_empty() {
+        return Err(Status::invalid_argument("instruction is empty"));
+    }
+    if req.trajectories.is_empty() {
+        return Err(Status::invalid_argument("request has no trajectories"));
+    }
+    if req.trajectories.len() > limits.max_trajectories as usize {
+        return Err(Status::invalid_argument(format!(
+            "request has {} trajectories, more than the limit of {} (see GetModelInfo limits)",
+            req.trajectories.len(),
+            limits.max_trajectories
+        )));
+    }
+    let mut total = 0usize;
+    let mut out = Vec::with_capacity(req.trajectories.len());
+    for (ti, t) in req.trajectories.iter().enumerate() {
+        let n = check_trajectory(t, limits)
+            .map_err(|m| Status::invalid_argument(format!("trajectory {ti}: {m}")))?;
+        total += n;
+        if total > limits.max_frames_per_request as usize {
+            return Err(Status::invalid_argument(format!(
+                "request has more than the limit of {} frames in all (see GetModelInfo limits)",
+                limits.max_frames_per_request
+            )));
+        }
+        if t.packed.is_none() {
+            for fi in 0..n {
+                let f = frame_at(t, fi).map_err(|m| {
+                    Status::invalid_argument(format!("trajectory {ti}, frame {fi}: {m}"))
+                })?;
+                check_frame(f, &limits.frame).map_err(|e| {
+                    Status::invalid_argument(format!("trajectory {ti}, frame {fi}: {}", strip(&e)))
+                })?;
+            }
+        }
+        let frames = segment_middle_indices(n, frames_per_trajectory)
+            .into_iter()
+            .map(|i| frame_at(t, i))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|m| Status::invalid_argument(format!("trajectory {ti}: {m}")))?;
+        out.push(SampledTrajectory { frames });
+    }
+    Ok(out)
+}
+
+/// Sampled frame index `k` of each trajectory, for error messages.
+pub fn sampled_index(n: usize, t: usize, k: usize) -> usize {
+    segment_middle_indices(n, t).get(k).copied().unwrap_or(0)
+}
+
+/// Frames in a trajectory (packed or listed).
+pub fn trajectory_len(t: &Trajectory) -> usize {
+    frame_count(t)
+}

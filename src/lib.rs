@@ -1,0 +1,18 @@
+//! adapt2reward engine: the Adapt2Reward video-language reward model (frame encoder, temporal
+//! encoder, text encoder with failure prompts, heads), frame preprocessing, reward computation,
+//! model directories and backbone conversion. No transport code lives here.
+pub mod backbones;
+pub mod config;
+pub mod error;
+pub mod init;
+pub mod manifest;
+pub mod model;
+pub mod paths;
+pub mod preprocess;
+pub mod sampling;
+pub mod weights;
+
+pub use config::ModelConfig;
+pub use error::{Error, Result};
+pub use manifest::{load_model, LoadedModel, Manifest};
+pub use model::{RewardModel, TrajectoryScore};

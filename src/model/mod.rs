@@ -1,0 +1,11 @@
+//! The model: frame encoder (DINOv2), text encoder (BERT/MiniLM) with failure prompts,
+//! temporal encoder, heads, and the reward they give.
+pub mod frame_encoder;
+pub mod layers;
+pub mod reward_model;
+pub mod temporal;
+pub mod text_encoder;
+
+pub use reward_model::{
+    normalize_instruction, Adapter, InstructionFeatures, RewardModel, TrajectoryScore,
+};

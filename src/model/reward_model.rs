@@ -1,0 +1,278 @@
+//! The Adapt2Reward model: frame encoder → temporal encoder → video projection, text encoder
+//! (+ failure prompts) → text projection, temperature; and the reward computed from them.
+use std::collections::HashMap;
+
+use candle_core::{Device, Result, Tensor, D};
+use candle_nn::{Linear, Module, VarBuilder};
+
+use super::frame_encoder::FrameEncoder;
+use super::layers::{l2_normalize, linear};
+use super::temporal::{TemporalEncoder, POSITIONS_PER_FRAME};
+use super::text_encoder::{splice_prompt, TextEncoder, TextTokenizer};
+use crate::config::ModelConfig;
+
+/// Canonical form of an instruction for matching failure-prompt pools: trimmed, lower-case,
+/// inner whitespace collapsed.
+pub fn normalize_instruction(s: &str) -> String {
+    s.split_whitespace()
+        .collect::<Vec<_>>()
+        .join(" ")
+        .to_lowercase()
+}
+
+/// The adapter: everything that is not a pretrained backbone.
+#[derive(Debug, Clone)]
+pub struct Adapter {
+    pub temporal: TemporalEncoder,
+    pub video_proj: Linear,
+    pub text_proj: Linear,
+    /// Raw temperature parameter (clamped when used).
+    pub temperature: Tensor,
+    /// Failure prompts per task, in manifest order: [K, L_p, D_text].
+    pub prompts: Vec<Tensor>,
+}
+
+impl Adapter {
+    /// Loads the adapter for `num_tasks` failure-prompt pools.
+    pub fn load(cfg: &ModelConfig, num_tasks: usize, vb: VarBuilder) -> Result<Self> {
+        let dv = cfg.frame_encoder.hidden_size;
+        let dt = cfg.text_encoder.hidden_size;
+        let temporal = TemporalEncoder::load(cfg.frames, dv, &cfg.temporal, vb.pp("temporal"))?;
+        let video_proj = linear(temporal.output_size(), cfg.embed_dim, vb.pp("video_proj"))?;
+        let text_proj = linear(dt, cfg.embed_dim, vb.pp("text_proj"))?;
+        let temperature = vb.get(1, "temperature")?;
+        let prompts = (0..num_tasks)
+            .map(|i| {
+                vb.pp("failure_prompts")
+                    .get((cfg.prompts_per_task, cfg.prompt_len, dt), &i.to_string())
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            temporal,
+            video_proj,
+            text_proj,
+            temperature,
+            prompts,
+        })
+    }
+}
+
+/// Text features of one instruction: its own and, where it has a pool, its failure prompts'.
+#[derive(Debug, Clone)]
+pub struct InstructionFeatures {
+    /// [E], L2-normalised.
+    pub text: Tensor,
+    /// [K, E], L2-normalised.
+    pub failures: Option<Tensor>,
+}
+
+/// Score of one trajectory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryScore {
+    pub reward: f32,
+    pub success_probability: Option<f32>,
+    pub failure_similarities: Vec<f32>,
+}
+
+/// The loaded model.
+pub struct RewardModel {
+    pub config: ModelConfig,
+    pub frame_encoder: FrameEncoder,
+    pub text_encoder: TextEncoder,
+    pub tokenizer: TextTokenizer,
+    pub adapter: Adapter,
+    /// Normalised task instruction → index into `adapter.prompts`.
+    tasks: HashMap<String, usize>,
+    task_names: Vec<String>,
+    cache: HashMap<String, InstructionFeatures>,
+    device: Device,
+}
+
+impl RewardModel {
+    pub fn new(
+        config: ModelConfig,
+        frame_encoder: FrameEncoder,
+        text_encoder: TextEncoder,
+        tokenizer: TextTokenizer,
+        adapter: Adapter,
+        task_names: Vec<String>,
+        device: Device,
+    ) -> Self {
+        let tasks = task_names
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (normalize_instruction(t), i))
+            .collect();
+        Self {
+            config,
+            frame_encoder,
+            text_encoder,
+            tokenizer,
+            adapter,
+            tasks,
+            task_names,
+            cache: HashMap::new(),
+            device,
+        }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Task instructions that have failure-prompt pools (manifest order).
+    pub fn failure_tasks(&self) -> &[String] {
+        &self.task_names
+    }
+
+    /// The temperature τ, clamped to the configured range.
+    pub fn temperature(&self) -> Result<f64> {
+        let t = self.adapter.temperature.to_vec1::<f32>()?[0] as f64;
+        Ok(t.clamp(self.config.temperature_min, self.config.temperature_max))
+    }
+
+    /// Sentence feature (before projection) of token embeddings with mask.
+    fn sentence_feature(&self, ids: &[u32], prompt: Option<&Tensor>) -> Result<Tensor> {
+        let (emb, mask) = splice_prompt(&self.text_encoder, ids, prompt, &self.device)?;
+        let hidden = self.text_encoder.forward_embeds(&emb, &mask)?;
+        TextEncoder::pool(&hidden, &mask, self.config.text_pooling)
+    }
+
+    /// Text features of an instruction, computed once and cached.
+    pub fn instruction_features(
+        &mut self,
+        instruction: &str,
+    ) -> crate::Result<InstructionFeatures> {
+        let key = normalize_instruction(instruction);
+        if let Some(f) = self.cache.get(&key) {
+            return Ok(f.clone());
+        }
+        let ids = self.tokenizer.encode(instruction)?;
+        let text = self.sentence_feature(&ids, None)?;
+        let text = l2_normalize(&self.adapter.text_proj.forward(&text)?)?.squeeze(0)?;
+        let failures = match self.tasks.get(&key) {
+            None => None,
+            Some(&ti) => {
+                let pool = &self.adapter.prompts[ti];
+                let feats = (0..pool.dim(0)?)
+                    .map(|k| self.sentence_feature(&ids, Some(&pool.get(k)?)))
+                    .collect::<Result<Vec<_>>>()?;
+                let feats = Tensor::cat(&feats, 0)?;
+                Some(l2_normalize(&self.adapter.text_proj.forward(&feats)?)?)
+            }
+        };
+        let f = InstructionFeatures { text, failures };
+        if self.cache.len() > 4096 {
+            self.cache.clear();
+        }
+        self.cache.insert(key, f.clone());
+        Ok(f)
+    }
+
+    /// Per-frame tokens for the temporal encoder: images [M, 3, H, W] → [M, 2, D]
+    /// ([CLS], mean of patches), in chunks of `max_batch_frames`.
+    pub fn frame_tokens(&self, images: &Tensor) -> Result<Tensor> {
+        self.frame_tokens_cancellable(images, &|| false)
+    }
+
+    /// As `frame_tokens`, checking `cancelled` before each chunk (and failing if it says so).
+    pub fn frame_tokens_cancellable(
+        &self,
+        images: &Tensor,
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Tensor> {
+        let m = images.dim(0)?;
+        let chunk = self.config.max_batch_frames.max(1);
+        let mut outs = Vec::with_capacity(m.div_ceil(chunk));
+        let mut start = 0;
+        while start < m {
+            if cancelled() {
+                candle_core::bail!("cancelled");
+            }
+            let len = chunk.min(m - start);
+            let tokens = self.frame_encoder.forward(&images.narrow(0, start, len)?)?;
+            outs.push(pool_frame_tokens(&tokens)?);
+            start += len;
+        }
+        Tensor::cat(&outs, 0)
+    }
+
+    /// Video features [N, E] (L2-normalised) from frame tokens [N·T, 2, D].
+    pub fn video_features(&self, frame_tokens: &Tensor) -> Result<Tensor> {
+        let (m, p, d) = frame_tokens.dims3()?;
+        let t = self.config.frames;
+        let x = frame_tokens.reshape((m / t, t, p, d))?;
+        let v = self.adapter.temporal.forward(&x)?;
+        l2_normalize(&self.adapter.video_proj.forward(&v)?)
+    }
+
+    /// Scores N trajectories of T preprocessed frames each: images [N·T, 3, H, W].
+    pub fn score(
+        &mut self,
+        instruction: &str,
+        images: &Tensor,
+    ) -> crate::Result<Vec<TrajectoryScore>> {
+        self.score_cancellable(instruction, images, &|| false)
+    }
+
+    /// As `score`, giving up between frame chunks once `cancelled` returns true.
+    pub fn score_cancellable(
+        &mut self,
+        instruction: &str,
+        images: &Tensor,
+        cancelled: &dyn Fn() -> bool,
+    ) -> crate::Result<Vec<TrajectoryScore>> {
+        let feats = self.instruction_features(instruction)?;
+        let tokens = self.frame_tokens_cancellable(images, cancelled)?;
+        let video = self.video_features(&tokens)?;
+        let tau = self.temperature()?;
+        Ok(scores_from_features(&video, &feats, tau)?)
+    }
+}
+
+/// [M, 1 + P, D] → [M, 2, D]: [CLS] and the mean of the patch tokens.
+pub fn pool_frame_tokens(tokens: &Tensor) -> Result<Tensor> {
+    let (_, l, _) = tokens.dims3()?;
+    let cls = tokens.narrow(1, 0, 1)?;
+    let patches = tokens.narrow(1, 1, l - 1)?.mean_keepdim(1)?;
+    let out = Tensor::cat(&[&cls, &patches], 1)?;
+    debug_assert_eq!(out.dim(1)?, POSITIONS_PER_FRAME);
+    Ok(out)
+}
+
+/// Rewards from video features [N, E] and an instruction's features at temperature τ.
+pub fn scores_from_features(
+    video: &Tensor,
+    feats: &InstructionFeatures,
+    tau: f64,
+) -> Result<Vec<TrajectoryScore>> {
+    let r = video.matmul(&feats.text.unsqueeze(1)?)?;
+    let reward: Vec<f32> = r.squeeze(1)?.to_vec1()?;
+    let Some(failures) = &feats.failures else {
+        return Ok(reward
+            .into_iter()
+            .map(|r| TrajectoryScore {
+                reward: r,
+                success_probability: None,
+                failure_similarities: Vec::new(),
+            })
+            .collect());
+    };
+    let s = video.matmul(&failures.t()?)?;
+    let all = Tensor::cat(&[&r, &s], 1)?;
+    let probs: Vec<f32> = candle_nn::ops::softmax(&(all / tau)?, D::Minus1)?
+        .narrow(1, 0, 1)?
+        .squeeze(1)?
+        .to_vec1()?;
+    let sims: Vec<Vec<f32>> = s.to_vec2()?;
+    Ok(reward
+        .into_iter()
+        .zip(sims)
+        .zip(probs)
+        .map(|((r, s), p)| TrajectoryScore {
+            reward: r,
+            success_probability: Some(p),
+            failure_similarities: s,
+        })
+        .collect())
+}

@@ -1,0 +1,262 @@
+//! Frame preprocessing: decode (PNG/JPEG) or take raw RGB8, resize to the model's image size,
+//! normalise with the ImageNet mean/std, laid out channel-first for the frame encoder.
+use std::io::Cursor;
+
+use image::imageops::FilterType;
+use image::{ImageBuffer, ImageFormat, Rgb, RgbImage};
+
+use crate::error::{Error, Result};
+
+/// ImageNet normalisation (DINOv2's).
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// One input frame, borrowed from a request.
+#[derive(Debug, Clone, Copy)]
+pub enum FrameRef<'a> {
+    /// PNG or JPEG bytes.
+    Encoded(&'a [u8]),
+    /// RGB8, rows top to bottom, `width * height * 3` bytes.
+    Raw {
+        width: u32,
+        height: u32,
+        rgb: &'a [u8],
+    },
+}
+
+/// Size limits on frames, checked before anything is decoded.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameLimits {
+    pub max_pixels: u64,
+    pub max_side: u32,
+}
+
+impl FrameLimits {
+    /// Checks a frame's size against the limits.
+    pub fn check(&self, width: u32, height: u32) -> Result<()> {
+        if width == 0 || height == 0 {
+            return Err(Error::InvalidInput(format!(
+                "frame has zero size ({width}x{height})"
+            )));
+        }
+        if width > self.max_side || height > self.max_side {
+            return Err(Error::InvalidInput(format!(
+                "frame of {width}x{height} exceeds the limit of {} pixels per side",
+                self.max_side
+            )));
+        }
+        if width as u64 * height as u64 > self.max_pixels {
+            return Err(Error::InvalidInput(format!(
+                "frame of {width}x{height} exceeds the limit of {} pixels",
+                self.max_pixels
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Format and size of encoded image bytes, read from the header only.
+pub fn probe_encoded(bytes: &[u8]) -> Result<(ImageFormat, u32, u32)> {
+    let reader = image::ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::InvalidInput(format!("cannot read image: {e}")))?;
+    let format = match reader.format() {
+        Some(f @ (ImageFormat::Png | ImageFormat::Jpeg)) => f,
+        Some(other) => {
+            return Err(Error::InvalidInput(format!(
+                "unsupported image format {other:?} (PNG or JPEG expected)"
+            )))
+        }
+        None => {
+            return Err(Error::InvalidInput(
+                "undecodable image: not a PNG or JPEG".into(),
+            ))
+        }
+    };
+    let (w, h) = reader
+        .into_dimensions()
+        .map_err(|e| Error::InvalidInput(format!("undecodable {format:?} image: {e}")))?;
+    Ok((format, w, h))
+}
+
+/// Checks a frame without decoding pixels: raw sizes match, encoded headers parse, size limits.
+pub fn check_frame(frame: FrameRef<'_>, limits: &FrameLimits) -> Result<()> {
+    match frame {
+        FrameRef::Raw { width, height, rgb } => {
+            limits.check(width, height)?;
+            let expected = width as u64 * height as u64 * 3;
+            if rgb.len() as u64 != expected {
+                return Err(Error::InvalidInput(format!(
+                    "raw frame of {width}x{height} needs {expected} bytes of RGB8, got {}",
+                    rgb.len()
+                )));
+            }
+            Ok(())
+        }
+        FrameRef::Encoded(bytes) => {
+            if bytes.is_empty() {
+                return Err(Error::InvalidInput("encoded frame is empty".into()));
+            }
+            let (_, w, h) = probe_encoded(bytes)?;
+            limits.check(w, h)
+        }
+    }
+}
+
+/// Decodes PNG/JPEG bytes to RGB8 (the caller has checked the size with `check_frame`).
+pub fn decode(bytes: &[u8]) -> Result<RgbImage> {
+    let img = image::load_from_memory(bytes)
+        .map_err(|e| Error::InvalidInput(format!("undecodable image: {e}")))?;
+    Ok(img.to_rgb8())
+}
+
+/// Turns frames into the frame encoder's input.
+#[derive(Debug, Clone, Copy)]
+pub struct Preprocessor {
+    pub width: u32,
+    pub height: u32,
+}
+
+impl Preprocessor {
+    pub fn new(width: usize, height: usize) -> Self {
+        Self {
+            width: width as u32,
+            height: height as u32,
+        }
+    }
+
+    /// Values per preprocessed frame (3 · H · W).
+    pub fn frame_len(&self) -> usize {
+        3 * self.width as usize * self.height as usize
+    }
+
+    /// Preprocesses one frame into `out` (length `frame_len()`, layout [3, H, W]).
+    pub fn frame_into(&self, frame: FrameRef<'_>, out: &mut [f32]) -> Result<()> {
+        match frame {
+            FrameRef::Encoded(bytes) => {
+                let img = decode(bytes)?;
+                self.image_into(&img, out)
+            }
+            FrameRef::Raw { width, height, rgb } => {
+                let img: ImageBuffer<Rgb<u8>, &[u8]> = ImageBuffer::from_raw(width, height, rgb)
+                    .ok_or_else(|| {
+                        Error::InvalidInput(format!(
+                            "raw frame of {width}x{height} needs {} bytes, got {}",
+                            width as u64 * height as u64 * 3,
+                            rgb.len()
+                        ))
+                    })?;
+                self.image_into(&img, out)
+            }
+        }
+    }
+
+    fn image_into<C>(&self, img: &ImageBuffer<Rgb<u8>, C>, out: &mut [f32]) -> Result<()>
+    where
+        C: std::ops::Deref<Target = [u8]>,
+    {
+        if out.len() != self.frame_len() {
+            return Err(Error::InvalidInput(format!(
+                "output buffer of {} values, expected {}",
+                out.len(),
+                self.frame_len()
+            )));
+        }
+        let (w, h) = (self.width, self.height);
+        let resized;
+        let pixels: &[u8] = if img.width() == w && img.height() == h {
+            img.as_raw()
+        } else {
+            resized = image::imageops::resize(img, w, h, FilterType::Triangle);
+            resized.as_raw()
+        };
+        let plane = (w * h) as usize;
+        for (i, px) in pixels.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                out[c * plane + i] = (px[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png(w: u32, h: u32) -> Vec<u8> {
+        let img = RgbImage::from_fn(w, h, |x, y| Rgb([(x * 7) as u8, (y * 5) as u8, 99]));
+        let mut buf = Vec::new();
+        img.write_to(&mut Cursor::new(&mut buf), ImageFormat::Png)
+            .expect("encode png");
+        buf
+    }
+
+    const LIMITS: FrameLimits = FrameLimits {
+        max_pixels: 1 << 20,
+        max_side: 2048,
+    };
+
+    #[test]
+    fn raw_and_png_agree() {
+        let img = RgbImage::from_fn(30, 20, |x, y| Rgb([(x * 7) as u8, (y * 5) as u8, 99]));
+        let p = Preprocessor::new(28, 14);
+        let mut a = vec![0f32; p.frame_len()];
+        let mut b = vec![0f32; p.frame_len()];
+        p.frame_into(FrameRef::Encoded(&png(30, 20)), &mut a)
+            .expect("png frame");
+        p.frame_into(
+            FrameRef::Raw {
+                width: 30,
+                height: 20,
+                rgb: img.as_raw(),
+            },
+            &mut b,
+        )
+        .expect("raw frame");
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn normalisation_of_a_constant_frame() {
+        let rgb = vec![255u8; 14 * 14 * 3];
+        let p = Preprocessor::new(14, 14);
+        let mut out = vec![0f32; p.frame_len()];
+        p.frame_into(
+            FrameRef::Raw {
+                width: 14,
+                height: 14,
+                rgb: &rgb,
+            },
+            &mut out,
+        )
+        .expect("frame");
+        let expect = (1.0 - IMAGENET_MEAN[2]) / IMAGENET_STD[2];
+        assert!((out[2 * 196 + 5] - expect).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bad_frames_are_named() {
+        let e = check_frame(FrameRef::Encoded(b"not an image"), &LIMITS).unwrap_err();
+        assert!(e.to_string().contains("PNG or JPEG"), "{e}");
+        let e = check_frame(
+            FrameRef::Raw {
+                width: 4,
+                height: 4,
+                rgb: &[0; 10],
+            },
+            &LIMITS,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("needs 48 bytes"), "{e}");
+        let e = check_frame(FrameRef::Encoded(&png(4000, 2)), &LIMITS).unwrap_err();
+        assert!(e.to_string().contains("per side"), "{e}");
+        let mut truncated = png(20, 20);
+        truncated.truncate(40);
+        let p = Preprocessor::new(14, 14);
+        let mut out = vec![0f32; p.frame_len()];
+        assert!(p
+            .frame_into(FrameRef::Encoded(&truncated), &mut out)
+            .is_err());
+    }
+}
