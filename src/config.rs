@@ -191,7 +191,7 @@ impl ModelConfig {
     /// Checks that the values fit together; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
         let p = self.frame_encoder.patch_size;
-        if p == 0 || self.image_width % p != 0 || self.image_height % p != 0 {
+        if p == 0 || !self.image_width.is_multiple_of(p) || !self.image_height.is_multiple_of(p) {
             return Err(format!(
                 "image size {}x{} must be a positive multiple of the patch size {p}",
                 self.image_width, self.image_height
@@ -207,14 +207,14 @@ impl ModelConfig {
             return Err("max_batch_frames must be at least 1".into());
         }
         let fe = &self.frame_encoder;
-        if fe.hidden_size % fe.num_attention_heads != 0 {
+        if !fe.hidden_size.is_multiple_of(fe.num_attention_heads) {
             return Err("frame_encoder.hidden_size must divide by its heads".into());
         }
-        if fe.hidden_size % self.temporal.num_heads != 0 {
+        if !fe.hidden_size.is_multiple_of(self.temporal.num_heads) {
             return Err("frame_encoder.hidden_size must divide by temporal.num_heads".into());
         }
         let te = &self.text_encoder;
-        if te.hidden_size % te.num_attention_heads != 0 {
+        if !te.hidden_size.is_multiple_of(te.num_attention_heads) {
             return Err("text_encoder.hidden_size must divide by its heads".into());
         }
         if self.max_text_tokens + self.prompt_len > te.max_position_embeddings {

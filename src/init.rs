@@ -65,6 +65,13 @@ impl RandomBackend {
             "time_embeddings" => Init::Const(0.0),
             "temperature" => Init::Const(self.config.temperature),
             "lambda1" => Init::Const(1.0),
+            // Matrices asked for without an init hint (e.g. the patch projection) and
+            // Kaiming hints: uniform in ±1/sqrt(fan_in).
+            "weight" if shape.rank() >= 2 && matches!(hint, Init::Const(_)) => {
+                let fan_in: usize = shape.dims().iter().skip(1).product::<usize>().max(1);
+                let b = 1.0 / (fan_in as f64).sqrt();
+                Init::Uniform { lo: -b, up: b }
+            }
             _ => match hint {
                 Init::Kaiming { .. } => {
                     let fan_in: usize = shape.dims().iter().skip(1).product::<usize>().max(1);
@@ -246,7 +253,7 @@ pub enum BackboneSource {
         frame_encoder: FileRef,
         text_encoder: FileRef,
         tokenizer: FileRef,
-        config: ModelConfig,
+        config: Box<ModelConfig>,
     },
     /// Tiny random backbones written into the model directory.
     Tiny,
@@ -275,7 +282,7 @@ pub fn init_model(
             tokenizer,
             config,
         } => (
-            config,
+            *config,
             frame_encoder,
             text_encoder,
             tokenizer,
@@ -324,4 +331,44 @@ pub fn init_model(
     };
     manifest.write(out)?;
     Ok(manifest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn random_weights_are_deterministic_and_not_degenerate() {
+        let cfg = ModelConfig::tiny(tiny_vocab().len());
+        let a = random_frame_encoder(&cfg, 3).expect("weights");
+        let b = random_frame_encoder(&cfg, 3).expect("weights");
+        let c = random_frame_encoder(&cfg, 4).expect("weights");
+        let w = "embeddings.patch_embeddings.projection.weight";
+        let va: Vec<f32> = a[w].flatten_all().and_then(|t| t.to_vec1()).expect("vec");
+        let vb: Vec<f32> = b[w].flatten_all().and_then(|t| t.to_vec1()).expect("vec");
+        let vc: Vec<f32> = c[w].flatten_all().and_then(|t| t.to_vec1()).expect("vec");
+        assert_eq!(va, vb);
+        assert_ne!(va, vc);
+        // Every matrix has spread (none is left at a constant).
+        for (k, t) in &a {
+            if t.rank() >= 2 {
+                let v: Vec<f32> = t.flatten_all().and_then(|t| t.to_vec1()).expect("vec");
+                let (lo, hi) = v
+                    .iter()
+                    .fold((f32::MAX, f32::MIN), |(l, h), &x| (l.min(x), h.max(x)));
+                assert!(hi - lo > 1e-4, "{k} is constant");
+            }
+        }
+        let adapter = seeded_adapter(&cfg, 2, 0).expect("adapter");
+        let t: Vec<f32> = adapter["temporal.time_embeddings"]
+            .flatten_all()
+            .and_then(|t| t.to_vec1())
+            .expect("vec");
+        assert!(
+            t.iter().all(|&x| x == 0.0),
+            "temporal embeddings start at zero"
+        );
+        let tau: Vec<f32> = adapter["temperature"].to_vec1().expect("vec");
+        assert!((tau[0] - 0.07).abs() < 1e-6);
+    }
 }

@@ -73,9 +73,37 @@ fn prepare(
     Ok(images)
 }
 
+/// Logs a call whose future was dropped before it finished (deadline passed or cancelled):
+/// everything it had not yet done is dropped with it.
+struct DropGuard {
+    done: bool,
+    trajectories: usize,
+}
+
+impl Drop for DropGuard {
+    fn drop(&mut self) {
+        if !self.done {
+            tracing::info!(
+                trajectories = self.trajectories,
+                "caller went away (deadline or cancel); its work is dropped"
+            );
+        }
+    }
+}
+
 impl RewardSvc {
     /// Scores one request end to end.
     pub async fn score(&self, req: ScoreRequest) -> Result<ScoreResponse, Status> {
+        let mut guard = DropGuard {
+            done: false,
+            trajectories: req.trajectories.len(),
+        };
+        let res = self.score_inner(req).await;
+        guard.done = true;
+        res
+    }
+
+    async fn score_inner(&self, req: ScoreRequest) -> Result<ScoreResponse, Status> {
         let _permit = self
             .state
             .admission

@@ -136,10 +136,11 @@ fn worker(
             }
         };
         if job.reply.is_closed() {
-            tracing::debug!("skipping a job whose caller went away");
+            tracing::info!("skipping a job whose caller went away");
             continue;
         }
         let queue_time = job.enqueued.elapsed();
+        tracing::info!(frames = n_frames_of(&job, &cfg), "job started");
         let start = Instant::now();
         let n_frames = job.images.len() / (3 * cfg.image_height * cfg.image_width);
         let result = Tensor::from_vec(
@@ -163,7 +164,7 @@ fn worker(
             }),
             Err(e) => {
                 if job.reply.is_closed() {
-                    tracing::debug!("abandoned a job whose caller went away");
+                    tracing::info!("abandoned a job whose caller went away");
                     continue;
                 }
                 Err(e.to_string())
@@ -171,4 +172,8 @@ fn worker(
         };
         let _ = job.reply.send(out);
     }
+}
+
+fn n_frames_of(job: &Job, cfg: &adapt2reward::ModelConfig) -> usize {
+    job.images.len() / (3 * cfg.image_height * cfg.image_width).max(1)
 }

@@ -93,7 +93,7 @@ fn write_default_model(backbones: &std::path::Path, out: &std::path::Path) -> an
             frame_encoder: files.frame_encoder,
             text_encoder: files.text_encoder,
             tokenizer: files.tokenizer,
-            config,
+            config: Box::new(config),
         },
         &tasks,
         0,
@@ -169,7 +169,7 @@ fn main() -> anyhow::Result<()> {
                     frame_encoder: files.frame_encoder,
                     text_encoder: files.text_encoder,
                     tokenizer: files.tokenizer,
-                    config,
+                    config: Box::new(config),
                 }
             };
             let tasks = if !failure_tasks.is_empty() {

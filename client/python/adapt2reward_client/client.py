@@ -409,7 +409,7 @@ class RewardClient:
         client by the server's rule (:func:`~adapt2reward_client.sampling.segment_middle_indices`)
         and only those are sent; with ``sample=False`` every frame is sent and the server
         samples. The result is the same. Videos are split into as many requests as the server's
-        limits (:meth:`info`) need.
+        limits (:meth:`info`) need. An empty ``videos`` gives an empty result without a request.
 
         Raises:
             TypeError, ValueError: bad arguments (checked before anything is sent).
@@ -445,7 +445,12 @@ class RewardClient:
             if resp.metadata.frames_per_trajectory:
                 frames_per_trajectory = int(resp.metadata.frames_per_trajectory)
         return ScoreResult(
-            tuple(scores), model_id, queue_us, compute_us, frames_per_trajectory, len(batches)
+            tuple(scores),
+            model_id or model.model_id,
+            queue_us,
+            compute_us,
+            frames_per_trajectory,
+            len(batches),
         )
 
     def stream_scores(
@@ -487,8 +492,8 @@ class RewardClient:
                         )
                         for i, video in enumerate(videos)
                     ]
-                    # An empty batch still goes to the server, which judges it.
-                    runs = self._plan(instruction, prepared, model) or [range(0)]
+                    # An empty batch is answered here, as by score(): no message.
+                    runs = self._plan(instruction, prepared, model)
                     plan.put([len(run) for run in runs])
                     for run in runs:
                         yield reward_pb2.ScoreRequest(
@@ -527,7 +532,7 @@ class RewardClient:
                         ) from None
                     _scores_of(resp, size)  # checks the count
                     parts.append(resp)
-                yield _join(parts)
+                yield _join(parts, model)
             if failure:
                 raise failure[0]
             for _ in call:  # the end of the stream, so that a final error status is not lost
@@ -582,13 +587,14 @@ def _scores_of(resp: reward_pb2.ScoreResponse, expected: int) -> list[Trajectory
     return [TrajectoryScore.from_proto(s) for s in resp.scores]
 
 
-def _join(parts: Sequence[reward_pb2.ScoreResponse]) -> ScoreResult:
+def _join(parts: Sequence[reward_pb2.ScoreResponse], model: ModelInfo) -> ScoreResult:
     scores: list[TrajectoryScore] = []
     for part in parts:
         scores.extend(TrajectoryScore.from_proto(s) for s in part.scores)
-    model_id = next((p.metadata.model_id for p in parts if p.metadata.model_id), "")
+    model_id = next((p.metadata.model_id for p in parts if p.metadata.model_id), model.model_id)
     fpt = next(
-        (p.metadata.frames_per_trajectory for p in parts if p.metadata.frames_per_trajectory), 0
+        (p.metadata.frames_per_trajectory for p in parts if p.metadata.frames_per_trajectory),
+        model.frames_per_trajectory,
     )
     return ScoreResult(
         tuple(scores),

@@ -162,6 +162,7 @@ def test_stream_scores_matches_unary(client: RewardClient, make_video):
     batches = [
         (POOL_INSTRUCTION, [make_video(), make_video(frames=9)]),
         ("opening drawer", [make_video(frames=4)]),
+        (NO_POOL_INSTRUCTION, []),  # answered by the client, no message
         (NO_POOL_INSTRUCTION, [make_video(frames=30)]),
     ]
     results = list(client.stream_scores(batches))

@@ -60,3 +60,16 @@ def test_server_enforces_its_limit(small_server_address: str, make_video):
         grpc.StatusCode.INVALID_ARGUMENT,
         grpc.StatusCode.RESOURCE_EXHAUSTED,
     )
+
+
+def test_split_stream_batches_keep_order(
+    small_server_address: str, client: RewardClient, make_video
+):
+    videos = [make_video(frames=4 + i) for i in range(5)]
+    unsplit = client.score(POOL_INSTRUCTION, videos)
+    with RewardClient(small_server_address) as small:
+        results = list(small.stream_scores([(POOL_INSTRUCTION, videos), ("opening drawer", [])]))
+    assert [r.num_requests for r in results] == [3, 0]
+    assert len(results[0].scores) == 5 and results[1].scores == ()
+    for a, b in zip(results[0].scores, unsplit, strict=True):
+        assert_scores_close(a, b)

@@ -1,0 +1,220 @@
+//! Helpers for the end-to-end tests: the real `a2r-server` binary on an ephemeral port,
+//! model directories, test videos.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use a2r_client::Video;
+
+/// Directory of the workspace's binaries (`$A2R_BIN_DIR`, else beside this test's deps dir).
+pub fn bin_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("A2R_BIN_DIR") {
+        return PathBuf::from(d);
+    }
+    let exe = std::env::current_exe().expect("current exe");
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target dir")
+        .to_path_buf()
+}
+
+pub fn bin(name: &str) -> PathBuf {
+    let p = bin_dir().join(name);
+    assert!(
+        p.is_file(),
+        "{} not built: run `cargo test --release --workspace` (it builds every binary)",
+        p.display()
+    );
+    p
+}
+
+/// A tiny random-weight model directory (mechanics only).
+pub fn tiny_model(dir: &Path, seed: u64) -> PathBuf {
+    let out = dir.join(format!("tiny-{seed}"));
+    let st = Command::new(bin("a2r"))
+        .args([
+            "init-model",
+            "--tiny",
+            "--force",
+            "--seed",
+            &seed.to_string(),
+            "--out",
+        ])
+        .arg(&out)
+        .status()
+        .expect("run a2r init-model");
+    assert!(st.success(), "a2r init-model --tiny failed");
+    out
+}
+
+/// The default model on the real backbones (written by `a2r fetch-backbones --default-model`).
+pub fn real_model_dir() -> PathBuf {
+    let d = adapt2reward::paths::default_model_dir();
+    assert!(
+        d.join("model.json").is_file(),
+        "no default model at {}: run `a2r fetch-backbones --default-model` (CI does)",
+        d.display()
+    );
+    d
+}
+
+/// A running server process.
+pub struct ServerProc {
+    pub child: Child,
+    pub addr: String,
+    pub log: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+impl ServerProc {
+    /// Starts `a2r-server` on 127.0.0.1:0 and waits until it has bound its port.
+    pub fn start(model_dir: &Path, args: &[&str]) -> ServerProc {
+        Self::spawn(model_dir, args, true)
+    }
+
+    /// Starts it without waiting for the port (for start-up failures).
+    pub fn spawn(model_dir: &Path, args: &[&str], wait_bound: bool) -> ServerProc {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let addr_file = dir.path().join("addr");
+        let log = dir.path().join("server.log");
+        let child = Command::new(bin("a2r-server"))
+            .args(["--addr", "127.0.0.1:0", "--log-format", "text"])
+            .arg("--bound-addr-file")
+            .arg(&addr_file)
+            .arg("--model-dir")
+            .arg(model_dir)
+            .args(args)
+            .env("RUST_LOG", "info,a2r_server=debug")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).expect("log file"))
+            .spawn()
+            .expect("spawn a2r-server");
+        let mut s = ServerProc {
+            child,
+            addr: String::new(),
+            log,
+            _dir: dir,
+        };
+        if wait_bound {
+            let start = Instant::now();
+            while !addr_file.is_file() {
+                if let Ok(Some(st)) = s.child.try_wait() {
+                    panic!("server exited early ({st}):\n{}", s.log_text());
+                }
+                assert!(
+                    start.elapsed() < Duration::from_secs(60),
+                    "server did not bind"
+                );
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            s.addr = std::fs::read_to_string(&addr_file).expect("addr file");
+        }
+        s
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    pub fn sigterm(&self) {
+        let st = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(st.success());
+    }
+
+    /// Waits for the process to exit.
+    pub fn wait_exit(&mut self, timeout: Duration) -> ExitStatus {
+        let start = Instant::now();
+        loop {
+            if let Some(st) = self.child.try_wait().expect("try_wait") {
+                return st;
+            }
+            assert!(
+                start.elapsed() < timeout,
+                "server still running after {timeout:?}:\n{}",
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Waits until the log contains `needle`.
+    pub fn wait_log(&self, needle: &str, timeout: Duration) -> bool {
+        let start = Instant::now();
+        while start.elapsed() < timeout {
+            if self.log_text().contains(needle) {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        false
+    }
+}
+
+impl Drop for ServerProc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A 60-frame 180×120 RGB video of a square moving left to right, packed.
+pub fn moving_square(frames: usize, seed: u8) -> Video {
+    let (h, w) = (120usize, 180usize);
+    let mut data = vec![0u8; frames * h * w * 3];
+    for t in 0..frames {
+        let x0 = 10 + t * (w - 50) / frames.max(1);
+        for y in 40..80 {
+            for x in x0..x0 + 30 {
+                let i = ((t * h + y) * w + x) * 3;
+                data[i] = 200u8.wrapping_add(seed);
+                data[i + 1] = 40;
+                data[i + 2] = 40u8.wrapping_add(seed.wrapping_mul(3));
+            }
+        }
+        for y in 0..h {
+            for x in 0..w {
+                let i = ((t * h + y) * w + x) * 3;
+                if data[i] == 0 {
+                    data[i] = (x / 2) as u8;
+                    data[i + 1] = (y * 2) as u8;
+                    data[i + 2] = 90;
+                }
+            }
+        }
+    }
+    Video::Packed {
+        frames,
+        height: h,
+        width: w,
+        data,
+    }
+}
+
+/// A PNG encoding of frame `t` of a packed video.
+pub fn png_frame(v: &Video, t: usize) -> Vec<u8> {
+    let Video::Packed {
+        height,
+        width,
+        data,
+        ..
+    } = v
+    else {
+        panic!("packed video expected")
+    };
+    let size = height * width * 3;
+    let img = image::RgbImage::from_raw(
+        *width as u32,
+        *height as u32,
+        data[t * size..(t + 1) * size].to_vec(),
+    )
+    .expect("image");
+    let mut buf = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut buf), image::ImageFormat::Png)
+        .expect("png");
+    buf
+}

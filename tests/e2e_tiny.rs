@@ -1,0 +1,526 @@
+//! End-to-end tests of the real server on an ephemeral port with a tiny random-weight model
+//! (mechanics only): every RPC through the real Rust client, reflection, every bad-input case
+//! with its status code and message, start-up failures on bad weights, shutdown.
+mod common;
+
+use std::time::Duration;
+
+use a2r_client::proto::{frame, Frame, PackedFrames, RawImage, ScoreRequest, Trajectory};
+use a2r_client::{RewardClient, Video};
+use common::{moving_square, png_frame, tiny_model, ServerProc};
+use tonic::Code;
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+async fn serving_client(addr: &str) -> RewardClient {
+    let c = RewardClient::connect_lazy(addr).expect("client");
+    c.wait_for_health(Duration::from_secs(60))
+        .await
+        .expect("SERVING");
+    c
+}
+
+fn packed_traj(v: &Video) -> Trajectory {
+    v.to_trajectory()
+}
+
+#[test]
+fn rpcs_scores_and_stream() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 7);
+    let server = ServerProc::start(&model, &[]);
+    rt().block_on(async {
+        let mut c = serving_client(&server.addr).await;
+        let info = c.info().await.expect("info");
+        assert_eq!(info.model_id, "a2r-tiny-untrained-seed7");
+        assert!(!info.adapter_trained);
+        assert_eq!(info.frames_per_trajectory, 4);
+        assert_eq!((info.image_width, info.image_height), (56, 42));
+        assert_eq!(
+            info.failure_prompt_instructions,
+            vec!["closing drawer", "opening drawer"]
+        );
+        assert_eq!(info.content_hash.len(), 64);
+        let limits = info.limits.expect("limits");
+        // The default limits take 300 rollouts of 4 raw 180x120 frames in one message.
+        assert!(limits.max_message_bytes >= 300 * 4 * 180 * 120 * 3 + 1_000_000);
+        assert!(limits.max_trajectories_per_request >= 300);
+
+        let videos: Vec<Video> = (0..3).map(|i| moving_square(60, 40 * i)).collect();
+        let batch = c
+            .score_batch("closing drawer", &videos)
+            .await
+            .expect("score");
+        assert_eq!(batch.scores.len(), 3);
+        for s in &batch.scores {
+            assert!(s.reward.is_finite() && s.reward.abs() <= 1.0 + 1e-5);
+            let p = s
+                .success_probability
+                .expect("pool instruction has a probability");
+            assert!((0.0..=1.0).contains(&p));
+            assert_eq!(s.failure_similarities.len(), 3);
+        }
+        assert_ne!(
+            batch.scores[0].reward, batch.scores[1].reward,
+            "reward must depend on the video"
+        );
+        assert_eq!(batch.model_id, "a2r-tiny-untrained-seed7");
+        // Order: each alone gives the same score as in the batch.
+        for (i, v) in videos.iter().enumerate() {
+            let alone = c
+                .score("closing drawer", std::slice::from_ref(v))
+                .await
+                .expect("score");
+            assert!((alone[0].reward - batch.scores[i].reward).abs() < 1e-5);
+        }
+        // Client-side sampling equals server-side sampling of all 60 frames.
+        c.sample_client_side = false;
+        let all = c
+            .score("closing drawer", &videos)
+            .await
+            .expect("score all frames");
+        for (a, b) in all.iter().zip(&batch.scores) {
+            assert!((a.reward - b.reward).abs() < 1e-5);
+        }
+        // Encoded PNG frames give the same score as the raw frames.
+        let png = Video::Encoded((0..60).map(|t| png_frame(&videos[0], t)).collect());
+        let s_png = c.score("closing drawer", &[png]).await.expect("png");
+        assert!((s_png[0].reward - batch.scores[0].reward).abs() < 1e-5);
+        // An instruction without a pool: no probability, no failure similarities.
+        let other = c
+            .score("wiping the table", &videos[..1])
+            .await
+            .expect("score");
+        assert!(other[0].success_probability.is_none());
+        assert!(other[0].failure_similarities.is_empty());
+
+        // StreamScores: answers in order, request ids echoed.
+        let reqs: Vec<ScoreRequest> = (0..3)
+            .map(|i| ScoreRequest {
+                instruction: if i == 1 {
+                    "opening drawer".into()
+                } else {
+                    "closing drawer".into()
+                },
+                trajectories: vec![packed_traj(&videos[i].sampled(4))],
+                request_id: format!("req-{i}"),
+            })
+            .collect();
+        let mut raw = c.raw();
+        let mut stream = raw
+            .stream_scores(tokio_stream::iter(reqs))
+            .await
+            .expect("stream")
+            .into_inner();
+        let mut got = Vec::new();
+        while let Some(r) = stream.message().await.expect("stream message") {
+            got.push(r);
+        }
+        assert_eq!(
+            got.iter()
+                .map(|r| r.request_id.as_str())
+                .collect::<Vec<_>>(),
+            vec!["req-0", "req-1", "req-2"]
+        );
+        assert!((got[0].scores[0].reward - batch.scores[0].reward).abs() < 1e-5);
+        assert!((got[2].scores[0].reward - batch.scores[2].reward).abs() < 1e-5);
+    });
+}
+
+#[test]
+fn reflection_lists_services_in_both_versions() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient as V1;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest as M1;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse as R1;
+    use tonic_reflection::pb::v1alpha::server_reflection_client::ServerReflectionClient as V1a;
+    use tonic_reflection::pb::v1alpha::server_reflection_request::MessageRequest as M1a;
+    use tonic_reflection::pb::v1alpha::server_reflection_response::MessageResponse as R1a;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 1);
+    let server = ServerProc::start(&model, &[]);
+    rt().block_on(async {
+        let _ = serving_client(&server.addr).await;
+        let url = format!("http://{}", server.addr);
+        let channel = tonic::transport::Endpoint::from_shared(url)
+            .expect("url")
+            .connect()
+            .await
+            .expect("connect");
+        let mut v1 = V1::new(channel.clone());
+        let req = tonic_reflection::pb::v1::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(M1::ListServices(String::new())),
+        };
+        let mut resp = v1
+            .server_reflection_info(tokio_stream::iter(vec![req]))
+            .await
+            .expect("v1")
+            .into_inner();
+        let Some(R1::ListServicesResponse(list)) = resp
+            .message()
+            .await
+            .expect("msg")
+            .and_then(|m| m.message_response)
+        else {
+            panic!("no list response")
+        };
+        let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+        for want in [
+            "adapt2reward.v1.RewardService",
+            "grpc.health.v1.Health",
+            "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection",
+        ] {
+            assert!(
+                names.iter().any(|n| n == want),
+                "v1 list lacks {want}: {names:?}"
+            );
+        }
+        let mut va = V1a::new(channel);
+        let req = tonic_reflection::pb::v1alpha::ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(M1a::FileContainingSymbol(
+                "adapt2reward.v1.RewardService".into(),
+            )),
+        };
+        let mut resp = va
+            .server_reflection_info(tokio_stream::iter(vec![req]))
+            .await
+            .expect("v1alpha")
+            .into_inner();
+        let Some(R1a::FileDescriptorResponse(fd)) = resp
+            .message()
+            .await
+            .expect("msg")
+            .and_then(|m| m.message_response)
+        else {
+            panic!("no file descriptor response")
+        };
+        assert!(!fd.file_descriptor_proto.is_empty());
+    });
+}
+
+fn raw_frame(w: u32, h: u32, bytes: usize) -> Frame {
+    Frame {
+        image: Some(frame::Image::Raw(RawImage {
+            width: w,
+            height: h,
+            rgb8: vec![7; bytes],
+        })),
+    }
+}
+
+#[test]
+fn bad_inputs_get_invalid_argument_and_the_server_stays_up() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 2);
+    let server = ServerProc::start(
+        &model,
+        &[
+            "--max-trajectories",
+            "3",
+            "--max-frames-per-trajectory",
+            "10",
+            "--max-frames-per-request",
+            "20",
+            "--max-frame-side",
+            "500",
+            "--max-message-bytes",
+            "2000000",
+        ],
+    );
+    rt().block_on(async {
+        let c = serving_client(&server.addr).await;
+        let mut raw = c.raw();
+        let good = Trajectory {
+            frames: vec![raw_frame(20, 10, 600)],
+            packed: None,
+        };
+        let req = |instruction: &str, trajectories: Vec<Trajectory>| ScoreRequest {
+            instruction: instruction.into(),
+            trajectories,
+            request_id: String::new(),
+        };
+        let cases: Vec<(&str, ScoreRequest, Code, &str)> = vec![
+            (
+                "empty instruction",
+                req("  ", vec![good.clone()]),
+                Code::InvalidArgument,
+                "instruction is empty",
+            ),
+            (
+                "no trajectories",
+                req("closing drawer", vec![]),
+                Code::InvalidArgument,
+                "no trajectories",
+            ),
+            (
+                "trajectory without frames",
+                req(
+                    "closing drawer",
+                    vec![
+                        good.clone(),
+                        Trajectory {
+                            frames: vec![],
+                            packed: None,
+                        },
+                    ],
+                ),
+                Code::InvalidArgument,
+                "trajectory 1: has no frames",
+            ),
+            (
+                "raw size mismatch",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![raw_frame(20, 10, 599)],
+                        packed: None,
+                    }],
+                ),
+                Code::InvalidArgument,
+                "trajectory 0, frame 0: raw frame of 20x10 needs 600 bytes of RGB8, got 599",
+            ),
+            (
+                "packed size mismatch",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![],
+                        packed: Some(PackedFrames {
+                            frames: 2,
+                            height: 10,
+                            width: 20,
+                            rgb8: vec![0; 1000],
+                        }),
+                    }],
+                ),
+                Code::InvalidArgument,
+                "packed buffer of shape (T=2, H=10, W=20) needs 1200 bytes of RGB8, got 1000",
+            ),
+            (
+                "undecodable image",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![
+                            raw_frame(20, 10, 600),
+                            Frame {
+                                image: Some(frame::Image::Encoded(b"GIF89a-nope".to_vec())),
+                            },
+                        ],
+                        packed: None,
+                    }],
+                ),
+                Code::InvalidArgument,
+                "trajectory 0, frame 1:",
+            ),
+            (
+                "frame without image",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![Frame { image: None }],
+                        packed: None,
+                    }],
+                ),
+                Code::InvalidArgument,
+                "frame has neither",
+            ),
+            (
+                "frame over the size limit",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![raw_frame(600, 2, 3600)],
+                        packed: None,
+                    }],
+                ),
+                Code::InvalidArgument,
+                "exceeds the limit of 500 pixels per side",
+            ),
+            (
+                "too many trajectories",
+                req("closing drawer", vec![good.clone(); 4]),
+                Code::InvalidArgument,
+                "4 trajectories, more than the limit of 3",
+            ),
+            (
+                "too many frames in a trajectory",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![raw_frame(20, 10, 600); 11],
+                        packed: None,
+                    }],
+                ),
+                Code::InvalidArgument,
+                "has 11 frames, more than the limit of 10",
+            ),
+            (
+                "too many frames in the request",
+                req(
+                    "closing drawer",
+                    vec![
+                        Trajectory {
+                            frames: vec![raw_frame(20, 10, 600); 8],
+                            packed: None
+                        };
+                        3
+                    ],
+                ),
+                Code::InvalidArgument,
+                "limit of 20 frames in all",
+            ),
+            (
+                "frames and packed both set",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![raw_frame(20, 10, 600)],
+                        packed: Some(PackedFrames {
+                            frames: 1,
+                            height: 10,
+                            width: 20,
+                            rgb8: vec![0; 600],
+                        }),
+                    }],
+                ),
+                Code::InvalidArgument,
+                "has both `frames` and `packed`",
+            ),
+            (
+                "oversized message",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: vec![raw_frame(400, 400, 480_000); 5],
+                        packed: None,
+                    }],
+                ),
+                Code::OutOfRange,
+                "message",
+            ),
+        ];
+        for (name, request, code, needle) in cases {
+            let err = raw.score_trajectories(request).await.expect_err(name);
+            assert_eq!(err.code(), code, "{name}: {err:?}");
+            assert!(
+                err.message().contains(needle),
+                "{name}: message {:?} lacks {needle:?}",
+                err.message()
+            );
+        }
+        // Still up and scoring.
+        let ok = raw
+            .score_trajectories(req("closing drawer", vec![good]))
+            .await
+            .expect("good request after bad ones");
+        assert_eq!(ok.into_inner().scores.len(), 1);
+        assert_eq!(
+            c.health().await.expect("health"),
+            tonic_health::pb::health_check_response::ServingStatus::Serving
+        );
+    });
+}
+
+fn rewrite_adapter(model: &std::path::Path, drop_key: Option<&str>, reshape_key: Option<&str>) {
+    use candle_core::{Device, Tensor};
+    let path = model.join("adapter.safetensors");
+    let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).expect("load");
+    if let Some(k) = drop_key {
+        tensors.remove(k).expect("key present");
+    }
+    if let Some(k) = reshape_key {
+        let t = tensors.get(k).expect("key").flatten_all().expect("flat");
+        let n = t.dim(0).expect("dim");
+        let t = Tensor::cat(&[&t, &t], 0)
+            .expect("cat")
+            .reshape((2, n))
+            .expect("reshape");
+        tensors.insert(k.to_string(), t);
+    }
+    candle_core::safetensors::save(&tensors, &path).expect("save");
+    // Keep the manifest's hash true, so that the key check (not the hash check) fires.
+    let manifest_path = model.join("model.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&manifest_path).expect("read"))
+            .expect("json");
+    m["files"]["adapter"]["sha256"] =
+        serde_json::Value::String(adapt2reward::weights::sha256_file(&path).expect("sha"));
+    std::fs::write(
+        &manifest_path,
+        serde_json::to_string_pretty(&m).expect("json"),
+    )
+    .expect("write");
+}
+
+fn expect_startup_failure(model: &std::path::Path, needles: &[&str]) {
+    let mut server = ServerProc::spawn(model, &[], false);
+    let status = server.wait_exit(Duration::from_secs(60));
+    assert!(!status.success(), "server must not start");
+    let log = server.log_text();
+    for n in needles {
+        assert!(log.contains(n), "start-up error lacks {n:?}:\n{log}");
+    }
+}
+
+#[test]
+fn bad_weights_stop_startup_naming_file_and_key() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    // Missing key.
+    let m = tiny_model(tmp.path(), 11);
+    rewrite_adapter(&m, Some("video_proj.weight"), None);
+    expect_startup_failure(
+        &m,
+        &["adapter.safetensors", "missing key `video_proj.weight`"],
+    );
+    // Wrong shape.
+    let m = tiny_model(tmp.path(), 12);
+    rewrite_adapter(&m, None, Some("text_proj.bias"));
+    expect_startup_failure(&m, &["adapter.safetensors", "`text_proj.bias`", "shape"]);
+    // Corrupt file (hash no longer matches the manifest).
+    let m = tiny_model(tmp.path(), 13);
+    let f = m.join("frame_encoder.safetensors");
+    let mut bytes = std::fs::read(&f).expect("read");
+    let n = bytes.len();
+    bytes[n - 5] ^= 0xff;
+    std::fs::write(&f, bytes).expect("write");
+    expect_startup_failure(&m, &["frame_encoder.safetensors", "sha256 mismatch"]);
+    // Unexpected key.
+    let m = tiny_model(tmp.path(), 14);
+    {
+        use candle_core::{Device, Tensor};
+        let path = m.join("adapter.safetensors");
+        let mut t = candle_core::safetensors::load(&path, &Device::Cpu).expect("load");
+        t.insert(
+            "stray.weight".into(),
+            Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).expect("zeros"),
+        );
+        candle_core::safetensors::save(&t, &path).expect("save");
+    }
+    rewrite_adapter(&m, None, None);
+    expect_startup_failure(
+        &m,
+        &["adapter.safetensors", "unexpected key `stray.weight`"],
+    );
+}
+
+#[test]
+fn sigterm_exits_cleanly() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 3);
+    let mut server = ServerProc::start(&model, &[]);
+    rt().block_on(async {
+        let _ = serving_client(&server.addr).await;
+    });
+    server.sigterm();
+    let st = server.wait_exit(Duration::from_secs(30));
+    assert!(st.success(), "exit status {st}:\n{}", server.log_text());
+    assert!(server.log_text().contains("drained"));
+}
