@@ -53,23 +53,28 @@ fn prepare(
     frames: usize,
     limits: &RequestLimits,
 ) -> Result<Vec<f32>, Status> {
+    use rayon::prelude::*;
     let sampled = validate(req, frames, limits)?;
     let per = pre.frame_len();
     let mut images = vec![0f32; sampled.len() * frames * per];
-    for (ti, t) in sampled.iter().enumerate() {
-        for (k, f) in t.frames.iter().enumerate() {
-            let slot = &mut images[(ti * frames + k) * per..(ti * frames + k + 1) * per];
-            pre.frame_into(*f, slot).map_err(|e| {
-                let n = trajectory_len(&req.trajectories[ti]);
-                let s = e.to_string();
-                let s = s.strip_prefix("invalid input: ").unwrap_or(&s).to_string();
-                Status::invalid_argument(format!(
-                    "trajectory {ti}, frame {}: {s}",
-                    sampled_index(n, frames, k)
-                ))
-            })?;
-        }
-    }
+    images
+        .par_chunks_mut(frames * per)
+        .zip(sampled.par_iter())
+        .enumerate()
+        .try_for_each(|(ti, (slots, t))| {
+            for (k, (f, slot)) in t.frames.iter().zip(slots.chunks_mut(per)).enumerate() {
+                pre.frame_into(*f, slot).map_err(|e| {
+                    let n = trajectory_len(&req.trajectories[ti]);
+                    let s = e.to_string();
+                    let s = s.strip_prefix("invalid input: ").unwrap_or(&s).to_string();
+                    Status::invalid_argument(format!(
+                        "trajectory {ti}, frame {}: {s}",
+                        sampled_index(n, frames, k)
+                    ))
+                })?;
+            }
+            Ok::<(), Status>(())
+        })?;
     Ok(images)
 }
 

@@ -4,7 +4,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::{LayerNorm, Linear, Module, VarBuilder};
 
-use super::layers::{layer_norm, linear, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, SelfAttention};
 use crate::config::FrameEncoderConfig;
 
 #[derive(Debug, Clone)]
@@ -41,7 +41,7 @@ impl Layer {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let a = self.attention.forward(&self.norm1.forward(x)?, None)?;
         let x = (x + a.broadcast_mul(&self.layer_scale1)?)?;
-        let h = self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?;
+        let h = gelu_erf(&self.fc1.forward(&self.norm2.forward(&x)?)?)?;
         let m = self.fc2.forward(&h)?;
         x + m.broadcast_mul(&self.layer_scale2)?
     }

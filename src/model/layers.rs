@@ -69,3 +69,119 @@ pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
         .clamp(1e-12, f64::MAX)?;
     x.broadcast_div(&norm)
 }
+
+/// erf(x) for f32 (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7).
+#[inline(always)]
+fn erf_f32(x: f32) -> f32 {
+    let s = x.signum();
+    let a = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let y = 1.0
+        - (((((1.061_405_4 * t - 1.453_152_1) * t) + 1.421_413_8) * t - 0.284_496_74) * t
+            + 0.254_829_6)
+            * t
+            * (-a * a).exp();
+    s * y
+}
+
+/// Exact (erf) GELU, multi-threaded on CPU, with a backward pass.
+struct GeluErf;
+
+impl candle_core::CustomOp1 for GeluErf {
+    fn name(&self) -> &'static str {
+        "a2r-gelu-erf"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let candle_core::CpuStorage::F32(v) = storage else {
+            candle_core::bail!("gelu_erf: f32 only");
+        };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("gelu_erf: contiguous input only");
+        };
+        let src = &v[start..end];
+        let mut out = vec![0f32; src.len()];
+        out.par_chunks_mut(1 << 14)
+            .zip(src.par_chunks(1 << 14))
+            .for_each(|(o, i)| {
+                for (o, &x) in o.iter_mut().zip(i) {
+                    *o = 0.5 * x * (1.0 + erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
+                }
+            });
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        // d/dx [x Φ(x)] = Φ(x) + x φ(x).
+        let cdf = ((arg / std::f64::consts::SQRT_2)?.erf()? + 1.0)? * 0.5;
+        let pdf = (arg.sqr()? * -0.5)?.exp()? * (1.0 / (2.0 * std::f64::consts::PI).sqrt());
+        let local = (cdf? + (arg * pdf?)?)?;
+        Ok(Some(grad_res.mul(&local)?))
+    }
+}
+
+/// Exact GELU: the fast multi-threaded kernel for contiguous f32 on CPU, candle's otherwise.
+pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+        x.contiguous()?.apply_op1(GeluErf)
+    } else {
+        x.gelu_erf()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn fast_gelu_matches_candle_and_has_a_gradient() {
+        let x = Tensor::arange(-600i64, 600, &Device::Cpu)
+            .and_then(|t| t.to_dtype(candle_core::DType::F32))
+            .and_then(|t| t / 100.0)
+            .expect("x");
+        let ours: Vec<f32> = gelu_erf(&x).and_then(|t| t.to_vec1()).expect("ours");
+        let theirs: Vec<f32> = x.gelu_erf().and_then(|t| t.to_vec1()).expect("theirs");
+        let max = ours
+            .iter()
+            .zip(&theirs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(max < 1e-6, "max diff {max}");
+        let v = candle_core::Var::from_tensor(&x).expect("var");
+        let g = gelu_erf(v.as_tensor())
+            .and_then(|y| y.sum_all())
+            .and_then(|s| s.backward())
+            .expect("backward");
+        let grad: Vec<f32> = g.get(v.as_tensor()).expect("grad").to_vec1().expect("vec");
+        // Numerical derivative at a few points.
+        for &i in &[100usize, 550, 600, 900] {
+            let xi = x.get(i).and_then(|t| t.to_scalar::<f32>()).expect("xi") as f64;
+            let f = |z: f64| 0.5 * z * (1.0 + libm_erf(z / std::f64::consts::SQRT_2));
+            let num = (f(xi + 1e-4) - f(xi - 1e-4)) / 2e-4;
+            assert!(
+                (grad[i] as f64 - num).abs() < 1e-4,
+                "x={xi}: {} vs {num}",
+                grad[i]
+            );
+        }
+    }
+
+    fn libm_erf(x: f64) -> f64 {
+        // erf via the same rational approximation in f64 is enough for a derivative check.
+        let s = x.signum();
+        let a = x.abs();
+        let t = 1.0 / (1.0 + 0.3275911 * a);
+        let y = 1.0
+            - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
+                + 0.254829592)
+                * t
+                * (-a * a).exp();
+        s * y
+    }
+}

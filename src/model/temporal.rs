@@ -4,7 +4,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::{LayerNorm, Linear, Module, VarBuilder};
 
-use super::layers::{layer_norm, linear, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, SelfAttention};
 use crate::config::TemporalConfig;
 
 /// Token positions per frame that the temporal encoder sees ([CLS], mean patch).
@@ -34,7 +34,7 @@ impl Layer {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = (x + self.attention.forward(&self.norm1.forward(x)?, None)?)?;
-        let h = self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?;
+        let h = gelu_erf(&self.fc1.forward(&self.norm2.forward(&x)?)?)?;
         x + self.fc2.forward(&h)?
     }
 }

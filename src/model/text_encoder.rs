@@ -5,7 +5,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Embedding, LayerNorm, Linear, Module, VarBuilder};
 
-use super::layers::{layer_norm, linear, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, SelfAttention};
 use crate::config::{TextEncoderConfig, TextPooling};
 
 /// Keys in shipped BERT checkpoints that the encoder knowingly does not use.
@@ -45,7 +45,7 @@ impl Layer {
     fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let a = self.attention.forward(x, Some(mask))?;
         let x = self.attention_norm.forward(&(x + a)?)?;
-        let h = self.intermediate.forward(&x)?.gelu_erf()?;
+        let h = gelu_erf(&self.intermediate.forward(&x)?)?;
         let o = self.output.forward(&h)?;
         self.output_norm.forward(&(x + o)?)
     }
