@@ -51,9 +51,18 @@ fn normal(rng: &mut impl Rng, std: f64) -> f32 {
 impl RandomBackend {
     fn init_for(&self, name: &str, shape: &Shape, hint: Init) -> Init {
         let leaf = name.rsplit('.').next().unwrap_or(name);
+        if name.ends_with("patch_embeddings.position_embeddings")
+            || name == "embeddings.position_embeddings"
+        {
+            // Random (test) frame encoders: positions strong enough to be seen next to the
+            // patch embeddings, so that where things are is visible to the model.
+            return Init::Randn {
+                mean: 0.0,
+                stdev: 0.5,
+            };
+        }
         if name.starts_with("failure_prompts.")
             || name.ends_with("cls_token")
-            || name.ends_with("position_embeddings")
             || name.contains("embeddings.weight")
         {
             return Init::Randn {

@@ -3,6 +3,7 @@
 //! model directories and backbone conversion. No transport code lives here.
 pub mod backbones;
 pub mod config;
+pub mod data;
 pub mod error;
 pub mod init;
 pub mod manifest;
@@ -10,6 +11,7 @@ pub mod model;
 pub mod paths;
 pub mod preprocess;
 pub mod sampling;
+pub mod train;
 pub mod weights;
 
 pub use config::ModelConfig;

@@ -109,6 +109,10 @@ impl FrameEncoder {
         self.hidden
     }
 
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
     fn patchify(&self, images: &Tensor) -> Result<Tensor> {
         let (b, c, h, w) = images.dims4()?;
         let p = self.patch;

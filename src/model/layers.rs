@@ -162,7 +162,13 @@ mod tests {
         // Numerical derivative at a few points.
         for &i in &[100usize, 550, 600, 900] {
             let xi = x.get(i).and_then(|t| t.to_scalar::<f32>()).expect("xi") as f64;
-            let f = |z: f64| 0.5 * z * (1.0 + libm_erf(z / std::f64::consts::SQRT_2));
+            let f = |z: f64| {
+                let e = Tensor::new(z / std::f64::consts::SQRT_2, &Device::Cpu)
+                    .and_then(|t| t.erf())
+                    .and_then(|t| t.to_scalar::<f64>())
+                    .expect("erf");
+                0.5 * z * (1.0 + e)
+            };
             let num = (f(xi + 1e-4) - f(xi - 1e-4)) / 2e-4;
             assert!(
                 (grad[i] as f64 - num).abs() < 1e-4,
@@ -170,18 +176,5 @@ mod tests {
                 grad[i]
             );
         }
-    }
-
-    fn libm_erf(x: f64) -> f64 {
-        // erf via the same rational approximation in f64 is enough for a derivative check.
-        let s = x.signum();
-        let a = x.abs();
-        let t = 1.0 / (1.0 + 0.3275911 * a);
-        let y = 1.0
-            - (((((1.061405429 * t - 1.453152027) * t) + 1.421413741) * t - 0.284496736) * t
-                + 0.254829592)
-                * t
-                * (-a * a).exp();
-        s * y
     }
 }

@@ -86,6 +86,8 @@ pub struct RewardModel {
     task_names: Vec<String>,
     cache: HashMap<String, InstructionFeatures>,
     device: Device,
+    /// Frame-encoder layers run without gradient (all of them outside training).
+    pub frozen_frame_layers: usize,
 }
 
 impl RewardModel {
@@ -103,7 +105,9 @@ impl RewardModel {
             .enumerate()
             .map(|(i, t)| (normalize_instruction(t), i))
             .collect();
+        let frozen_frame_layers = frame_encoder.num_layers();
         Self {
+            frozen_frame_layers,
             config,
             frame_encoder,
             text_encoder,
@@ -131,8 +135,14 @@ impl RewardModel {
         Ok(t.clamp(self.config.temperature_min, self.config.temperature_max))
     }
 
-    /// Sentence feature (before projection) of token embeddings with mask.
-    fn sentence_feature(&self, ids: &[u32], prompt: Option<&Tensor>) -> Result<Tensor> {
+    /// Index of the failure-prompt pool of `instruction`, if it has one.
+    pub fn task_index(&self, instruction: &str) -> Option<usize> {
+        self.tasks.get(&normalize_instruction(instruction)).copied()
+    }
+
+    /// Pooled sentence feature [1, D_text] (before projection), with an optional prompt
+    /// [L_p, D_text] spliced in after [CLS].
+    pub fn sentence_feature(&self, ids: &[u32], prompt: Option<&Tensor>) -> Result<Tensor> {
         let (emb, mask) = splice_prompt(&self.text_encoder, ids, prompt, &self.device)?;
         let hidden = self.text_encoder.forward_embeds(&emb, &mask)?;
         TextEncoder::pool(&hidden, &mask, self.config.text_pooling)
@@ -161,12 +171,7 @@ impl RewardModel {
                 Some(l2_normalize(&self.adapter.text_proj.forward(&feats)?)?)
             }
         };
-        let f = InstructionFeatures { text, failures };
-        if self.cache.len() > 4096 {
-            self.cache.clear();
-        }
-        self.cache.insert(key, f.clone());
-        Ok(f)
+        Ok(InstructionFeatures { text, failures })
     }
 
     /// Per-frame tokens for the temporal encoder: images [M, 3, H, W] → [M, 2, D]
@@ -190,7 +195,17 @@ impl RewardModel {
                 candle_core::bail!("cancelled");
             }
             let len = chunk.min(m - start);
-            let tokens = self.frame_encoder.forward(&images.narrow(0, start, len)?)?;
+            let chunk_images = images.narrow(0, start, len)?;
+            let tokens = if self.frozen_frame_layers >= self.frame_encoder.num_layers() {
+                self.frame_encoder.forward(&chunk_images)?
+            } else {
+                let split = self.frozen_frame_layers;
+                let h = self
+                    .frame_encoder
+                    .forward_until(&chunk_images, split)?
+                    .detach();
+                self.frame_encoder.forward_from(&h, split)?
+            };
             outs.push(pool_frame_tokens(&tokens)?);
             start += len;
         }

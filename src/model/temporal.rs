@@ -1,6 +1,8 @@
 //! Temporal encoder: pre-LN transformer layers that attend across the T frames of a trajectory
 //! at each token position, with learnable (zero-initialised) temporal embeddings. Per frame it
-//! sees two tokens of the frame encoder: [CLS] and the mean of the patch tokens.
+//! sees two tokens of the frame encoder: [CLS] and the mean of the patch tokens. The video
+//! feature is the concatenation of every frame's outputs in time order, so it depends on the
+//! order of the frames from the start (success and failure often differ only in it).
 use candle_core::{Result, Tensor};
 use candle_nn::{LayerNorm, Linear, Module, VarBuilder};
 
@@ -39,7 +41,7 @@ impl Layer {
     }
 }
 
-/// Frames' tokens [N, T, 2, D] → video feature [N, 2·D] (mean over time of each position).
+/// Frames' tokens [N, T, 2, D] → video feature [N, T·2·D] (outputs concatenated in time order).
 #[derive(Debug, Clone)]
 pub struct TemporalEncoder {
     time_embeddings: Tensor,
@@ -64,7 +66,7 @@ impl TemporalEncoder {
 
     /// Width of the output feature.
     pub fn output_size(&self) -> usize {
-        POSITIONS_PER_FRAME * self.hidden
+        self.frames * POSITIONS_PER_FRAME * self.hidden
     }
 
     pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
@@ -87,7 +89,12 @@ impl TemporalEncoder {
         for layer in &self.layers {
             x = layer.forward(&x)?;
         }
-        let x = self.norm.forward(&x)?.mean(1)?;
-        x.reshape((n, p * d))
+        // [N·P, T, D] → [N, P, T, D] → [N, T, P, D] → [N, T·P·D].
+        let x = self
+            .norm
+            .forward(&x)?
+            .reshape((n, p, t, d))?
+            .permute((0, 2, 1, 3))?;
+        x.contiguous()?.reshape((n, t * p * d))
     }
 }

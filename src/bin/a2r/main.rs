@@ -1,5 +1,8 @@
-//! `a2r`: the engine's command line — fetch the backbones, create model directories, and
-//! benchmark local scoring.
+//! `a2r`: the engine's command line — fetch the backbones, create model directories, train and
+//! evaluate models, handle datasets, and benchmark local scoring.
+mod dataset;
+mod train;
+
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -72,6 +75,15 @@ enum Cmd {
         #[arg(long)]
         force: bool,
     },
+    /// Summarise, checksum or synthesise robot-episode datasets (docs/datasets.md).
+    Dataset {
+        #[command(subcommand)]
+        cmd: dataset::DatasetCmd,
+    },
+    /// Train Adapt2Reward (docs/training.md).
+    Train(train::TrainArgs),
+    /// Evaluate a model on a robot-episode dataset split.
+    Eval(train::EvalArgs),
     /// Time local scoring of N trajectories of T frames (no server).
     Bench {
         #[arg(long, env = "A2R_MODEL_DIR")]
@@ -127,8 +139,13 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&files)?);
             if default_model {
                 let out = paths::default_model_dir();
-                if out.join(adapt2reward::manifest::MANIFEST).is_file() {
-                    eprintln!("default model already at {}", out.display());
+                // A trained model placed there is kept; the seeded untrained one is rewritten
+                // (cheap and deterministic), so it always matches this version's format.
+                let trained = adapt2reward::Manifest::read(&out)
+                    .map(|m| m.adapter_trained)
+                    .unwrap_or(false);
+                if trained {
+                    eprintln!("trained default model kept at {}", out.display());
                 } else {
                     write_default_model(&dir, &out)?;
                     eprintln!("default model written to {}", out.display());
@@ -182,6 +199,9 @@ fn main() -> anyhow::Result<()> {
             let m = init_model(&out, source, &tasks, seed, model_id)?;
             eprintln!("wrote {} to {}", m.model_id, out.display());
         }
+        Cmd::Dataset { cmd } => dataset::run(cmd)?,
+        Cmd::Train(a) => train::run_train(a)?,
+        Cmd::Eval(a) => train::run_eval(a)?,
         Cmd::Bench {
             model_dir,
             trajectories,

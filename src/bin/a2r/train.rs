@@ -1,0 +1,168 @@
+//! `a2r train` and `a2r eval`: flags and a JSON config file over the engine's trainer and
+//! evaluator, with a progress bar and the output files.
+use std::path::PathBuf;
+
+use adapt2reward::data::splits::SplitSpec;
+use adapt2reward::train::eval::{evaluate, markdown, EvalConfig};
+use adapt2reward::train::trainer::{train, HumanData, TrainConfig};
+use anyhow::Context;
+use clap::Args;
+
+/// `a2r train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// JSON config file (fields of `TrainConfig`); flags override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Model directory to start from (backbones + config) [default: the default model].
+    #[arg(long)]
+    base_model: Option<PathBuf>,
+    /// Robot-episode dataset.
+    #[arg(long)]
+    robot_data: Option<PathBuf>,
+    /// Train on these task instructions only (repeat).
+    #[arg(long = "task")]
+    tasks: Vec<String>,
+    /// Train on these scene variants only (repeat).
+    #[arg(long = "variant")]
+    variants: Vec<String>,
+    /// Human videos in the SSv2 layout: root with frames/<id>/*.jpg …
+    #[arg(long)]
+    human_root: Option<PathBuf>,
+    /// … and its labels JSON.
+    #[arg(long)]
+    human_labels: Option<PathBuf>,
+    /// Run directory (checkpoints, metrics, cache, model/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long)]
+    epochs: Option<usize>,
+    #[arg(long)]
+    steps_per_epoch: Option<usize>,
+    /// Last N frame-encoder blocks to train (0 = frozen, features cached).
+    #[arg(long)]
+    train_frame_blocks: Option<usize>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    model_id: Option<String>,
+    /// Continue from the latest checkpoint in the run directory.
+    #[arg(long)]
+    resume: bool,
+}
+
+/// `a2r eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    #[arg(long)]
+    model_dir: PathBuf,
+    #[arg(long)]
+    data: PathBuf,
+    #[arg(long = "task")]
+    tasks: Vec<String>,
+    #[arg(long = "variant")]
+    variants: Vec<String>,
+    /// Write report.json and report.md here (default: print JSON).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn split(tasks: Vec<String>, variants: Vec<String>) -> SplitSpec {
+    let mut s = SplitSpec::all();
+    if !tasks.is_empty() {
+        s = s.with_tasks(tasks);
+    }
+    if !variants.is_empty() {
+        s = s.with_variants(variants);
+    }
+    s
+}
+
+pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
+    let mut cfg = match &a.config {
+        Some(p) => serde_json::from_str::<TrainConfig>(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => TrainConfig::default(),
+    };
+    if let Some(v) = a.base_model {
+        cfg.base_model = v;
+    }
+    if let Some(v) = a.robot_data {
+        cfg.robot_data = v;
+    }
+    if !a.tasks.is_empty() || !a.variants.is_empty() {
+        cfg.robot_split = split(a.tasks, a.variants);
+    }
+    if let (Some(root), Some(labels)) = (a.human_root, a.human_labels) {
+        cfg.human_data = Some(HumanData {
+            root,
+            labels,
+            text: Default::default(),
+        });
+    }
+    if let Some(v) = a.out {
+        cfg.out = v;
+    }
+    if let Some(v) = a.epochs {
+        cfg.epochs = v;
+    }
+    if a.steps_per_epoch.is_some() {
+        cfg.steps_per_epoch = a.steps_per_epoch;
+    }
+    if let Some(v) = a.train_frame_blocks {
+        cfg.train_frame_blocks = v;
+    }
+    if let Some(v) = a.seed {
+        cfg.seed = v;
+    }
+    if a.model_id.is_some() {
+        cfg.model_id = a.model_id;
+    }
+    anyhow::ensure!(
+        !cfg.robot_data.as_os_str().is_empty(),
+        "--robot-data (or robot_data in --config) is required"
+    );
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} steps [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let summary = train(cfg, a.resume, None, |log, total| {
+        bar.set_length(total as u64);
+        bar.set_position(log.step as u64 + 1);
+        bar.set_message(format!(
+            "epoch {} loss {:.3} (cdc {:.3} vlc {:.3} fvlc {:.3} bce {:.3}) τ {:.4}",
+            log.epoch, log.loss, log.cdc, log.vlc, log.fvlc, log.bce, log.temperature
+        ));
+    })?;
+    bar.finish();
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
+    let cfg = EvalConfig {
+        model_dir: a.model_dir,
+        backbones: vec![adapt2reward::paths::backbones_dir()],
+        data: a.data,
+        split: split(a.tasks, a.variants),
+    };
+    let report = evaluate(&cfg)?;
+    match a.out {
+        Some(dir) => {
+            std::fs::create_dir_all(&dir)?;
+            std::fs::write(
+                dir.join("report.json"),
+                serde_json::to_string_pretty(&report)?,
+            )?;
+            std::fs::write(dir.join("report.md"), markdown(&report))?;
+            print!("{}", markdown(&report));
+        }
+        None => println!("{}", serde_json::to_string_pretty(&report)?),
+    }
+    Ok(())
+}

@@ -1,0 +1,257 @@
+//! `a2r eval`: how well a model's reward separates success from failure on a robot dataset.
+//! Per task and scene variant: ROC-AUC of the reward (success against failure), mean reward
+//! of successes and of failures, accuracy of picking the right instruction among the dataset's
+//! tasks, and the failure-cluster sizes (failures by their most similar failure prompt).
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::data::episodes::{EpisodeDataset, EpisodeRecord};
+use crate::data::splits::SplitSpec;
+use crate::error::{Error, Result};
+use crate::manifest::load_model;
+use crate::model::normalize_instruction;
+use crate::preprocess::{FrameRef, Preprocessor};
+use crate::sampling::segment_middle_indices;
+
+/// What to evaluate.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalConfig {
+    pub model_dir: PathBuf,
+    pub backbones: Vec<PathBuf>,
+    pub data: PathBuf,
+    pub split: SplitSpec,
+}
+
+/// One (task, variant) group.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct GroupReport {
+    pub task: String,
+    pub variant: String,
+    pub successes: usize,
+    pub failures: usize,
+    /// ROC-AUC of the reward, success vs failure (None without both).
+    pub auc: Option<f64>,
+    pub mean_reward_success: Option<f64>,
+    pub mean_reward_failure: Option<f64>,
+    /// Successful videos whose best-scoring instruction (among the dataset's) is their own.
+    pub instruction_accuracy: Option<f64>,
+    /// Failures per most-similar failure prompt (empty where the task has no pool).
+    pub cluster_sizes: Vec<usize>,
+}
+
+/// The whole evaluation.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct EvalReport {
+    pub model_id: String,
+    pub adapter_trained: bool,
+    pub episodes: usize,
+    pub groups: Vec<GroupReport>,
+    /// Mean of the groups' AUCs.
+    pub mean_auc: Option<f64>,
+    /// Per-episode rewards, for histograms: (task, variant, success, reward).
+    pub rewards: Vec<(String, String, bool, f32)>,
+}
+
+/// ROC-AUC as the Mann–Whitney statistic (ties count half).
+pub fn roc_auc(pos: &[f32], neg: &[f32]) -> Option<f64> {
+    if pos.is_empty() || neg.is_empty() {
+        return None;
+    }
+    let mut wins = 0f64;
+    for &p in pos {
+        for &n in neg {
+            if p > n {
+                wins += 1.0;
+            } else if p == n {
+                wins += 0.5;
+            }
+        }
+    }
+    Some(wins / (pos.len() * neg.len()) as f64)
+}
+
+fn mean(v: &[f32]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64)
+}
+
+/// Scores every episode of the split with its own instruction (and every dataset instruction
+/// for the accuracy) and reports per (task, variant).
+pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
+    let device = Device::Cpu;
+    let mut loaded = load_model(&cfg.model_dir, &cfg.backbones, &device)?;
+    let data = EpisodeDataset::open(&cfg.data)?;
+    let records: Vec<EpisodeRecord> = cfg
+        .split
+        .apply(data.records())
+        .into_iter()
+        .cloned()
+        .collect();
+    if records.is_empty() {
+        return Err(Error::InvalidInput(format!(
+            "{}: the split selects no episodes",
+            cfg.data.display()
+        )));
+    }
+    let model = &mut loaded.model;
+    let t = model.config.frames;
+    let pre = Preprocessor::new(model.config.image_width, model.config.image_height);
+    // Video features, in chunks.
+    let mut feats = Vec::with_capacity(records.len());
+    for chunk in records.chunks(16) {
+        let mut data_f = vec![0f32; chunk.len() * t * pre.frame_len()];
+        for (i, r) in chunk.iter().enumerate() {
+            let frames = data.load_frames(r)?;
+            for (k, idx) in segment_middle_indices(frames.t, t).into_iter().enumerate() {
+                let off = (i * t + k) * pre.frame_len();
+                pre.frame_into(
+                    FrameRef::Raw {
+                        width: frames.w as u32,
+                        height: frames.h as u32,
+                        rgb: frames.frame(idx),
+                    },
+                    &mut data_f[off..off + pre.frame_len()],
+                )?;
+            }
+        }
+        let images = Tensor::from_vec(
+            data_f,
+            (chunk.len() * t, 3, pre.height as usize, pre.width as usize),
+            &device,
+        )?;
+        let tokens = model.frame_tokens(&images)?;
+        feats.push(model.video_features(&tokens)?);
+    }
+    let video = Tensor::cat(&feats, 0)?;
+    let mut tasks: Vec<String> = records
+        .iter()
+        .map(|r| normalize_instruction(&r.instruction))
+        .collect();
+    tasks.sort();
+    tasks.dedup();
+    let mut per_task = BTreeMap::new();
+    for task in &tasks {
+        let f = model.instruction_features(task)?;
+        let r: Vec<f32> = video.matmul(&f.text.unsqueeze(1)?)?.squeeze(1)?.to_vec1()?;
+        let sims: Option<Vec<Vec<f32>>> = match &f.failures {
+            Some(fl) => Some(video.matmul(&fl.t()?)?.to_vec2()?),
+            None => None,
+        };
+        per_task.insert(task.clone(), (r, sims));
+    }
+    let mut groups: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
+    for (i, r) in records.iter().enumerate() {
+        groups
+            .entry((normalize_instruction(&r.instruction), r.variant.clone()))
+            .or_default()
+            .push(i);
+    }
+    let mut out = Vec::new();
+    let mut rewards = Vec::new();
+    for ((task, variant), idx) in &groups {
+        let (r, sims) = &per_task[task];
+        let succ: Vec<f32> = idx
+            .iter()
+            .filter(|&&i| records[i].success)
+            .map(|&i| r[i])
+            .collect();
+        let fail: Vec<f32> = idx
+            .iter()
+            .filter(|&&i| !records[i].success)
+            .map(|&i| r[i])
+            .collect();
+        let correct = idx
+            .iter()
+            .filter(|&&i| records[i].success)
+            .filter(|&&i| {
+                let best = tasks
+                    .iter()
+                    .max_by(|a, b| per_task[*a].0[i].total_cmp(&per_task[*b].0[i]));
+                best == Some(task)
+            })
+            .count();
+        let cluster_sizes = match sims {
+            Some(s) => {
+                let k = s.first().map(|x| x.len()).unwrap_or(0);
+                let mut sizes = vec![0usize; k];
+                for &i in idx.iter().filter(|&&i| !records[i].success) {
+                    if let Some((best, _)) =
+                        s[i].iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))
+                    {
+                        sizes[best] += 1;
+                    }
+                }
+                sizes
+            }
+            None => Vec::new(),
+        };
+        for &i in idx {
+            rewards.push((task.clone(), variant.clone(), records[i].success, r[i]));
+        }
+        out.push(GroupReport {
+            task: task.clone(),
+            variant: variant.clone(),
+            successes: succ.len(),
+            failures: fail.len(),
+            auc: roc_auc(&succ, &fail),
+            mean_reward_success: mean(&succ),
+            mean_reward_failure: mean(&fail),
+            instruction_accuracy: (!succ.is_empty()).then(|| correct as f64 / succ.len() as f64),
+            cluster_sizes,
+        });
+    }
+    let aucs: Vec<f64> = out.iter().filter_map(|g| g.auc).collect();
+    Ok(EvalReport {
+        model_id: loaded.manifest.model_id.clone(),
+        adapter_trained: loaded.manifest.adapter_trained,
+        episodes: records.len(),
+        mean_auc: (!aucs.is_empty()).then(|| aucs.iter().sum::<f64>() / aucs.len() as f64),
+        groups: out,
+        rewards,
+    })
+}
+
+fn fmt(v: Option<f64>) -> String {
+    v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "–".into())
+}
+
+/// The report as a markdown table.
+pub fn markdown(r: &EvalReport) -> String {
+    let mut s = format!(
+        "model `{}` (adapter trained: {}), {} episodes, mean AUC {}\n\n\
+         | task | variant | successes | failures | AUC | mean reward (success) | mean reward (failure) | instruction accuracy | failure clusters |\n\
+         | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
+        r.model_id, r.adapter_trained, r.episodes, fmt(r.mean_auc)
+    );
+    for g in &r.groups {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {:?} |\n",
+            g.task,
+            g.variant,
+            g.successes,
+            g.failures,
+            fmt(g.auc),
+            fmt(g.mean_reward_success),
+            fmt(g.mean_reward_failure),
+            fmt(g.instruction_accuracy),
+            g.cluster_sizes
+        ));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auc_by_hand() {
+        assert_eq!(roc_auc(&[3.0, 4.0], &[1.0, 2.0]), Some(1.0));
+        assert_eq!(roc_auc(&[1.0], &[2.0]), Some(0.0));
+        assert_eq!(roc_auc(&[1.0, 3.0], &[2.0, 2.0]), Some(0.5));
+        assert_eq!(roc_auc(&[2.0], &[2.0]), Some(0.5));
+        assert_eq!(roc_auc(&[], &[1.0]), None);
+    }
+}

@@ -1,0 +1,300 @@
+//! The trainer learns: a synthetic video dataset generated here (a square that must reach an
+//! edge; failures "never moves", "moves then comes back", "stops halfway"; two instructions),
+//! human videos of the same tasks in the SSv2 layout, and a tiny random model. Held-out
+//! success/failure AUC rises from about 0.5 to at least 0.9, the failure clusters recover the
+//! planted modes, a reloaded model gives identical scores, and an interrupted run resumes to
+//! exactly the result of an uninterrupted one.
+use std::path::{Path, PathBuf};
+
+use adapt2reward::data::episodes::{EpisodeInfo, EpisodeWriter};
+use adapt2reward::data::splits::SplitSpec;
+use adapt2reward::init::{init_model, BackboneSource};
+use adapt2reward::train::clustering::purity;
+use adapt2reward::train::eval::{evaluate, EvalConfig};
+use adapt2reward::train::trainer::{train, HumanData, TrainConfig};
+use rand::{Rng, SeedableRng};
+
+const TASKS: [&str; 2] = ["push it right", "go left now"];
+const MODES: [&str; 3] = ["never moves", "moves then comes back", "stops halfway"];
+const T: usize = 16;
+const H: usize = 42;
+const W: usize = 56;
+
+/// Square position (0 = start edge, 1 = goal edge) at time fraction p.
+fn progress(kind: usize, p: f64) -> f64 {
+    match kind {
+        0 => p.min(1.0),                  // success: reaches the goal
+        1 => 0.0,                         // never moves
+        2 => 1.0 - (2.0 * p - 1.0).abs(), // there and back
+        _ => (2.0 * p).min(0.5),          // stops halfway
+    }
+}
+
+fn video(task: usize, kind: usize, rng: &mut impl Rng, background: [u8; 3]) -> Vec<u8> {
+    let mut data = vec![0u8; T * H * W * 3];
+    let size = 12usize;
+    let y0 = rng.random_range(8..H - size - 8);
+    let colour = [
+        rng.random_range(180..255u8),
+        rng.random_range(0..60u8),
+        rng.random_range(0..60u8),
+    ];
+    let travel = (W - size - 4) as f64;
+    for t in 0..T {
+        let q = progress(kind, t as f64 / (T - 1) as f64);
+        let x = if task == 0 {
+            2.0 + q * travel
+        } else {
+            2.0 + (1.0 - q) * travel
+        } as usize;
+        for y in 0..H {
+            for xx in 0..W {
+                let i = ((t * H + y) * W + xx) * 3;
+                let inside = y >= y0 && y < y0 + size && xx >= x && xx < x + size;
+                let px = if inside { colour } else { background };
+                for c in 0..3 {
+                    data[i + c] = px[c].saturating_add(rng.random_range(0..12u8));
+                }
+            }
+        }
+    }
+    data
+}
+
+fn write_robot(dir: &Path, per_task: usize, seed: u64) -> PathBuf {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut w = EpisodeWriter::create(dir).expect("writer");
+    for (ti, task) in TASKS.iter().enumerate() {
+        for i in 0..per_task {
+            // Half successes; failures cycle through the three modes.
+            let kind = if i % 2 == 0 { 0 } else { 1 + (i / 2) % 3 };
+            let frames = video(ti, kind, &mut rng, [40, 70, 40]);
+            let mut metadata = serde_json::Map::new();
+            if kind > 0 {
+                metadata.insert("failure_mode".into(), MODES[kind - 1].into());
+            }
+            w.write(
+                EpisodeInfo {
+                    id: format!("t{ti}-s{seed}-{i:03}"),
+                    instruction: task.to_string(),
+                    success: kind == 0,
+                    source: if kind == 0 {
+                        "scripted".into()
+                    } else {
+                        "near_success".into()
+                    },
+                    variant: "train".into(),
+                    seed,
+                    metadata,
+                },
+                &frames,
+                T,
+                H,
+                W,
+            )
+            .expect("write episode");
+        }
+    }
+    dir.to_path_buf()
+}
+
+fn write_human(root: &Path, per_task: usize) -> PathBuf {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(99);
+    let mut labels = Vec::new();
+    for (ti, task) in TASKS.iter().enumerate() {
+        for i in 0..per_task {
+            let id = format!("{}", 1000 + ti * 100 + i);
+            let frames = video(ti, 0, &mut rng, [50, 75, 45]);
+            let dir = root.join("frames").join(&id);
+            std::fs::create_dir_all(&dir).expect("dir");
+            for t in 0..T {
+                let img = image::RgbImage::from_raw(
+                    W as u32,
+                    H as u32,
+                    frames[t * H * W * 3..(t + 1) * H * W * 3].to_vec(),
+                )
+                .expect("img");
+                img.save(dir.join(format!("{:04}.jpg", t + 1)))
+                    .expect("jpg");
+            }
+            labels.push(
+                serde_json::json!({"id": id, "label": task, "template": task, "placeholders": []}),
+            );
+        }
+    }
+    let path = root.join("labels.json");
+    std::fs::write(&path, serde_json::to_string(&labels).expect("json")).expect("labels");
+    path
+}
+
+fn config(
+    tmp: &Path,
+    base: &Path,
+    robot: &Path,
+    human_root: &Path,
+    labels: &Path,
+    out: &str,
+) -> TrainConfig {
+    TrainConfig {
+        base_model: base.to_path_buf(),
+        backbones: vec![],
+        robot_data: robot.to_path_buf(),
+        robot_split: SplitSpec::all(),
+        human_data: Some(HumanData {
+            root: human_root.to_path_buf(),
+            labels: labels.to_path_buf(),
+            text: Default::default(),
+        }),
+        out: tmp.join(out),
+        epochs: 6,
+        steps_per_epoch: Some(40),
+        batch_human: 4,
+        batch_success: 8,
+        batch_failure: 8,
+        lr_pretrained: 5e-4,
+        lr_new: 2e-3,
+        lr_prompts: 1e-2,
+        train_frame_blocks: 2,
+        augment: adapt2reward::train::augment::AugmentConfig::none(),
+        seed: 5,
+        ..TrainConfig::default()
+    }
+}
+
+fn auc(model: &Path, data: &Path) -> f64 {
+    evaluate(&EvalConfig {
+        model_dir: model.to_path_buf(),
+        backbones: vec![],
+        data: data.to_path_buf(),
+        split: SplitSpec::all(),
+    })
+    .expect("evaluate")
+    .mean_auc
+    .expect("auc")
+}
+
+#[test]
+fn trainer_learns_clusters_reloads_and_resumes() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let base = t.join("base");
+    init_model(&base, BackboneSource::Tiny, &[], 3, None).expect("tiny model");
+    let robot = write_robot(&t.join("robot"), 36, 1);
+    let held_out = write_robot(&t.join("held-out"), 24, 2);
+    let human_root = t.join("human");
+    let labels = write_human(&human_root, 6);
+
+    let before = auc(&base, &held_out);
+    let cfg = config(t, &base, &robot, &human_root, &labels, "run");
+    let summary = train(cfg.clone(), false, None, |l, _| {
+        if l.step % 40 == 0 {
+            eprintln!(
+                "step {} loss {:.3} cdc {:.3} vlc {:.3} fvlc {:.3} tau {:.3}",
+                l.step, l.loss, l.cdc, l.vlc, l.fvlc, l.temperature
+            )
+        }
+    })
+    .expect("train");
+    assert_eq!(summary.epochs_run, 6);
+    let after = auc(&summary.model_dir, &held_out);
+    eprintln!("held-out AUC: untrained {before:.3} -> trained {after:.3}");
+    assert!(
+        before < 0.8,
+        "untrained AUC {before} is already high: the test would prove nothing"
+    );
+    assert!(after >= 0.9, "trained AUC {after} < 0.9");
+
+    // The failure clusters of the last epoch recover the planted failure modes.
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(cfg.out.join("checkpoints/epoch-005/state.json")).expect("state"),
+    )
+    .expect("json");
+    let data = adapt2reward::data::episodes::EpisodeDataset::open(&robot).expect("open");
+    for task in TASKS {
+        let keys = state["failure_keys"][task].as_array().expect("keys");
+        let assign: Vec<usize> = state["clusters"][task]["assignments"]
+            .as_array()
+            .expect("assignments")
+            .iter()
+            .map(|v| v.as_u64().expect("u64") as usize)
+            .collect();
+        let truth: Vec<usize> = keys
+            .iter()
+            .map(|k| {
+                let id = k.as_str().expect("key").trim_start_matches("robot/");
+                let mode = data.get(id).expect("record").metadata["failure_mode"]
+                    .as_str()
+                    .expect("mode")
+                    .to_string();
+                MODES.iter().position(|m| *m == mode).expect("known mode")
+            })
+            .collect();
+        let p = purity(&assign, &truth);
+        eprintln!("{task}: failure-cluster purity {p:.3}");
+        assert!(p >= 0.8, "{task}: purity {p}");
+    }
+
+    // A reloaded model gives identical scores; the model is the last checkpoint's adapter.
+    let a = auc(&summary.model_dir, &held_out);
+    assert_eq!(a, after);
+    assert_eq!(
+        std::fs::read(summary.model_dir.join("adapter.safetensors")).expect("model adapter"),
+        std::fs::read(cfg.out.join("checkpoints/epoch-005/adapter.safetensors"))
+            .expect("ckpt adapter"),
+    );
+
+    // Interrupted after 2 epochs, then resumed: the same model as the uninterrupted run.
+    let cfg2 = config(t, &base, &robot, &human_root, &labels, "run2");
+    let part = train(cfg2.clone(), false, Some(2), |_, _| {}).expect("first part");
+    assert_eq!(part.epochs_run, 2);
+    assert!(
+        !cfg2.out.join("model").exists(),
+        "an interrupted run writes no model"
+    );
+    let rest = train(cfg2.clone(), true, None, |_, _| {}).expect("resume");
+    assert_eq!(rest.epochs_run, 4);
+    assert_eq!(
+        std::fs::read(rest.model_dir.join("adapter.safetensors")).expect("resumed"),
+        std::fs::read(summary.model_dir.join("adapter.safetensors")).expect("uninterrupted"),
+        "resumed run differs from the uninterrupted one"
+    );
+    let lines = std::fs::read_to_string(cfg2.out.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .count();
+    assert_eq!(lines, cfg2.epochs * cfg2.steps_per_epoch.expect("steps"));
+}
+
+#[test]
+fn frozen_encoder_caches_frame_features() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let base = t.join("base");
+    init_model(&base, BackboneSource::Tiny, &[], 4, None).expect("tiny model");
+    let robot = write_robot(&t.join("robot"), 8, 3);
+    let human_root = t.join("human");
+    let labels = write_human(&human_root, 2);
+    let mut cfg = config(t, &base, &robot, &human_root, &labels, "frozen");
+    cfg.train_frame_blocks = 0;
+    cfg.epochs = 2;
+    cfg.steps_per_epoch = Some(2);
+    let s = train(cfg.clone(), false, None, |log, _| {
+        assert!(log.loss.is_finite())
+    })
+    .expect("train");
+    let cache = std::fs::read_dir(cfg.out.join("cache"))
+        .expect("cache")
+        .next()
+        .expect("dir")
+        .expect("entry")
+        .path();
+    let files = std::fs::read_dir(&cache).expect("cache dir").count();
+    assert_eq!(files, 16 + 4, "one cached token file per video");
+    // The model references the backbone frame encoder by hash and loads.
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(s.model_dir.join("model.json")).expect("manifest"),
+    )
+    .expect("json");
+    assert_eq!(m["adapter_trained"], true);
+    assert!(auc(&s.model_dir, &robot).is_finite());
+}
