@@ -9,6 +9,7 @@ pub mod init;
 pub mod manifest;
 pub mod model;
 pub mod paths;
+pub mod plot;
 pub mod preprocess;
 pub mod sampling;
 pub mod train;

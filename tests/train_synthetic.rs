@@ -3,7 +3,9 @@
 //! human videos of the same tasks in the SSv2 layout, and a tiny random model. Held-out
 //! success/failure AUC rises from about 0.5 to at least 0.9, the failure clusters recover the
 //! planted modes, a reloaded model gives identical scores, and an interrupted run resumes to
-//! exactly the result of an uninterrupted one.
+//! exactly the result of an uninterrupted one; the trained model directory is served as it is.
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use adapt2reward::data::episodes::{EpisodeInfo, EpisodeWriter};
@@ -147,7 +149,7 @@ fn config(
         }),
         out: tmp.join(out),
         epochs: 6,
-        steps_per_epoch: Some(40),
+        steps_per_epoch: Some(20),
         batch_human: 4,
         batch_success: 8,
         batch_failure: 8,
@@ -155,7 +157,6 @@ fn config(
         lr_new: 2e-3,
         lr_prompts: 1e-2,
         train_frame_blocks: 2,
-        augment: adapt2reward::train::augment::AugmentConfig::none(),
         seed: 5,
         ..TrainConfig::default()
     }
@@ -187,7 +188,7 @@ fn trainer_learns_clusters_reloads_and_resumes() {
     let before = auc(&base, &held_out);
     let cfg = config(t, &base, &robot, &human_root, &labels, "run");
     let summary = train(cfg.clone(), false, None, |l, _| {
-        if l.step % 40 == 0 {
+        if l.step % 20 == 0 {
             eprintln!(
                 "step {} loss {:.3} cdc {:.3} vlc {:.3} fvlc {:.3} tau {:.3}",
                 l.step, l.loss, l.cdc, l.vlc, l.fvlc, l.temperature
@@ -297,4 +298,33 @@ fn frozen_encoder_caches_frame_features() {
     .expect("json");
     assert_eq!(m["adapter_trained"], true);
     assert!(auc(&s.model_dir, &robot).is_finite());
+
+    // The server loads the trained model directory as it is.
+    let server = common::ServerProc::start(&s.model_dir, &[]);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("rt");
+    rt.block_on(async {
+        let mut c = a2r_client::RewardClient::connect_lazy(&server.addr).expect("client");
+        c.wait_for_health(std::time::Duration::from_secs(60))
+            .await
+            .expect("SERVING");
+        let info = c.info().await.expect("info");
+        assert!(info.adapter_trained);
+        let mut pools = info.failure_prompt_instructions.clone();
+        pools.sort();
+        let mut want: Vec<String> = TASKS.iter().map(|t| t.to_string()).collect();
+        want.sort();
+        assert_eq!(pools, want);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+        let v = a2r_client::Video::Packed {
+            frames: T,
+            height: H,
+            width: W,
+            data: video(0, 0, &mut rng, [40, 70, 40]),
+        };
+        let scores = c.score(TASKS[0], &[v]).await.expect("score");
+        assert_eq!(scores[0].failure_similarities.len(), 3);
+    });
 }

@@ -2,9 +2,9 @@
 //! `layernorm.*`), at a configurable (also non-square) image size: the position grid is
 //! bicubic-resized once at load, as HF/ONNX do (cubic a = -0.75, half-pixel centres).
 use candle_core::{Result, Tensor};
-use candle_nn::{LayerNorm, Linear, Module, VarBuilder};
+use candle_nn::{Linear, Module, VarBuilder};
 
-use super::layers::{gelu_erf, layer_norm, linear, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
 use crate::config::FrameEncoderConfig;
 
 #[derive(Debug, Clone)]

@@ -1,15 +1,50 @@
 //! Building blocks shared by the encoders: multi-head self-attention and weight loaders.
 use candle_core::{Result, Tensor, D};
-use candle_nn::{LayerNorm, Linear, Module, VarBuilder};
+use candle_nn::{Linear, Module, VarBuilder};
 
 /// Linear layer on HF names (`weight` [out, in], `bias` [out]).
 pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
     candle_nn::linear(in_dim, out_dim, vb)
 }
 
+/// LayerNorm on HF names (`weight`, `bias`): candle's fused kernel at inference, and the
+/// differentiable composition when gradients are tracked (the fused kernel has no backward).
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if !(x.track_op() || self.weight.track_op() || self.bias.track_op()) && x.is_contiguous() {
+            return candle_nn::ops::layer_norm(x, &self.weight, &self.bias, self.eps as f32);
+        }
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let y = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        y.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
 /// LayerNorm on HF names (`weight`, `bias`).
 pub fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
-    candle_nn::layer_norm(dim, eps, vb)
+    Ok(LayerNorm {
+        weight: vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?,
+        bias: vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?,
+        eps,
+    })
+}
+
+/// Softmax over the last dimension: the fused kernel at inference, differentiable in training.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if x.track_op() {
+        candle_nn::ops::softmax(x, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
 }
 
 /// Multi-head self-attention with separate query/key/value projections and an output dense.
@@ -54,7 +89,7 @@ impl SelfAttention {
         if let Some(m) = additive_mask {
             scores = scores.broadcast_add(m)?;
         }
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let probs = softmax_last_dim(&scores)?;
         let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?;
         self.out.forward(&ctx)
     }

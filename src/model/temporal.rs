@@ -4,9 +4,9 @@
 //! feature is the concatenation of every frame's outputs in time order, so it depends on the
 //! order of the frames from the start (success and failure often differ only in it).
 use candle_core::{Result, Tensor};
-use candle_nn::{LayerNorm, Linear, Module, VarBuilder};
+use candle_nn::{Linear, Module, VarBuilder};
 
-use super::layers::{gelu_erf, layer_norm, linear, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
 use crate::config::TemporalConfig;
 
 /// Token positions per frame that the temporal encoder sees ([CLS], mean patch).

@@ -3,9 +3,9 @@
 use std::path::Path;
 
 use candle_core::{DType, Device, Result, Tensor, D};
-use candle_nn::{Embedding, LayerNorm, Linear, Module, VarBuilder};
+use candle_nn::{Embedding, Linear, Module, VarBuilder};
 
-use super::layers::{gelu_erf, layer_norm, linear, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
 use crate::config::{TextEncoderConfig, TextPooling};
 
 /// Keys in shipped BERT checkpoints that the encoder knowingly does not use.
@@ -91,6 +91,11 @@ impl TextEncoder {
 
     pub fn hidden_size(&self) -> usize {
         self.hidden
+    }
+
+    /// The word-embedding matrix (e.g. to check that it stays frozen).
+    pub fn word_embedding_weight(&self) -> &Tensor {
+        self.word_embeddings.embeddings()
     }
 
     /// Word embeddings of token ids [B, L] → [B, L, D].

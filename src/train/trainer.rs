@@ -158,6 +158,11 @@ pub struct StepLog {
     pub fvlc: f64,
     pub bce: f64,
     pub temperature: f64,
+    /// Wall time of the step and videos in its batch (training throughput).
+    #[serde(default)]
+    pub seconds: f64,
+    #[serde(default)]
+    pub videos: usize,
 }
 
 /// What a checkpoint records besides tensors.
@@ -612,13 +617,8 @@ impl Run {
         out
     }
 
-    fn step(
-        &mut self,
-        epoch: usize,
-        step: usize,
-        total: usize,
-        rng: &mut rand::rngs::StdRng,
-    ) -> Result<StepLog> {
+    /// The weighted loss of one sampled batch and its parts (cdc, vlc, fvlc, bce).
+    fn batch_loss(&self, rng: &mut rand::rngs::StdRng) -> Result<(Tensor, [Tensor; 4])> {
         let humans: Vec<&Video> = self.videos.iter().filter(|v| v.human).collect();
         let succ: Vec<&Video> = self
             .videos
@@ -752,6 +752,18 @@ impl Run {
         }
         let total_loss =
             ((((&cdc * w.cdc)? + (&vlc * w.vlc)?)? + (&fvlc * w.fvlc)?)? + (&bce * w.bce)?)?;
+        Ok((total_loss, [cdc, vlc, fvlc, bce]))
+    }
+
+    fn step(
+        &mut self,
+        epoch: usize,
+        step: usize,
+        total: usize,
+        rng: &mut rand::rngs::StdRng,
+    ) -> Result<StepLog> {
+        let t0 = std::time::Instant::now();
+        let (total_loss, [cdc, vlc, fvlc, bce]) = self.batch_loss(rng)?;
         let grads = total_loss.backward()?;
         let warmup = (self.cfg.warmup_ratio * total as f64).round() as usize;
         let global_step = epoch * self.steps_per_epoch() + step;
@@ -782,6 +794,13 @@ impl Run {
             fvlc: scalar(&fvlc),
             bce: scalar(&bce),
             temperature: self.model.temperature().unwrap_or(f64::NAN),
+            seconds: t0.elapsed().as_secs_f64(),
+            videos: if self.human.is_some() {
+                self.cfg.batch_human
+            } else {
+                0
+            } + self.cfg.batch_success
+                + self.cfg.batch_failure,
         })
     }
 
@@ -1002,4 +1021,78 @@ pub fn train(
         steps: run.opt.step,
         last,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::episodes::{write_synthetic, SynthOptions};
+    use crate::init::{init_model, BackboneSource};
+
+    #[test]
+    fn gradients_reach_what_trains_and_never_the_frozen_parts() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let base = tmp.path().join("base");
+        init_model(&base, BackboneSource::Tiny, &[], 1, None).expect("tiny");
+        let data = tmp.path().join("data");
+        write_synthetic(
+            &data,
+            &SynthOptions {
+                episodes: 12,
+                seed: 1,
+                frames: 8,
+                height: 42,
+                width: 56,
+            },
+        )
+        .expect("synthetic data");
+        let cfg = TrainConfig {
+            base_model: base,
+            backbones: vec![],
+            robot_data: data,
+            out: tmp.path().join("run"),
+            batch_human: 0,
+            batch_success: 4,
+            batch_failure: 4,
+            train_frame_blocks: 1,
+            losses: LossWeights {
+                cdc: 1.0,
+                vlc: 1.0,
+                fvlc: 1.0,
+                bce: 1.0,
+            },
+            ..TrainConfig::default()
+        };
+        let mut run = Run::new(cfg).expect("run");
+        run.recluster(0).expect("clusters");
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let (loss, parts) = run.batch_loss(&mut rng).expect("loss");
+        for p in &parts {
+            assert!(scalar(p).is_finite());
+        }
+        let grads = loss.backward().expect("backward");
+        let has = |t: &Tensor| grads.get(t).is_some();
+        // Everything the optimiser trains gets a gradient …
+        let missing: Vec<&String> = run
+            .opt
+            .groups
+            .iter()
+            .flat_map(|g| g.vars.iter())
+            .filter(|(_, v)| !has(v.as_tensor()))
+            .map(|(n, _)| n)
+            .collect();
+        assert!(missing.is_empty(), "no gradient for {missing:?}");
+        // … the frozen first frame-encoder block and the patch embedding do not …
+        let frame = vars_of(run.frame_vars.as_ref().expect("frame vars")).expect("vars");
+        for (name, var) in &frame {
+            if name.starts_with("encoder.layer.0.") || name.starts_with("embeddings.") {
+                assert!(!has(var.as_tensor()), "frozen {name} got a gradient");
+            }
+        }
+        // … and the text encoder is frozen: its weights are no variables and get none, though
+        // the prompts' gradient flows through it.
+        let emb = run.model.text_encoder.word_embedding_weight();
+        assert!(!emb.is_variable());
+        assert!(!has(emb));
+    }
 }
