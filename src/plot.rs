@@ -801,8 +801,7 @@ mod tests {
             right: area.right - 1,
             bottom: area.bottom - 1,
         };
-        for k in 0..series.len() {
-            let col = PALETTE[k];
+        for (k, &col) in PALETTE.iter().enumerate().take(series.len()) {
             let n = count_in(&img, inner, |p| p.0 == col);
             assert!(n > 50, "series {k} colour {col:?}: {n} pixels in plot area");
         }
@@ -845,8 +844,7 @@ mod tests {
         let img = load(&path);
         assert_eq!((img.width(), img.height()), (900, 540));
         let area = line_plot_area(900, 540);
-        for k in 0..3 {
-            let col = PALETTE[k];
+        for (k, &col) in PALETTE.iter().enumerate().take(series.len()) {
             assert!(count_in(&img, area, |p| p.0 == col) > 5, "series {k}");
         }
 

@@ -235,6 +235,9 @@ fn trainer_learns_clusters_reloads_and_resumes() {
         assert!(p >= 0.8, "{task}: purity {p}");
     }
 
+    let plot = image::open(cfg.out.join("loss.png")).expect("loss.png decodes");
+    assert!(plot.width() > 100 && plot.height() > 100);
+
     // A reloaded model gives identical scores; the model is the last checkpoint's adapter.
     let a = auc(&summary.model_dir, &held_out);
     assert_eq!(a, after);
@@ -298,6 +301,30 @@ fn frozen_encoder_caches_frame_features() {
     .expect("json");
     assert_eq!(m["adapter_trained"], true);
     assert!(auc(&s.model_dir, &robot).is_finite());
+
+    // `a2r eval` writes its tables and the reward histograms.
+    let report = t.join("report");
+    let st = std::process::Command::new(common::bin("a2r"))
+        .args(["eval", "--model-dir"])
+        .arg(&s.model_dir)
+        .arg("--data")
+        .arg(&robot)
+        .arg("--out")
+        .arg(&report)
+        .output()
+        .expect("a2r eval");
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
+    assert!(md.contains("| task | variant |") && md.contains(TASKS[0]));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(report.join("report.json")).expect("json"))
+            .expect("json");
+    assert_eq!(json["groups"].as_array().expect("groups").len(), 2);
+    image::open(report.join("rewards.png")).expect("rewards.png decodes");
 
     // The server loads the trained model directory as it is.
     let server = common::ServerProc::start(&s.model_dir, &[]);

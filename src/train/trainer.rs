@@ -950,6 +950,32 @@ impl Run {
     }
 }
 
+/// `loss.png`: the loss and its parts per step, from `metrics.jsonl`.
+pub fn plot_losses(metrics: &Path, png: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(metrics).map_err(|e| Error::io(metrics, e))?;
+    let logs: Vec<StepLog> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let series = |name: &str, f: fn(&StepLog) -> f64| crate::plot::Series {
+        name: name.to_string(),
+        points: logs.iter().map(|l| (l.step as f64, f(l))).collect(),
+    };
+    crate::plot::line_chart(
+        png,
+        "Adapt2Reward training loss",
+        "step",
+        "loss",
+        &[
+            series("total", |l| l.loss),
+            series("CDC", |l| l.cdc),
+            series("VLC", |l| l.vlc),
+            series("fVLC", |l| l.fvlc),
+            series("BCE", |l| l.bce),
+        ],
+    )
+}
+
 /// What `train` reports.
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainSummary {
@@ -1011,6 +1037,7 @@ pub fn train(
         }
         run.recluster(epoch + 1)?;
         run.save_checkpoint(epoch)?;
+        plot_losses(&metrics_path, &run.cfg.out.join("loss.png"))?;
         ran += 1;
     }
     let manifest = run.write_model()?;

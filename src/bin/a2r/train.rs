@@ -160,6 +160,23 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
                 serde_json::to_string_pretty(&report)?,
             )?;
             std::fs::write(dir.join("report.md"), markdown(&report))?;
+            let mut groups: std::collections::BTreeMap<String, (Vec<f32>, Vec<f32>)> =
+                Default::default();
+            for (task, variant, success, reward) in &report.rewards {
+                let g = groups.entry(format!("{variant}: {task}")).or_default();
+                if *success {
+                    g.0.push(*reward);
+                } else {
+                    g.1.push(*reward);
+                }
+            }
+            let groups: Vec<(String, Vec<f32>, Vec<f32>)> =
+                groups.into_iter().map(|(k, (s, f))| (k, s, f)).collect();
+            adapt2reward::plot::histogram_panels(
+                &dir.join("rewards.png"),
+                &format!("reward of successes vs failures: {}", report.model_id),
+                &groups,
+            )?;
             print!("{}", markdown(&report));
         }
         None => println!("{}", serde_json::to_string_pretty(&report)?),
