@@ -32,6 +32,9 @@ pub struct TrainArgs {
     /// … and its labels JSON.
     #[arg(long)]
     human_labels: Option<PathBuf>,
+    /// Task text of a human video: label, template, or template_generic.
+    #[arg(long, default_value = "label")]
+    human_text: String,
     /// Run directory (checkpoints, metrics, cache, model/).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -96,11 +99,14 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         cfg.robot_split = split(a.tasks, a.variants);
     }
     if let (Some(root), Some(labels)) = (a.human_root, a.human_labels) {
-        cfg.human_data = Some(HumanData {
-            root,
-            labels,
-            text: Default::default(),
-        });
+        let text = serde_json::from_value(serde_json::Value::String(a.human_text.clone()))
+            .with_context(|| {
+                format!(
+                    "--human-text {:?}: expected label, template or template_generic",
+                    a.human_text
+                )
+            })?;
+        cfg.human_data = Some(HumanData { root, labels, text });
     }
     if let Some(v) = a.out {
         cfg.out = v;
