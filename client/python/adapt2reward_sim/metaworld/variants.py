@@ -40,10 +40,10 @@ class CameraSpec:
     ``elevation`` (degrees, negative = looking down).
     """
 
-    lookat: tuple[float, float, float] = (0.0, 0.68, 0.05)
-    distance: float = 1.25
-    azimuth: float = -150.0
-    elevation: float = -32.0
+    lookat: tuple[float, float, float] = (0.0, 0.7, 0.06)
+    distance: float = 0.95
+    azimuth: float = -145.0
+    elevation: float = -40.0
 
     def forward_xy(self) -> np.ndarray:
         """Unit vector on the table plane pointing away from the camera."""
@@ -57,8 +57,10 @@ class CameraSpec:
 
 
 TRAIN_CAMERA = CameraSpec()
-"""The training viewpoint: in front of the table and to the side of the robot, looking across
-the workspace, so that the drawer's slide, the faucet handle and the cup are all visible.
+"""The training viewpoint: across the table from the robot and to its side (the robot's base is
+at the image's top left), looking down at 40°, so that the drawer's slide (toward the robot),
+the faucet handle and the cup are all visible. (simulators.md's front view, azimuth -90, hides
+the drawer's open part behind its case.)
 Directions in task instructions ("left to right", "away from the camera") are defined on this
 camera's axes (``right_xy``/``forward_xy``), in every variant."""
 
@@ -121,7 +123,9 @@ def _random_colours(scene_seed: int) -> ColourScheme:
     table = _hsv(away_from(hues[0], [0.07]), float(rng.uniform(0.45, 0.7)), 1.0)
     floor = _hsv(hues[1], float(rng.uniform(0.2, 0.4)), float(rng.uniform(0.7, 0.95)))
     walls = _hsv(hues[2], float(rng.uniform(0.3, 0.6)), float(rng.uniform(0.6, 0.9)))
-    arm = _hsv(away_from(hues[3], [0.0]), float(rng.uniform(0.5, 0.8)), float(rng.uniform(0.5, 0.8)))
+    arm = _hsv(
+        away_from(hues[3], [0.0]), float(rng.uniform(0.5, 0.8)), float(rng.uniform(0.5, 0.8))
+    )
     arm2 = _hsv(hues[3] + 0.5, float(rng.uniform(0.1, 0.3)), float(rng.uniform(0.6, 0.9)))
     objects = tuple(
         _hsv(away_from(h, [0.33]), float(rng.uniform(0.5, 0.85)), float(rng.uniform(0.6, 0.95)))

@@ -1,0 +1,185 @@
+"""Success-rate evaluation of visual MPC: tasks x scene variants x seeds x trials, with a
+reward source (the reward service, random, or oracle). Finished trials are appended to a JSONL
+file and skipped on a rerun (resumable); the table comes out in the paper's shape (mean and
+standard deviation over seeds) as markdown, CSV and a PNG bar chart.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from .vmpc import PlanConfig, PlanningEnv, RewardSource, plan_and_execute
+
+
+@dataclass(frozen=True)
+class Trial:
+    task: str
+    variant: str
+    seed: int
+    trial: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}|{self.variant}|{self.seed}|{self.trial}"
+
+
+@dataclass
+class TrialResult:
+    task: str
+    variant: str
+    seed: int
+    trial: int
+    source: str
+    model_id: str
+    success: bool
+    best_reward: float
+
+
+def trials(
+    tasks: Iterable[str], variants: Iterable[str], seeds: Iterable[int], n: int
+) -> list[Trial]:
+    return [Trial(t, v, s, i) for t in tasks for v in variants for s in seeds for i in range(n)]
+
+
+def load_results(path: Path) -> list[TrialResult]:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            out.append(TrialResult(**json.loads(line)))
+    return out
+
+
+def run_trials(
+    todo: list[Trial],
+    make_env: Callable[[str, str, int, int], PlanningEnv],
+    instruction_of: Callable[[str], str],
+    reward: RewardSource,
+    source: str,
+    model_id: str,
+    cfg: PlanConfig,
+    results_path: Path,
+    progress: Callable[[int, int, TrialResult], None] | None = None,
+) -> list[TrialResult]:
+    """Runs the trials not yet in `results_path`, appending each result as it finishes."""
+    done = {
+        Trial(r.task, r.variant, r.seed, r.trial).key
+        for r in load_results(results_path)
+        if r.source == source
+    }
+    results_path.parent.mkdir(parents=True, exist_ok=True)
+    pending = [t for t in todo if t.key not in done]
+    for i, t in enumerate(pending):
+        env = make_env(t.task, t.variant, t.seed, t.trial)
+        trial_cfg = PlanConfig(**{**asdict(cfg), "seed": cfg.seed * 1_000_003 + hash_trial(t)})
+        res = plan_and_execute(env, instruction_of(t.task), reward, trial_cfg)
+        r = TrialResult(
+            t.task, t.variant, t.seed, t.trial, source, model_id, res.success, res.best_reward
+        )
+        with results_path.open("a") as f:
+            f.write(json.dumps(asdict(r)) + "\n")
+        if progress is not None:
+            progress(i + 1, len(pending), r)
+    return load_results(results_path)
+
+
+def hash_trial(t: Trial) -> int:
+    """A stable small integer for a trial (Python's hash() is salted per process)."""
+    return sum((i + 1) * b for i, b in enumerate(t.key.encode())) % 1_000_003
+
+
+def table(results: list[TrialResult]) -> list[dict[str, object]]:
+    """Success rate (%) per (source, task, variant): mean and std over seeds."""
+    per_seed: dict[tuple[str, str, str], dict[int, list[bool]]] = defaultdict(
+        lambda: defaultdict(list)
+    )
+    for r in results:
+        per_seed[(r.source, r.task, r.variant)][r.seed].append(r.success)
+    rows: list[dict[str, object]] = []
+    for (source, task, variant), seeds in sorted(per_seed.items()):
+        rates = [100.0 * float(np.mean(v)) for v in seeds.values()]
+        rows.append(
+            {
+                "source": source,
+                "task": task,
+                "variant": variant,
+                "seeds": len(rates),
+                "trials": sum(len(v) for v in seeds.values()),
+                "success_mean": float(np.mean(rates)),
+                "success_std": float(np.std(rates)),
+            }
+        )
+    return rows
+
+
+def write_tables(rows: list[dict[str, object]], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "success.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()) if rows else ["source"])
+        w.writeheader()
+        w.writerows(rows)
+    lines = [
+        "| source | task | variant | seeds | trials | success % (mean ± std) |",
+        "| --- | --- | --- | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['source']} | {r['task']} | {r['variant']} | {r['seeds']} | {r['trials']} | "
+            f"{r['success_mean']:.1f} ± {r['success_std']:.1f} |"
+        )
+    (out / "success.md").write_text("\n".join(lines) + "\n")
+    bar_chart(rows, out / "success.png")
+
+
+_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
+
+
+def bar_chart(rows: list[dict[str, object]], path: Path) -> None:
+    """Grouped bars: one group per (task, variant), one bar per source, with std whiskers."""
+    groups = sorted({(str(r["task"]), str(r["variant"])) for r in rows})
+    sources = sorted({str(r["source"]) for r in rows})
+    width = max(400, 60 + len(groups) * (20 * len(sources) + 30))
+    height = 420
+    img = Image.new("RGB", (width, height), "white")
+    d = ImageDraw.Draw(img)
+    top, bottom, left = 40, height - 120, 50
+    d.text((left, 10), "VMPC success rate (%)", fill="black")
+    for pct in range(0, 101, 20):
+        y = bottom - (bottom - top) * pct / 100
+        d.line([(left, y), (width - 10, y)], fill=(225, 225, 225))
+        d.text((10, y - 6), f"{pct}", fill="black")
+    lookup = {(str(r["task"]), str(r["variant"]), str(r["source"])): r for r in rows}
+    x = left + 10
+    for task, variant in groups:
+        for si, s in enumerate(sources):
+            r = lookup.get((task, variant, s))
+            if r is not None:
+                mean = float(r["success_mean"])  # type: ignore[arg-type]
+                std = float(r["success_std"])  # type: ignore[arg-type]
+                y = bottom - (bottom - top) * mean / 100
+                d.rectangle([x, y, x + 16, bottom], fill=_COLOURS[si % len(_COLOURS)])
+                lo = bottom - (bottom - top) * max(0.0, mean - std) / 100
+                hi = bottom - (bottom - top) * min(100.0, mean + std) / 100
+                d.line([(x + 8, lo), (x + 8, hi)], fill="black")
+            x += 20
+        d.text((x - 20 * len(sources), bottom + 6), f"{task[:18]}", fill="black")
+        d.text((x - 20 * len(sources), bottom + 20), f"[{variant}]", fill="black")
+        x += 30
+    for si, s in enumerate(sources):
+        d.rectangle(
+            [left + si * 110, height - 30, left + si * 110 + 12, height - 18],
+            fill=_COLOURS[si % len(_COLOURS)],
+        )
+        d.text((left + si * 110 + 16, height - 31), s, fill="black")
+    tmp = path.with_suffix(".png.part")
+    img.save(tmp, format="PNG")
+    tmp.replace(path)

@@ -1,0 +1,156 @@
+"""Visual model-predictive control with a reward source: from a saved simulator state, sample G
+action sequences (random shooting, optional CEM refinement), roll each out from that state,
+render only the frames the reward model looks at, score all candidates in batches, execute the
+best and report the ground-truth success.
+
+The simulator is anything that implements :class:`PlanningEnv`; the reward sources are the
+reward service (through :class:`adapt2reward_client.RewardClient`), a random choice, and an
+oracle from the simulator state (a floor and a ceiling for every table).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from adapt2reward_client import RewardClient
+from adapt2reward_client.sampling import segment_middle_indices
+
+
+class PlanningEnv(Protocol):
+    """What the planner needs from a simulator."""
+
+    action_dim: int
+
+    def save_state(self) -> Any: ...
+
+    def restore_state(self, state: Any) -> None: ...
+
+    def step(self, action: np.ndarray) -> None: ...
+
+    def render(self) -> np.ndarray: ...
+
+    def success(self) -> bool: ...
+
+    def oracle_score(self) -> float: ...
+
+
+# A reward source scores rendered candidate videos (G, T, H, W, 3) for an instruction; it may
+# also look at the candidates' oracle scores (for the oracle source).
+RewardSource = Callable[[str, Sequence[np.ndarray], Sequence[float]], np.ndarray]
+
+
+def server_reward(client: RewardClient) -> RewardSource:
+    """Rewards from the reward service (the client splits by the server's limits)."""
+
+    def score(
+        instruction: str, videos: Sequence[np.ndarray], _oracle: Sequence[float]
+    ) -> np.ndarray:
+        # The videos already hold only the sampled frames: send them as they are.
+        return np.array([s.reward for s in client.score(instruction, list(videos), sample=False)])
+
+    return score
+
+
+def random_reward(seed: int) -> RewardSource:
+    """A random choice among the candidates (the floor)."""
+    rng = np.random.default_rng(seed)
+
+    def score(
+        _instruction: str, videos: Sequence[np.ndarray], _oracle: Sequence[float]
+    ) -> np.ndarray:
+        return rng.random(len(videos))
+
+    return score
+
+
+def oracle_reward() -> RewardSource:
+    """The simulator's own measure of task progress (the ceiling)."""
+
+    def score(
+        _instruction: str, _videos: Sequence[np.ndarray], oracle: Sequence[float]
+    ) -> np.ndarray:
+        return np.asarray(oracle, dtype=np.float64)
+
+    return score
+
+
+@dataclass
+class PlanConfig:
+    candidates: int = 300
+    frames: int = 60
+    steps_per_frame: int = 1
+    frames_per_video: int = 4
+    cem_iterations: int = 0
+    cem_elite_fraction: float = 0.1
+    action_scale: float = 1.0
+    seed: int = 0
+
+
+@dataclass
+class PlanResult:
+    success: bool
+    best_reward: float
+    rewards: list[float] = field(default_factory=list)
+    oracle_of_best: float = 0.0
+
+
+def rollout(
+    env: PlanningEnv,
+    state: Any,
+    actions: np.ndarray,
+    frame_ids: Sequence[int],
+    steps_per_frame: int,
+) -> tuple[np.ndarray, float, bool]:
+    """Restore `state`, play `actions` (frames x steps x dim), render only `frame_ids`."""
+    env.restore_state(state)
+    wanted = set(frame_ids)
+    frames: dict[int, np.ndarray] = {}
+    for f in range(actions.shape[0]):
+        for s in range(steps_per_frame):
+            env.step(actions[f, s])
+        if f in wanted:
+            frames[f] = env.render()
+    video = np.stack([frames[i] for i in frame_ids])
+    return video, env.oracle_score(), env.success()
+
+
+def plan_and_execute(
+    env: PlanningEnv, instruction: str, reward: RewardSource, cfg: PlanConfig
+) -> PlanResult:
+    """One visual-MPC trial from the environment's current state."""
+    rng = np.random.default_rng(cfg.seed)
+    state = env.save_state()
+    frame_ids = segment_middle_indices(cfg.frames, cfg.frames_per_video)
+    shape = (cfg.frames, cfg.steps_per_frame, env.action_dim)
+    mean = np.zeros(shape)
+    std = np.full(shape, cfg.action_scale)
+    best_actions: np.ndarray | None = None
+    best_reward = -np.inf
+    all_rewards: list[float] = []
+    for it in range(cfg.cem_iterations + 1):
+        if it == 0:
+            cands = rng.uniform(-cfg.action_scale, cfg.action_scale, (cfg.candidates, *shape))
+        else:
+            cands = rng.normal(mean, std, (cfg.candidates, *shape))
+        cands = np.clip(cands, -1.0, 1.0)
+        videos, oracles = [], []
+        for a in cands:
+            v, o, _ = rollout(env, state, a, frame_ids, cfg.steps_per_frame)
+            videos.append(v)
+            oracles.append(o)
+        r = np.asarray(reward(instruction, videos, oracles), dtype=np.float64)
+        all_rewards = r.tolist()
+        k = int(np.argmax(r))
+        if r[k] > best_reward:
+            best_reward, best_actions = float(r[k]), cands[k]
+        elite = cands[np.argsort(-r)[: max(1, int(cfg.cem_elite_fraction * len(cands)))]]
+        mean, std = elite.mean(axis=0), elite.std(axis=0) + 1e-3
+    assert best_actions is not None
+    _, oracle, success = rollout(env, state, best_actions, frame_ids, cfg.steps_per_frame)
+    return PlanResult(
+        success=success, best_reward=best_reward, rewards=all_rewards, oracle_of_best=oracle
+    )

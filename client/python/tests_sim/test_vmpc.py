@@ -1,0 +1,111 @@
+"""Visual MPC on the real simulator: candidates are rolled out from a saved state, the best by
+the reward source is executed and its ground-truth success recorded; the evaluation command
+writes its tables and resumes; the reward service is reached through the Python client."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
+from adapt2reward_sim.vmpc import PlanConfig, oracle_reward, plan_and_execute, rollout
+
+_CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
+sys.path.insert(0, str(_CLIENT_TESTS))
+from helpers import find_binary, start_server, stop_server  # noqa: E402
+
+
+def test_oracle_plan_executes_the_best_candidate_exactly() -> None:
+    env = MetaWorldTaskEnv("close_drawer", "train", scene_seed=0)
+    env.reset(3)
+    state = env.save_state()
+    cfg = PlanConfig(candidates=12, frames=60, steps_per_frame=1, seed=1)
+    res = plan_and_execute(env, "closing drawer", oracle_reward(), cfg)
+    # The executed rollout reproduces the planned one: its oracle score is the best reward.
+    assert res.oracle_of_best == pytest.approx(res.best_reward, abs=1e-12)
+    assert res.best_reward == max(res.rewards)
+    assert len(res.rewards) == 12
+    # Planning left the environment in the executed end state; restoring gives the start back.
+    env.restore_state(state)
+    video, _, _ = rollout(env, state, np.zeros((60, 1, 4)), [7, 22, 37, 52], 1)
+    assert video.shape == (4, 120, 180, 3) and video.dtype == np.uint8
+
+
+def test_evaluate_command_writes_tables_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    cmd = [
+        sys.executable,
+        "-m",
+        "adapt2reward_sim.metaworld.evaluate",
+        "--source",
+        "oracle",
+        "--tasks",
+        "close_drawer",
+        "--variants",
+        "train",
+        "--seeds",
+        "0",
+        "1",
+        "--trials",
+        "1",
+        "--candidates",
+        "6",
+        "--out",
+        str(out),
+    ]
+    cwd = Path(__file__).resolve().parents[1]
+    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+    lines = (out / "trials.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    assert {json.loads(line)["seed"] for line in lines} == {0, 1}
+    assert "| oracle | close_drawer | train | 2 | 2 |" in (out / "success.md").read_text()
+    assert (out / "success.csv").is_file() and (out / "success.png").stat().st_size > 0
+    # A rerun finds both trials done and appends nothing.
+    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+    assert len((out / "trials.jsonl").read_text().splitlines()) == 2
+
+
+def test_server_reward_source_through_the_client(tmp_path: Path) -> None:
+    model = tmp_path / "tiny"
+    subprocess.run(
+        [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(model), "--seed", "2"],
+        check=True,
+        capture_output=True,
+    )
+    server = start_server(model, tmp_path / "server")
+    try:
+        out = tmp_path / "eval"
+        cmd = [
+            sys.executable,
+            "-m",
+            "adapt2reward_sim.metaworld.evaluate",
+            "--source",
+            "server",
+            "--addr",
+            server.address,
+            "--tasks",
+            "push_cup_left_to_right",
+            "--variants",
+            "test1",
+            "--seeds",
+            "0",
+            "--trials",
+            "1",
+            "--candidates",
+            "6",
+            "--out",
+            str(out),
+        ]
+        cwd = Path(__file__).resolve().parents[1]
+        subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+        rec = json.loads((out / "trials.jsonl").read_text().splitlines()[0])
+        assert rec["model_id"] == "a2r-tiny-untrained-seed2"
+        assert rec["source"] == "server"
+        assert isinstance(rec["success"], bool)
+    finally:
+        stop_server(server)
