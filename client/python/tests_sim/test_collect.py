@@ -1,0 +1,51 @@
+"""Robot data collection on the real simulator: balanced, labelled by the ground truth,
+resumable, readable by the dataset reader."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from adapt2reward_client.episodes import EpisodeDataset
+
+
+def _collect(out: Path, successes: int, failures: int) -> subprocess.CompletedProcess[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "adapt2reward_sim.metaworld.collect",
+        "--task",
+        "close_drawer",
+        "--variant",
+        "train",
+        "--successes",
+        str(successes),
+        "--failures",
+        str(failures),
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+    ]
+    cwd = Path(__file__).resolve().parents[1]
+    return subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+
+
+def test_collect_is_balanced_labelled_and_resumable(tmp_path: Path) -> None:
+    out = tmp_path / "data"
+    _collect(out, 2, 2)
+    ds = EpisodeDataset.open(out)
+    recs = list(ds.records)
+    assert sum(r.success for r in recs) == 2 and sum(not r.success for r in recs) == 2
+    for r in recs:
+        assert r.frames == 60 and (r.height, r.width) == (120, 180)
+        assert r.instruction == "closing drawer"
+        # The label is the criterion's verdict on the episode.
+        assert r.metadata["criterion"]
+        assert ds.load_frames(r).shape == (60, 120, 180, 3)
+    # Resume with larger quotas: the first episodes stay, new ones are added.
+    _collect(out, 3, 3)
+    recs2 = list(EpisodeDataset.open(out).records)
+    assert len(recs2) == 6
+    assert [r.id for r in recs2[:4]] == [r.id for r in recs]
