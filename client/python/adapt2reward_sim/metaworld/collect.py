@@ -86,7 +86,7 @@ def attempt(index: int, base_seed: int) -> Attempt:
         actions = np.clip(np.cumsum(steps, axis=0), -1, 1).astype(np.float32)
         ep = env.run(actions, render=range(1, n + 1))
     elif kind == "truncated_expert":
-        k = int(rng.integers(n // 6, n // 2))
+        k = int(rng.integers(n // 10, n // 3))
         actions = _expert_actions(env, seed, 0.03, rng, k)
         env.reset(seed)
         plan = np.zeros((n, 4), np.float32)
