@@ -10,6 +10,7 @@ oracle from the simulator state (a floor and a ceiling for every table).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -91,11 +92,21 @@ class PlanConfig:
 
 
 @dataclass
+class Timing:
+    """Seconds spent simulating, rendering and scoring."""
+
+    simulation: float = 0.0
+    rendering: float = 0.0
+    scoring: float = 0.0
+
+
+@dataclass
 class PlanResult:
     success: bool
     best_reward: float
     rewards: list[float] = field(default_factory=list)
     oracle_of_best: float = 0.0
+    timing: Timing = field(default_factory=Timing)
 
 
 def rollout(
@@ -104,8 +115,11 @@ def rollout(
     actions: np.ndarray,
     frame_ids: Sequence[int],
     steps_per_frame: int,
+    timing: Timing | None = None,
 ) -> tuple[np.ndarray, float, bool]:
     """Restore `state`, play `actions` (frames x steps x dim), render only `frame_ids`."""
+    t = timing if timing is not None else Timing()
+    t0 = time.perf_counter()
     env.restore_state(state)
     wanted = set(frame_ids)
     frames: dict[int, np.ndarray] = {}
@@ -113,9 +127,15 @@ def rollout(
         for s in range(steps_per_frame):
             env.step(actions[f, s])
         if f in wanted:
+            t1 = time.perf_counter()
+            t.simulation += t1 - t0
             frames[f] = env.render()
+            t0 = time.perf_counter()
+            t.rendering += t0 - t1
     video = np.stack([frames[i] for i in frame_ids])
-    return video, env.oracle_score(), env.success()
+    oracle, success = env.oracle_score(), env.success()
+    t.simulation += time.perf_counter() - t0
+    return video, oracle, success
 
 
 def plan_and_execute(
@@ -131,6 +151,7 @@ def plan_and_execute(
     best_actions: np.ndarray | None = None
     best_reward = -np.inf
     all_rewards: list[float] = []
+    timing = Timing()
     for it in range(cfg.cem_iterations + 1):
         if it == 0:
             cands = rng.uniform(-cfg.action_scale, cfg.action_scale, (cfg.candidates, *shape))
@@ -139,10 +160,12 @@ def plan_and_execute(
         cands = np.clip(cands, -1.0, 1.0)
         videos, oracles = [], []
         for a in cands:
-            v, o, _ = rollout(env, state, a, frame_ids, cfg.steps_per_frame)
+            v, o, _ = rollout(env, state, a, frame_ids, cfg.steps_per_frame, timing)
             videos.append(v)
             oracles.append(o)
+        t0 = time.perf_counter()
         r = np.asarray(reward(instruction, videos, oracles), dtype=np.float64)
+        timing.scoring += time.perf_counter() - t0
         all_rewards = r.tolist()
         k = int(np.argmax(r))
         if r[k] > best_reward:
@@ -150,7 +173,11 @@ def plan_and_execute(
         elite = cands[np.argsort(-r)[: max(1, int(cfg.cem_elite_fraction * len(cands)))]]
         mean, std = elite.mean(axis=0), elite.std(axis=0) + 1e-3
     assert best_actions is not None
-    _, oracle, success = rollout(env, state, best_actions, frame_ids, cfg.steps_per_frame)
+    _, oracle, success = rollout(env, state, best_actions, frame_ids, cfg.steps_per_frame, timing)
     return PlanResult(
-        success=success, best_reward=best_reward, rewards=all_rewards, oracle_of_best=oracle
+        success=success,
+        best_reward=best_reward,
+        rewards=all_rewards,
+        oracle_of_best=oracle,
+        timing=timing,
     )

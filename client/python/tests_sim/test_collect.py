@@ -3,11 +3,16 @@ resumable, readable by the dataset reader."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
-from adapt2reward_client.episodes import EpisodeDataset
+from adapt2reward_client.episodes import EpisodeDataset, frames_sha256
+
+_CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
+sys.path.insert(0, str(_CLIENT_TESTS))
+from helpers import find_binary  # noqa: E402
 
 
 def _collect(out: Path, successes: int, failures: int) -> subprocess.CompletedProcess[str]:
@@ -49,3 +54,15 @@ def test_collect_is_balanced_labelled_and_resumable(tmp_path: Path) -> None:
     recs2 = list(EpisodeDataset.open(out).records)
     assert len(recs2) == 6
     assert [r.id for r in recs2[:4]] == [r.id for r in recs]
+    # The Rust loader reads the collected dataset: the same frames, byte for byte.
+    out_rs = subprocess.run(
+        [str(find_binary("a2r")), "dataset", "checksum", str(out)],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    rust = {
+        (j := json.loads(line))["id"]: j["sha256"] for line in out_rs.splitlines() if line.strip()
+    }
+    ds2 = EpisodeDataset.open(out)
+    assert rust == {r.id: frames_sha256(ds2.load_frames(r)) for r in ds2.records}

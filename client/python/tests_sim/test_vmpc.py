@@ -29,6 +29,7 @@ def test_oracle_plan_executes_the_best_candidate_exactly() -> None:
     # The executed rollout reproduces the planned one: its oracle score is the best reward.
     assert res.oracle_of_best == pytest.approx(res.best_reward, abs=1e-12)
     assert res.best_reward == max(res.rewards)
+    assert res.timing.simulation > 0 and res.timing.rendering > 0
     assert len(res.rewards) == 12
     # Planning left the environment in the executed end state; restoring gives the start back.
     env.restore_state(state)
@@ -97,7 +98,7 @@ def test_server_reward_source_through_the_client(tmp_path: Path) -> None:
             "--trials",
             "1",
             "--candidates",
-            "6",
+            "8",
             "--out",
             str(out),
         ]

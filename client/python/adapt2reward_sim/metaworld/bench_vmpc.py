@@ -1,0 +1,68 @@
+"""``python -m adapt2reward_sim.metaworld.bench_vmpc``: seconds per visual-MPC step (one plan:
+G candidates rolled out from the saved state, their frames rendered and scored, the best
+executed), split into simulation, rendering and scoring. Prints one JSON line per repeat."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+from adapt2reward_client import RewardClient
+
+from ..vmpc import PlanConfig, oracle_reward, plan_and_execute, server_reward
+from .env import MetaWorldTaskEnv
+from .tasks import get_task
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--addr", default=None, help="reward server (default: oracle scoring)")
+    ap.add_argument("--task", default="close_drawer")
+    ap.add_argument("--variant", default="train")
+    ap.add_argument("--candidates", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=1)
+    args = ap.parse_args(argv)
+    spec = get_task(args.task)
+    env = MetaWorldTaskEnv(spec.key, args.variant)
+    client = None
+    model_id = "oracle"
+    frames_per_video = 4
+    if args.addr:
+        client = RewardClient(args.addr, timeout=3600)
+        client.wait_for_health(timeout=120)
+        info = client.info()
+        model_id, frames_per_video = info.model_id, info.frames_per_trajectory
+        reward = server_reward(client)
+    else:
+        reward = oracle_reward()
+    for r in range(args.repeats):
+        env.reset(r)
+        cfg = PlanConfig(candidates=args.candidates, frames_per_video=frames_per_video, seed=r)
+        t0 = time.perf_counter()
+        res = plan_and_execute(env, spec.instruction, reward, cfg)
+        total = time.perf_counter() - t0
+        t = res.timing
+        print(
+            json.dumps(
+                {
+                    "task": spec.key,
+                    "candidates": args.candidates,
+                    "model_id": model_id,
+                    "seconds": round(total, 2),
+                    "simulation_s": round(t.simulation, 2),
+                    "rendering_s": round(t.rendering, 2),
+                    "scoring_s": round(t.scoring, 2),
+                    "success": res.success,
+                }
+            ),
+            flush=True,
+        )
+    if client is not None:
+        client.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
