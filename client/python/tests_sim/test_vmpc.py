@@ -20,6 +20,13 @@ sys.path.insert(0, str(_CLIENT_TESTS))
 from helpers import find_binary, start_server, stop_server  # noqa: E402
 
 
+def _evaluate(out: Path, *args: str) -> None:
+    """Runs the evaluation command with `args` into `out`."""
+    cmd = [sys.executable, "-m", "adapt2reward_sim.metaworld.evaluate", *args, "--out", str(out)]
+    cwd = Path(__file__).resolve().parents[1]
+    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+
+
 def test_oracle_plan_executes_the_best_candidate_exactly() -> None:
     env = MetaWorldTaskEnv("close_drawer", "train", scene_seed=0)
     env.reset(3)
@@ -39,35 +46,16 @@ def test_oracle_plan_executes_the_best_candidate_exactly() -> None:
 
 def test_evaluate_command_writes_tables_and_resumes(tmp_path: Path) -> None:
     out = tmp_path / "eval"
-    cmd = [
-        sys.executable,
-        "-m",
-        "adapt2reward_sim.metaworld.evaluate",
-        "--source",
-        "oracle",
-        "--tasks",
-        "close_drawer",
-        "--variants",
-        "train",
-        "--seeds",
-        "0",
-        "1",
-        "--trials",
-        "1",
-        "--candidates",
-        "6",
-        "--out",
-        str(out),
-    ]
-    cwd = Path(__file__).resolve().parents[1]
-    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+    args = ("--source", "oracle", "--tasks", "close_drawer", "--variants", "train")
+    args += ("--seeds", "0", "1", "--trials", "1", "--candidates", "6")
+    _evaluate(out, *args)
     lines = (out / "trials.jsonl").read_text().splitlines()
     assert len(lines) == 2
     assert {json.loads(line)["seed"] for line in lines} == {0, 1}
     assert "| oracle | close_drawer | train | 2 | 2 |" in (out / "success.md").read_text()
     assert (out / "success.csv").is_file() and (out / "success.png").stat().st_size > 0
     # A rerun finds both trials done and appends nothing.
-    subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+    _evaluate(out, *args)
     assert len((out / "trials.jsonl").read_text().splitlines()) == 2
 
 
@@ -81,29 +69,9 @@ def test_server_reward_source_through_the_client(tmp_path: Path) -> None:
     server = start_server(model, tmp_path / "server")
     try:
         out = tmp_path / "eval"
-        cmd = [
-            sys.executable,
-            "-m",
-            "adapt2reward_sim.metaworld.evaluate",
-            "--source",
-            "server",
-            "--addr",
-            server.address,
-            "--tasks",
-            "push_cup_left_to_right",
-            "--variants",
-            "test1",
-            "--seeds",
-            "0",
-            "--trials",
-            "1",
-            "--candidates",
-            "8",
-            "--out",
-            str(out),
-        ]
-        cwd = Path(__file__).resolve().parents[1]
-        subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+        args = ("--source", "server", "--addr", server.address, "--tasks")
+        args += ("push_cup_left_to_right", "--variants", "test1", "--seeds", "0")
+        _evaluate(out, *args, "--trials", "1", "--candidates", "8")
         rec = json.loads((out / "trials.jsonl").read_text().splitlines()[0])
         assert rec["model_id"] == "a2r-tiny-untrained-seed2"
         assert rec["source"] == "server"
