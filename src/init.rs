@@ -16,7 +16,6 @@ use crate::manifest::{FileRef, Manifest, ModelFiles, FORMAT};
 use crate::model::frame_encoder::FrameEncoder;
 use crate::model::text_encoder::TextEncoder;
 use crate::model::Adapter;
-use crate::weights::sha256_file;
 
 /// A backend that makes up every tensor asked for, deterministically from (seed, name), and
 /// records it, so that building a module with it yields that module's full weight set.
@@ -158,17 +157,11 @@ fn random_weights(
 
 /// Writes tensors to a safetensors file.
 pub fn save_safetensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<()> {
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-    }
-    let map: std::collections::HashMap<String, Tensor> = tensors
+    let map = tensors
         .iter()
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
-    candle_core::safetensors::save(&map, path).map_err(|e| Error::Safetensors {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })
+    crate::weights::save_tensors(&map, path)
 }
 
 /// The seeded adapter of an untrained model: temporal encoder, heads, temperature, prompts.
@@ -268,13 +261,6 @@ pub enum BackboneSource {
     Tiny,
 }
 
-fn file_ref(dir: &Path, name: &str) -> Result<FileRef> {
-    Ok(FileRef {
-        file: name.to_string(),
-        sha256: sha256_file(&dir.join(name))?,
-    })
-}
-
 /// Writes a model directory with a seeded (untrained) adapter.
 pub fn init_model(
     out: &Path,
@@ -312,9 +298,9 @@ pub fn init_model(
             std::fs::write(&tok_path, text).map_err(|e| Error::io(&tok_path, e))?;
             (
                 config,
-                file_ref(out, "frame_encoder.safetensors")?,
-                file_ref(out, "text_encoder.safetensors")?,
-                file_ref(out, "tokenizer.json")?,
+                FileRef::of(&out.join("frame_encoder.safetensors"))?,
+                FileRef::of(&out.join("text_encoder.safetensors"))?,
+                FileRef::of(&out.join("tokenizer.json"))?,
                 "tiny",
             )
         }
@@ -333,7 +319,7 @@ pub fn init_model(
             frame_encoder,
             text_encoder,
             tokenizer,
-            adapter: file_ref(out, "adapter.safetensors")?,
+            adapter: FileRef::of(&out.join("adapter.safetensors"))?,
         },
         failure_prompt_tasks: failure_tasks.to_vec(),
         provenance: serde_json::json!({"adapter": "seeded initialisation", "seed": seed}),

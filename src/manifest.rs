@@ -27,6 +27,19 @@ pub struct FileRef {
     pub sha256: String,
 }
 
+impl FileRef {
+    /// A reference to `path` by its file name and sha256.
+    pub fn of(path: &Path) -> Result<Self> {
+        Ok(Self {
+            file: path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            sha256: crate::weights::sha256_file(path)?,
+        })
+    }
+}
+
 /// The files of a model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelFiles {

@@ -1,7 +1,7 @@
 //! Checked loading of safetensors weights: every key the model asks for must exist with the
 //! right shape and dtype, every key in the file must be used, and any mismatch is an error that
 //! names the file and the key. Also file hashing.
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -42,6 +42,27 @@ pub fn verify_sha256(path: &Path, expected: &str) -> Result<()> {
     Ok(())
 }
 
+/// All tensors of a safetensors file, on the CPU.
+pub fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| Error::Safetensors {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
+}
+
+/// Writes tensors to a safetensors file atomically (temporary file, then rename).
+pub fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    if let Some(p) = path.parent() {
+        std::fs::create_dir_all(p).map_err(|e| Error::io(p, e))?;
+    }
+    let tmp = path.with_extension("part");
+    candle_core::safetensors::save(tensors, &tmp).map_err(|e| Error::Safetensors {
+        path: tmp.clone(),
+        message: e.to_string(),
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
 struct CheckedBackend {
     path: PathBuf,
     st: MmapedSafetensors,
@@ -62,7 +83,10 @@ impl CheckedBackend {
     }
 }
 
-impl SimpleBackend for CheckedBackend {
+/// The backend handed to `VarBuilder`: shares the usage record with `CheckedWeights`.
+struct Shared(Arc<CheckedBackend>);
+
+impl SimpleBackend for Shared {
     fn get(
         &self,
         s: Shape,
@@ -73,8 +97,8 @@ impl SimpleBackend for CheckedBackend {
     ) -> candle_core::Result<Tensor> {
         let t = self.get_unchecked(name, dtype, dev)?;
         if t.dims() != s.dims() {
-            return Err(self.fail(Error::ShapeMismatch {
-                path: self.path.clone(),
+            return Err(self.0.fail(Error::ShapeMismatch {
+                path: self.0.path.clone(),
                 key: name.to_string(),
                 expected: s.dims().to_vec(),
                 found: t.dims().to_vec(),
@@ -84,56 +108,34 @@ impl SimpleBackend for CheckedBackend {
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        if !self.keys.contains(name) {
-            return Err(self.fail(Error::MissingKey {
-                path: self.path.clone(),
+        if !self.0.keys.contains(name) {
+            return Err(self.0.fail(Error::MissingKey {
+                path: self.0.path.clone(),
                 key: name.to_string(),
             }));
         }
-        let view = self.st.get(name)?;
+        let view = self.0.st.get(name)?;
         if view.dtype() != safetensors::Dtype::F32 {
-            return Err(self.fail(Error::DtypeMismatch {
-                path: self.path.clone(),
+            return Err(self.0.fail(Error::DtypeMismatch {
+                path: self.0.path.clone(),
                 key: name.to_string(),
                 found: format!("{:?}", view.dtype()),
             }));
         }
-        if let Ok(mut used) = self.used.lock() {
+        if let Ok(mut used) = self.0.used.lock() {
             used.insert(name.to_string());
         }
-        self.st.load(name, dev)?.to_dtype(dtype)
+        self.0.st.load(name, dev)?.to_dtype(dtype)
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.keys.contains(name)
+        self.0.keys.contains(name)
     }
 }
 
 /// A safetensors file opened for checked loading.
 pub struct CheckedWeights {
     backend: Arc<CheckedBackend>,
-}
-
-/// Shared handle so the `VarBuilder` and `CheckedWeights` see the same usage record.
-struct Shared(Arc<CheckedBackend>);
-
-impl SimpleBackend for Shared {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        h: candle_nn::Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        self.0.get(s, name, h, dtype, dev)
-    }
-    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.0.get_unchecked(name, dtype, dev)
-    }
-    fn contains_tensor(&self, name: &str) -> bool {
-        self.0.contains_tensor(name)
-    }
 }
 
 impl CheckedWeights {

@@ -139,7 +139,6 @@ impl RewardSvc {
             .submit(Job {
                 instruction: req.instruction.clone(),
                 images,
-                frames: r.frames,
                 enqueued: Instant::now(),
                 reply: tx,
             })

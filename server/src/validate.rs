@@ -20,7 +20,8 @@ pub struct SampledTrajectory<'a> {
     pub frames: Vec<FrameRef<'a>>,
 }
 
-fn frame_count(t: &Trajectory) -> usize {
+/// Frames in a trajectory (packed or listed).
+pub fn trajectory_len(t: &Trajectory) -> usize {
     match &t.packed {
         Some(p) => p.frames as usize,
         None => t.frames.len(),
@@ -52,7 +53,7 @@ fn check_trajectory(t: &Trajectory, limits: &RequestLimits) -> Result<usize, Str
     if t.packed.is_some() && !t.frames.is_empty() {
         return Err("has both `frames` and `packed`; send one".into());
     }
-    let n = frame_count(t);
+    let n = trajectory_len(t);
     if n == 0 {
         return Err("has no frames".into());
     }
@@ -140,9 +141,4 @@ pub fn validate<'a>(
 /// Sampled frame index `k` of each trajectory, for error messages.
 pub fn sampled_index(n: usize, t: usize, k: usize) -> usize {
     segment_middle_indices(n, t).get(k).copied().unwrap_or(0)
-}
-
-/// Frames in a trajectory (packed or listed).
-pub fn trajectory_len(t: &Trajectory) -> usize {
-    frame_count(t)
 }

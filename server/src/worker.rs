@@ -15,7 +15,6 @@ pub struct Job {
     pub instruction: String,
     /// [N·T, 3, H, W] values.
     pub images: Vec<f32>,
-    pub frames: usize,
     pub enqueued: Instant,
     pub reply: oneshot::Sender<Result<JobOutput, String>>,
 }
@@ -140,9 +139,9 @@ fn worker(
             continue;
         }
         let queue_time = job.enqueued.elapsed();
-        tracing::info!(frames = n_frames_of(&job, &cfg), "job started");
-        let start = Instant::now();
         let n_frames = job.images.len() / (3 * cfg.image_height * cfg.image_width);
+        tracing::info!(frames = n_frames, "job started");
+        let start = Instant::now();
         let result = Tensor::from_vec(
             job.images,
             (n_frames, 3, cfg.image_height, cfg.image_width),
@@ -155,7 +154,6 @@ fn worker(
                 .model
                 .score_cancellable(&job.instruction, &images, &|| reply.is_closed())
         });
-        debug_assert!(job.frames == cfg.frames);
         let out = match result {
             Ok(scores) => Ok(JobOutput {
                 scores,
@@ -172,8 +170,4 @@ fn worker(
         };
         let _ = job.reply.send(out);
     }
-}
-
-fn n_frames_of(job: &Job, cfg: &adapt2reward::ModelConfig) -> usize {
-    job.images.len() / (3 * cfg.image_height * cfg.image_width).max(1)
 }

@@ -30,7 +30,7 @@ use crate::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
 use crate::model::{normalize_instruction, Adapter, RewardModel};
 use crate::preprocess::Preprocessor;
 use crate::sampling::{segment_middle_indices, segment_random_indices};
-use crate::weights::{sha256_file, verify_sha256, CheckedWeights};
+use crate::weights::{load_tensors, save_tensors, verify_sha256, CheckedWeights};
 
 /// Human videos in the SSv2 layout.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -211,25 +211,6 @@ fn varmap_from(tensors: HashMap<String, Tensor>) -> Result<candle_nn::VarMap> {
     Ok(vm)
 }
 
-fn load_tensors(path: &Path) -> Result<HashMap<String, Tensor>> {
-    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| Error::Safetensors {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })
-}
-
-fn save_tensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
-    if let Some(p) = path.parent() {
-        std::fs::create_dir_all(p).map_err(|e| Error::io(p, e))?;
-    }
-    let tmp = path.with_extension("part");
-    candle_core::safetensors::save(tensors, &tmp).map_err(|e| Error::Safetensors {
-        path: tmp.clone(),
-        message: e.to_string(),
-    })?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
-
 fn vars_of(vm: &candle_nn::VarMap) -> Result<Vec<(String, Var)>> {
     let data = vm
         .data()
@@ -254,14 +235,13 @@ impl Run {
             Some(h) => Some(Ssv2Dataset::open(&h.root, &h.labels, h.text)?),
             None => None,
         };
-        let selected = cfg.robot_split.apply(robot.records());
         let mut videos = Vec::new();
-        for r in &selected {
-            let idx = robot
-                .records()
-                .iter()
-                .position(|x| x.id == r.id)
-                .ok_or_else(|| Error::InvalidInput(format!("episode {} vanished", r.id)))?;
+        let selected = robot
+            .records()
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| cfg.robot_split.matches(r));
+        for (idx, r) in selected {
             videos.push(Video {
                 key: format!("robot/{}", r.id),
                 task: normalize_instruction(&r.instruction),
@@ -889,38 +869,28 @@ impl Run {
         std::fs::create_dir_all(&out).map_err(|e| Error::io(&out, e))?;
         let adapter = out.join("adapter.safetensors");
         self.adapter_vars.save(&adapter)?;
-        let file_ref = |p: &Path| -> Result<FileRef> {
-            Ok(FileRef {
-                file: p
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default(),
-                sha256: sha256_file(p)?,
-            })
-        };
         let frame_encoder = match &self.frame_vars {
             Some(vm) => {
                 let p = out.join("frame_encoder.safetensors");
                 vm.save(&p)?;
-                file_ref(&p)?
+                FileRef::of(&p)?
             }
             None => self.base.files.frame_encoder.clone(),
         };
-        // Backbone files not in the run's model directory: copy their names; the server finds
-        // them in the backbone directory by name and checks them by hash.
-        let mut tokenizer = self.base.files.tokenizer.clone();
-        let mut text_encoder = self.base.files.text_encoder.clone();
-        for f in [&mut tokenizer, &mut text_encoder] {
+        let (tokenizer, text_encoder) = (
+            self.base.files.tokenizer.clone(),
+            self.base.files.text_encoder.clone(),
+        );
+        // Backbone files the base model directory holds itself (tiny test models) are copied;
+        // the others are found by the server in the backbone directory, checked by hash.
+        let mut shared = vec![&tokenizer, &text_encoder];
+        if self.frame_vars.is_none() {
+            shared.push(&frame_encoder);
+        }
+        for f in shared {
             let src = self.cfg.base_model.join(&f.file);
             if src.is_file() {
                 std::fs::copy(&src, out.join(&f.file)).map_err(|e| Error::io(&src, e))?;
-            }
-        }
-        if self.frame_vars.is_none() {
-            let src = self.cfg.base_model.join(&frame_encoder.file);
-            if src.is_file() {
-                std::fs::copy(&src, out.join(&frame_encoder.file))
-                    .map_err(|e| Error::io(&src, e))?;
             }
         }
         let manifest = Manifest {
@@ -936,7 +906,7 @@ impl Run {
                 frame_encoder,
                 text_encoder,
                 tokenizer,
-                adapter: file_ref(&adapter)?,
+                adapter: FileRef::of(&adapter)?,
             },
             failure_prompt_tasks: self.tasks.clone(),
             provenance: serde_json::json!({

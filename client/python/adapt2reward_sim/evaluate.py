@@ -10,7 +10,7 @@ import csv
 import json
 from collections import defaultdict
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -80,7 +80,7 @@ def run_trials(
     pending = [t for t in todo if t.key not in done]
     for i, t in enumerate(pending):
         env = make_env(t.task, t.variant, t.seed, t.trial)
-        trial_cfg = PlanConfig(**{**asdict(cfg), "seed": cfg.seed * 1_000_003 + hash_trial(t)})
+        trial_cfg = replace(cfg, seed=cfg.seed * 1_000_003 + hash_trial(t))
         res = plan_and_execute(env, instruction_of(t.task), reward, trial_cfg)
         r = TrialResult(
             t.task, t.variant, t.seed, t.trial, source, model_id, res.success, res.best_reward

@@ -95,18 +95,30 @@ enum Cmd {
     },
 }
 
+/// The real backbones in `dir` as a model source, at an optional image size.
+fn backbone_source(
+    dir: &std::path::Path,
+    image_width: Option<usize>,
+    image_height: Option<usize>,
+) -> anyhow::Result<BackboneSource> {
+    let files =
+        BackboneFiles::read(dir).with_context(|| "run `a2r fetch-backbones` first".to_string())?;
+    let mut config = files.model_config(dir)?;
+    config.image_width = image_width.unwrap_or(config.image_width);
+    config.image_height = image_height.unwrap_or(config.image_height);
+    Ok(BackboneSource::Files {
+        frame_encoder: files.frame_encoder,
+        text_encoder: files.text_encoder,
+        tokenizer: files.tokenizer,
+        config: Box::new(config),
+    })
+}
+
 fn write_default_model(backbones: &std::path::Path, out: &std::path::Path) -> anyhow::Result<()> {
-    let files = BackboneFiles::read(backbones)?;
-    let config = files.model_config(backbones)?;
     let tasks: Vec<String> = PAPER_TASKS.iter().map(|s| s.to_string()).collect();
     init_model(
         out,
-        BackboneSource::Files {
-            frame_encoder: files.frame_encoder,
-            text_encoder: files.text_encoder,
-            tokenizer: files.tokenizer,
-            config: Box::new(config),
-        },
+        backbone_source(backbones, None, None)?,
         &tasks,
         0,
         None,
@@ -173,21 +185,7 @@ fn main() -> anyhow::Result<()> {
                 BackboneSource::Tiny
             } else {
                 let dir = backbones.unwrap_or_else(paths::backbones_dir);
-                let files = BackboneFiles::read(&dir)
-                    .with_context(|| "run `a2r fetch-backbones` first".to_string())?;
-                let mut config = files.model_config(&dir)?;
-                if let Some(w) = image_width {
-                    config.image_width = w;
-                }
-                if let Some(h) = image_height {
-                    config.image_height = h;
-                }
-                BackboneSource::Files {
-                    frame_encoder: files.frame_encoder,
-                    text_encoder: files.text_encoder,
-                    tokenizer: files.tokenizer,
-                    config: Box::new(config),
-                }
+                backbone_source(&dir, image_width, image_height)?
             };
             let tasks = if !failure_tasks.is_empty() {
                 failure_tasks
