@@ -168,6 +168,7 @@ fn auc(model: &Path, data: &Path) -> f64 {
         backbones: vec![],
         data: data.to_path_buf(),
         split: SplitSpec::all(),
+        cache_dir: None,
     })
     .expect("evaluate")
     .mean_auc
@@ -354,4 +355,104 @@ fn frozen_encoder_caches_frame_features() {
         let scores = c.score(TASKS[0], &[v]).await.expect("score");
         assert_eq!(scores[0].failure_similarities.len(), 3);
     });
+}
+
+/// Files in the only subdirectory of `dir` and the first dimension of one of its tensors.
+fn cache_listing(dir: &Path, prefix: &str) -> (usize, usize) {
+    let sub = std::fs::read_dir(dir)
+        .expect("cache")
+        .map(|e| e.expect("entry").path())
+        .find(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(prefix))
+        })
+        .expect("cache subdirectory");
+    let files: Vec<PathBuf> = std::fs::read_dir(&sub)
+        .expect("dir")
+        .map(|e| e.expect("entry").path())
+        .collect();
+    let t = adapt2reward::weights::load_tensors(&files[0]).expect("tokens")["tokens"]
+        .dim(0)
+        .expect("dim");
+    (files.len(), t)
+}
+
+#[test]
+fn ablation_switches_and_shared_caches() {
+    use adapt2reward::train::trainer::LossWeights;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let base = t.join("base");
+    init_model(&base, BackboneSource::Tiny, &[], 4, None).expect("tiny model");
+    let robot = write_robot(&t.join("robot"), 8, 3);
+    let human_root = t.join("human");
+    let labels = write_human(&human_root, 2);
+    let shared = t.join("shared-cache");
+    let prompt_tasks = |dir: &Path| -> usize {
+        let m: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("model.json")).expect("manifest"),
+        )
+        .expect("json");
+        m["failure_prompt_tasks"].as_array().expect("array").len()
+    };
+
+    // The BCE ablation: no prompt pools, BCE on, fVLC off; middle frames only, shared cache.
+    let mut cfg = config(t, &base, &robot, &human_root, &labels, "bce");
+    cfg.train_frame_blocks = 0;
+    cfg.epochs = 1;
+    cfg.steps_per_epoch = Some(3);
+    cfg.temporal_jitter = false;
+    cfg.cache_dir = Some(shared.clone());
+    cfg.failure_prompts = false;
+    cfg.losses = LossWeights {
+        cdc: 1.0,
+        vlc: 1.0,
+        fvlc: 0.0,
+        bce: 1.0,
+    };
+    let mut logs = Vec::new();
+    let s = train(cfg.clone(), false, None, |log, _| logs.push(log.clone())).expect("train");
+    assert!(logs.iter().any(|l| l.bce > 0.0), "BCE is trained");
+    assert!(
+        logs.iter().all(|l| l.fvlc == 0.0),
+        "no fVLC without prompts"
+    );
+    assert_eq!(prompt_tasks(&s.model_dir), 0, "no failure-prompt pools");
+    assert!(!cfg.out.join("cache").exists(), "the shared cache is used");
+    let (files, frames) = cache_listing(&shared, "frame-tokens-");
+    assert_eq!(files, 16 + 4, "one file per video");
+    assert_eq!(frames, 4, "only the T segment-middle frames are cached");
+
+    // No failure data: failures never enter the batches; the shared cache gains nothing.
+    let mut cfg2 = config(t, &base, &robot, &human_root, &labels, "nofail");
+    cfg2.train_frame_blocks = 0;
+    cfg2.epochs = 1;
+    cfg2.steps_per_epoch = Some(3);
+    cfg2.temporal_jitter = false;
+    cfg2.cache_dir = Some(shared.clone());
+    cfg2.failure_data = false;
+    let mut logs2 = Vec::new();
+    let s2 = train(cfg2, false, None, |log, _| logs2.push(log.clone())).expect("train");
+    assert!(logs2.iter().all(|l| l.fvlc == 0.0 && l.videos <= 8 + 4));
+    assert_eq!(prompt_tasks(&s2.model_dir), 0, "no failures, no pools");
+    assert_eq!(cache_listing(&shared, "frame-tokens-").0, 16 + 4);
+
+    // The evaluation cache gives the same report as computing the features afresh.
+    let eval = |cache: Option<PathBuf>| {
+        evaluate(&EvalConfig {
+            model_dir: s.model_dir.clone(),
+            backbones: vec![],
+            data: robot.clone(),
+            split: SplitSpec::all(),
+            cache_dir: cache,
+        })
+        .expect("evaluate")
+    };
+    let fresh = eval(None);
+    let first = eval(Some(shared.clone()));
+    let cached = eval(Some(shared.clone()));
+    assert_eq!(cache_listing(&shared, "eval-tokens-"), (16, 4));
+    assert_eq!(fresh.groups, first.groups);
+    assert_eq!(first.groups, cached.groups);
 }

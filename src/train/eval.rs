@@ -15,6 +15,7 @@ use crate::manifest::load_model;
 use crate::model::normalize_instruction;
 use crate::preprocess::{FrameRef, Preprocessor};
 use crate::sampling::segment_middle_indices;
+use crate::weights::{load_tensors, save_tensors};
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -23,6 +24,9 @@ pub struct EvalConfig {
     pub backbones: Vec<PathBuf>,
     pub data: PathBuf,
     pub split: SplitSpec,
+    /// Cache of the sampled frames' tokens (keyed by frame-encoder hash, image size and T).
+    #[serde(default)]
+    pub cache_dir: Option<PathBuf>,
 }
 
 /// One (task, variant) group.
@@ -98,31 +102,69 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     let model = &mut loaded.model;
     let t = model.config.frames;
     let pre = Preprocessor::new(model.config.image_width, model.config.image_height);
+    let cache = cfg.cache_dir.as_ref().map(|d| {
+        d.join(format!(
+            "eval-tokens-{}-{}x{}-t{t}",
+            &loaded.manifest.files.frame_encoder.sha256[..12],
+            pre.width,
+            pre.height
+        ))
+    });
     // Video features, in chunks.
     let mut feats = Vec::with_capacity(records.len());
     for chunk in records.chunks(16) {
-        let mut data_f = vec![0f32; chunk.len() * t * pre.frame_len()];
+        let mut tokens = Vec::with_capacity(chunk.len());
+        let mut todo = Vec::new();
         for (i, r) in chunk.iter().enumerate() {
-            let frames = data.load_frames(r)?;
-            for (k, idx) in segment_middle_indices(frames.t, t).into_iter().enumerate() {
-                let off = (i * t + k) * pre.frame_len();
-                pre.frame_into(
-                    FrameRef::Raw {
-                        width: frames.w as u32,
-                        height: frames.h as u32,
-                        rgb: frames.frame(idx),
-                    },
-                    &mut data_f[off..off + pre.frame_len()],
-                )?;
+            let cached = cache
+                .as_ref()
+                .map(|d| d.join(format!("{}.safetensors", r.id.replace('/', "__"))))
+                .filter(|p| p.is_file())
+                .and_then(|p| load_tensors(&p).ok())
+                .and_then(|mut m| m.remove("tokens"));
+            if cached.is_none() {
+                todo.push(i);
+            }
+            tokens.push(cached);
+        }
+        if !todo.is_empty() {
+            let mut data_f = vec![0f32; todo.len() * t * pre.frame_len()];
+            for (j, &i) in todo.iter().enumerate() {
+                let frames = data.load_frames(&chunk[i])?;
+                for (k, idx) in segment_middle_indices(frames.t, t).into_iter().enumerate() {
+                    let off = (j * t + k) * pre.frame_len();
+                    pre.frame_into(
+                        FrameRef::Raw {
+                            width: frames.w as u32,
+                            height: frames.h as u32,
+                            rgb: frames.frame(idx),
+                        },
+                        &mut data_f[off..off + pre.frame_len()],
+                    )?;
+                }
+            }
+            let images = Tensor::from_vec(
+                data_f,
+                (todo.len() * t, 3, pre.height as usize, pre.width as usize),
+                &device,
+            )?;
+            let computed = model.frame_tokens(&images)?;
+            for (j, &i) in todo.iter().enumerate() {
+                let tk = computed.narrow(0, j * t, t)?;
+                if let Some(d) = &cache {
+                    std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+                    let mut m = std::collections::HashMap::new();
+                    m.insert("tokens".to_string(), tk.clone());
+                    save_tensors(
+                        &m,
+                        &d.join(format!("{}.safetensors", chunk[i].id.replace('/', "__"))),
+                    )?;
+                }
+                tokens[i] = Some(tk);
             }
         }
-        let images = Tensor::from_vec(
-            data_f,
-            (chunk.len() * t, 3, pre.height as usize, pre.width as usize),
-            &device,
-        )?;
-        let tokens = model.frame_tokens(&images)?;
-        feats.push(model.video_features(&tokens)?);
+        let tokens: Vec<Tensor> = tokens.into_iter().flatten().collect();
+        feats.push(model.video_features(&Tensor::cat(&tokens, 0)?)?);
     }
     let video = Tensor::cat(&feats, 0)?;
     let mut tasks: Vec<String> = records

@@ -91,6 +91,17 @@ pub struct TrainConfig {
     pub warmup_ratio: f64,
     /// Last N frame-encoder blocks to train (0: frozen, features cached on disk).
     pub train_frame_blocks: usize,
+    /// Where the frozen encoder's frame tokens are cached (default: `out/cache`). Runs on the
+    /// same data, backbone and image size can share one.
+    pub cache_dir: Option<PathBuf>,
+    /// Sample one random frame per segment (true) or always the segment middles, the frames
+    /// inference uses (false; the frozen-encoder cache then holds only those T frames).
+    pub temporal_jitter: bool,
+    /// Train on the robot failures at all (false: the "no failure data" ablation drops them).
+    pub failure_data: bool,
+    /// Learn failure prompts for the tasks with failures (false: no pools, as in the BCE
+    /// ablation).
+    pub failure_prompts: bool,
     pub losses: LossWeights,
     pub augment: AugmentConfig,
     pub cluster_iters: usize,
@@ -120,6 +131,10 @@ impl Default for TrainConfig {
             beta2: 0.999,
             warmup_ratio: 0.1,
             train_frame_blocks: 0,
+            cache_dir: None,
+            temporal_jitter: true,
+            failure_data: true,
+            failure_prompts: true,
             losses: LossWeights::default(),
             augment: AugmentConfig::default(),
             cluster_iters: 50,
@@ -240,7 +255,7 @@ impl Run {
             .records()
             .iter()
             .enumerate()
-            .filter(|(_, r)| cfg.robot_split.matches(r));
+            .filter(|(_, r)| cfg.robot_split.matches(r) && (cfg.failure_data || r.success));
         for (idx, r) in selected {
             videos.push(Video {
                 key: format!("robot/{}", r.id),
@@ -264,7 +279,7 @@ impl Run {
         // Pools for the robot tasks that have failures; labels for every task text.
         let mut tasks: Vec<String> = videos
             .iter()
-            .filter(|v| !v.human && !v.success)
+            .filter(|v| cfg.failure_prompts && !v.human && !v.success)
             .map(|v| v.task.clone())
             .collect();
         tasks.sort();
@@ -383,12 +398,21 @@ impl Run {
             let ids = model.tokenizer.encode(t)?;
             pooled_text.insert(t.clone(), model.sentence_feature(&ids, None)?.detach());
         }
+        let cache_root = cfg
+            .cache_dir
+            .clone()
+            .unwrap_or_else(|| cfg.out.join("cache"));
         let cache_dir = (train_blocks == 0).then(|| {
-            cfg.out.join("cache").join(format!(
-                "frame-tokens-{}-{}x{}",
+            cache_root.join(format!(
+                "frame-tokens-{}-{}x{}{}",
                 &base.files.frame_encoder.sha256[..12],
                 mcfg.image_width,
-                mcfg.image_height
+                mcfg.image_height,
+                if cfg.temporal_jitter {
+                    String::new()
+                } else {
+                    format!("-mid{}", mcfg.frames)
+                }
             ))
         });
         let pre = Preprocessor::new(mcfg.image_width, mcfg.image_height);
@@ -434,7 +458,12 @@ impl Run {
             }
         }
         let frames = self.load_frames(v)?;
-        let images = self.preprocess(&frames, &(0..frames.t).collect::<Vec<_>>(), None)?;
+        let idx = if self.cfg.temporal_jitter {
+            (0..frames.t).collect::<Vec<_>>()
+        } else {
+            segment_middle_indices(frames.t, self.model.config.frames)
+        };
+        let images = self.preprocess(&frames, &idx, None)?;
         let tokens = self.model.frame_tokens(&images)?.detach();
         let mut m = HashMap::new();
         m.insert("tokens".to_string(), tokens.clone());
@@ -472,6 +501,9 @@ impl Run {
         let t = self.model.config.frames;
         if let Some(dir) = &self.cache_dir {
             let all = self.cached_tokens(v, dir)?;
+            if !self.cfg.temporal_jitter {
+                return Ok(all);
+            }
             let n = all.dim(0)?;
             let idx = match rng {
                 Some(r) => segment_random_indices(n, t, r),
@@ -483,7 +515,11 @@ impl Run {
         let frames = self.load_frames(v)?;
         let (idx, aug) = match rng {
             Some(r) => {
-                let idx = segment_random_indices(frames.t, t, r);
+                let idx = if self.cfg.temporal_jitter {
+                    segment_random_indices(frames.t, t, r)
+                } else {
+                    segment_middle_indices(frames.t, t)
+                };
                 (idx, Some(AugmentDraw::sample(&self.cfg.augment, r)))
             }
             None => (segment_middle_indices(frames.t, t), None),
@@ -597,8 +633,8 @@ impl Run {
         out
     }
 
-    /// The weighted loss of one sampled batch and its parts (cdc, vlc, fvlc, bce).
-    fn batch_loss(&self, rng: &mut rand::rngs::StdRng) -> Result<(Tensor, [Tensor; 4])> {
+    /// The weighted loss of one sampled batch, its parts (cdc, vlc, fvlc, bce) and its size.
+    fn batch_loss(&self, rng: &mut rand::rngs::StdRng) -> Result<(Tensor, [Tensor; 4], usize)> {
         let humans: Vec<&Video> = self.videos.iter().filter(|v| v.human).collect();
         let succ: Vec<&Video> = self
             .videos
@@ -732,7 +768,7 @@ impl Run {
         }
         let total_loss =
             ((((&cdc * w.cdc)? + (&vlc * w.vlc)?)? + (&fvlc * w.fvlc)?)? + (&bce * w.bce)?)?;
-        Ok((total_loss, [cdc, vlc, fvlc, bce]))
+        Ok((total_loss, [cdc, vlc, fvlc, bce], tokens.len()))
     }
 
     fn step(
@@ -743,7 +779,7 @@ impl Run {
         rng: &mut rand::rngs::StdRng,
     ) -> Result<StepLog> {
         let t0 = std::time::Instant::now();
-        let (total_loss, [cdc, vlc, fvlc, bce]) = self.batch_loss(rng)?;
+        let (total_loss, [cdc, vlc, fvlc, bce], n_videos) = self.batch_loss(rng)?;
         let grads = total_loss.backward()?;
         let warmup = (self.cfg.warmup_ratio * total as f64).round() as usize;
         let global_step = epoch * self.steps_per_epoch() + step;
@@ -775,12 +811,7 @@ impl Run {
             bce: scalar(&bce),
             temperature: self.model.temperature().unwrap_or(f64::NAN),
             seconds: t0.elapsed().as_secs_f64(),
-            videos: if self.human.is_some() {
-                self.cfg.batch_human
-            } else {
-                0
-            } + self.cfg.batch_success
-                + self.cfg.batch_failure,
+            videos: n_videos,
         })
     }
 

@@ -41,6 +41,8 @@ class TrialResult:
     model_id: str
     success: bool
     best_reward: float
+    # Fraction of the trial's candidates that succeed (what a random pick gets on average).
+    candidate_success_rate: float = float("nan")
 
 
 def trials(
@@ -83,7 +85,15 @@ def run_trials(
         trial_cfg = replace(cfg, seed=cfg.seed * 1_000_003 + hash_trial(t))
         res = plan_and_execute(env, instruction_of(t.task), reward, trial_cfg)
         r = TrialResult(
-            t.task, t.variant, t.seed, t.trial, source, model_id, res.success, res.best_reward
+            t.task,
+            t.variant,
+            t.seed,
+            t.trial,
+            source,
+            model_id,
+            res.success,
+            res.best_reward,
+            res.candidate_success_rate,
         )
         with results_path.open("a") as f:
             f.write(json.dumps(asdict(r)) + "\n")
@@ -102,8 +112,10 @@ def table(results: list[TrialResult]) -> list[dict[str, object]]:
     per_seed: dict[tuple[str, str, str], dict[int, list[bool]]] = defaultdict(
         lambda: defaultdict(list)
     )
+    floor: dict[tuple[str, str, str], list[float]] = defaultdict(list)
     for r in results:
         per_seed[(r.source, r.task, r.variant)][r.seed].append(r.success)
+        floor[(r.source, r.task, r.variant)].append(r.candidate_success_rate)
     rows: list[dict[str, object]] = []
     for (source, task, variant), seeds in sorted(per_seed.items()):
         rates = [100.0 * float(np.mean(v)) for v in seeds.values()]
@@ -116,6 +128,9 @@ def table(results: list[TrialResult]) -> list[dict[str, object]]:
                 "trials": sum(len(v) for v in seeds.values()),
                 "success_mean": float(np.mean(rates)),
                 "success_std": float(np.std(rates)),
+                "candidates_success": 100.0 * float(np.nanmean(floor[(source, task, variant)]))
+                if not all(np.isnan(floor[(source, task, variant)]))
+                else float("nan"),
             }
         )
     return rows
@@ -128,13 +143,14 @@ def write_tables(rows: list[dict[str, object]], out: Path) -> None:
         w.writeheader()
         w.writerows(rows)
     lines = [
-        "| source | task | variant | seeds | trials | success % (mean ± std) |",
-        "| --- | --- | --- | ---: | ---: | ---: |",
+        "| source | task | variant | seeds | trials | success % (mean ± std) "
+        "| candidates' success % |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         lines.append(
             f"| {r['source']} | {r['task']} | {r['variant']} | {r['seeds']} | {r['trials']} | "
-            f"{r['success_mean']:.1f} ± {r['success_std']:.1f} |"
+            f"{r['success_mean']:.1f} ± {r['success_std']:.1f} | {r['candidates_success']:.1f} |"
         )
     (out / "success.md").write_text("\n".join(lines) + "\n")
     bar_chart(rows, out / "success.png")

@@ -107,6 +107,9 @@ class PlanResult:
     rewards: list[float] = field(default_factory=list)
     oracle_of_best: float = 0.0
     timing: Timing = field(default_factory=Timing)
+    # Fraction of the first round's candidates that succeed: the expected success of picking
+    # one at random, on exactly these candidates (a low-variance random floor).
+    candidate_success_rate: float = 0.0
 
 
 def rollout(
@@ -152,17 +155,21 @@ def plan_and_execute(
     best_reward = -np.inf
     all_rewards: list[float] = []
     timing = Timing()
+    first_round_success = 0.0
     for it in range(cfg.cem_iterations + 1):
         if it == 0:
             cands = rng.uniform(-cfg.action_scale, cfg.action_scale, (cfg.candidates, *shape))
         else:
             cands = rng.normal(mean, std, (cfg.candidates, *shape))
         cands = np.clip(cands, -1.0, 1.0)
-        videos, oracles = [], []
+        videos, oracles, wins = [], [], []
         for a in cands:
-            v, o, _ = rollout(env, state, a, frame_ids, cfg.steps_per_frame, timing)
+            v, o, ok = rollout(env, state, a, frame_ids, cfg.steps_per_frame, timing)
             videos.append(v)
             oracles.append(o)
+            wins.append(ok)
+        if it == 0:
+            first_round_success = float(np.mean(wins))
         t0 = time.perf_counter()
         r = np.asarray(reward(instruction, videos, oracles), dtype=np.float64)
         timing.scoring += time.perf_counter() - t0
@@ -180,4 +187,5 @@ def plan_and_execute(
         rewards=all_rewards,
         oracle_of_best=oracle,
         timing=timing,
+        candidate_success_rate=first_round_success,
     )

@@ -38,6 +38,12 @@ def test_oracle_plan_executes_the_best_candidate_exactly() -> None:
     assert res.best_reward == max(res.rewards)
     assert res.timing.simulation > 0 and res.timing.rendering > 0
     assert len(res.rewards) == 12
+    # The candidates' success rate is the random floor on these candidates: if any succeeds,
+    # the oracle's pick (the highest progress) is checked against it below.
+    assert 0.0 <= res.candidate_success_rate <= 1.0
+    assert res.candidate_success_rate in {k / 12 for k in range(13)}
+    if res.candidate_success_rate == 1.0:
+        assert res.success
     # Planning left the environment in the executed end state; restoring gives the start back.
     env.restore_state(state)
     video, _, _ = rollout(env, state, np.zeros((60, 1, 4)), [7, 22, 37, 52], 1)

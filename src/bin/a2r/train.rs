@@ -45,6 +45,21 @@ pub struct TrainArgs {
     /// Last N frame-encoder blocks to train (0 = frozen, features cached).
     #[arg(long)]
     train_frame_blocks: Option<usize>,
+    /// Always train on the segment-middle frames (no temporal jitter; a smaller cache).
+    #[arg(long)]
+    no_temporal_jitter: bool,
+    /// Train without the robot failures (the "no failure data" ablation).
+    #[arg(long)]
+    no_failure_data: bool,
+    /// No failure prompts (the BCE ablation pairs this with `--loss-weights`).
+    #[arg(long)]
+    no_failure_prompts: bool,
+    /// Loss weights as cdc,vlc,fvlc,bce (e.g. 1,1,0,1 for the BCE ablation).
+    #[arg(long)]
+    loss_weights: Option<String>,
+    /// Frame-token cache shared between runs [default: OUT/cache].
+    #[arg(long)]
+    cache_dir: Option<PathBuf>,
     #[arg(long)]
     seed: Option<u64>,
     #[arg(long)]
@@ -68,6 +83,9 @@ pub struct EvalArgs {
     /// Write report.json and report.md here (default: print JSON).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Cache of the sampled frames' tokens, shared by models with the same frame encoder.
+    #[arg(long)]
+    cache_dir: Option<PathBuf>,
 }
 
 fn split(tasks: Vec<String>, variants: Vec<String>) -> SplitSpec {
@@ -120,6 +138,35 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     if let Some(v) = a.train_frame_blocks {
         cfg.train_frame_blocks = v;
     }
+    if a.no_temporal_jitter {
+        cfg.temporal_jitter = false;
+    }
+    if a.no_failure_data {
+        cfg.failure_data = false;
+    }
+    if a.no_failure_prompts {
+        cfg.failure_prompts = false;
+    }
+    if let Some(w) = &a.loss_weights {
+        let v: Vec<f64> = w
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("--loss-weights {w:?}: expected four numbers"))?;
+        anyhow::ensure!(
+            v.len() == 4,
+            "--loss-weights {w:?}: expected cdc,vlc,fvlc,bce"
+        );
+        cfg.losses = adapt2reward::train::trainer::LossWeights {
+            cdc: v[0],
+            vlc: v[1],
+            fvlc: v[2],
+            bce: v[3],
+        };
+    }
+    if a.cache_dir.is_some() {
+        cfg.cache_dir = a.cache_dir;
+    }
     if let Some(v) = a.seed {
         cfg.seed = v;
     }
@@ -156,6 +203,7 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         backbones: vec![adapt2reward::paths::backbones_dir()],
         data: a.data,
         split: split(a.tasks, a.variants),
+        cache_dir: a.cache_dir,
     };
     let report = evaluate(&cfg)?;
     match a.out {
