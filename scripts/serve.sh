@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Set up and serve the default model: build, fetch the pinned backbones (idempotent), write the
-# default model directory, run the server. Extra arguments go to a2r-server.
+# Set up and serve the default model: build, fetch the pinned backbones (idempotent), serve the
+# committed trained model (models/adapt2reward-metaworld: manifest + adapter, backbones found in
+# $A2R_HOME/backbones by hash). A2R_MODEL_DIR serves another model directory instead. Extra
+# arguments go to a2r-server.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -p adapt2reward -p a2r-server -p a2r-client --bins
 ./target/release/a2r fetch-backbones --default-model ${A2R_PIP:+--pip "$A2R_PIP"}
-exec ./target/release/a2r-server "$@"
+exec ./target/release/a2r-server --model-dir "${A2R_MODEL_DIR:-models/adapt2reward-metaworld}" "$@"

@@ -17,7 +17,7 @@ use adapt2reward::model::layers::l2_normalize;
 use adapt2reward::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
 use adapt2reward::weights::CheckedWeights;
 use candle_core::{Device, Tensor};
-use common::{moving_square, real_model_dir, ServerProc};
+use common::{committed_model_dir, moving_square, ServerProc};
 use tonic_health::pb::health_check_response::ServingStatus;
 
 fn backbones() -> (PathBuf, BackboneFiles) {
@@ -253,7 +253,7 @@ async fn next_status(
 
 #[test]
 fn default_model_serves_health_scores_cancels_and_drains() {
-    let model = real_model_dir();
+    let model = committed_model_dir();
     let mut server = ServerProc::start(&model, &[]);
     rt().block_on(async {
         // Health: NOT_SERVING while loading, then SERVING.
@@ -261,13 +261,13 @@ fn default_model_serves_health_scores_cancels_and_drains() {
         assert_eq!(next_status(&mut w).await, ServingStatus::NotServing);
         assert_eq!(next_status(&mut w).await, ServingStatus::Serving);
         assert!(
-            server.log_text().contains("UNTRAINED"),
-            "untrained warning logged"
+            !server.log_text().contains("UNTRAINED"),
+            "no untrained warning for the trained model"
         );
 
         let mut c = RewardClient::connect_lazy(&server.addr).expect("client");
         let info = c.info().await.expect("info");
-        assert!(!info.adapter_trained);
+        assert!(info.adapter_trained);
         assert_eq!(
             (
                 info.image_width,

@@ -424,6 +424,42 @@ fn ablation_switches_and_shared_caches() {
     assert_eq!(files, 16 + 4, "one file per video");
     assert_eq!(frames, 4, "only the T segment-middle frames are cached");
 
+    // Cached augmentations: copies are drawn once per (video, copy) and stored beside the clean
+    // tokens; they differ from them; a second run finds them (no new files).
+    let mut cfg_aug = cfg.clone();
+    cfg_aug.out = t.join("aug");
+    cfg_aug.cached_augmentations = 2;
+    cfg_aug.steps_per_epoch = Some(6);
+    train(cfg_aug.clone(), false, None, |_, _| {}).expect("train with cached augmentations");
+    let sub = std::fs::read_dir(&shared)
+        .expect("cache")
+        .map(|e| e.expect("entry").path())
+        .find(|p| p.to_string_lossy().contains("frame-tokens-"))
+        .expect("dir");
+    let names: Vec<String> = std::fs::read_dir(&sub)
+        .expect("dir")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    let aug: Vec<&String> = names.iter().filter(|n| n.contains(".aug")).collect();
+    assert!(!aug.is_empty(), "augmented copies cached");
+    let clean_name = format!("{}.safetensors", aug[0].split(".aug").next().expect("stem"));
+    let load = |n: &str| {
+        adapt2reward::weights::load_tensors(&sub.join(n)).expect("tokens")["tokens"]
+            .flatten_all()
+            .expect("flat")
+            .to_vec1::<f32>()
+            .expect("vec")
+    };
+    assert_ne!(load(aug[0]), load(&clean_name), "a copy is augmented");
+    let before = names.len();
+    cfg_aug.out = t.join("aug2");
+    train(cfg_aug, false, None, |_, _| {}).expect("second run");
+    assert_eq!(
+        std::fs::read_dir(&sub).expect("dir").count(),
+        before,
+        "copies reused"
+    );
+
     // No failure data: failures never enter the batches; the shared cache gains nothing.
     let mut cfg2 = config(t, &base, &robot, &human_root, &labels, "nofail");
     cfg2.train_frame_blocks = 0;
@@ -436,7 +472,7 @@ fn ablation_switches_and_shared_caches() {
     let s2 = train(cfg2, false, None, |log, _| logs2.push(log.clone())).expect("train");
     assert!(logs2.iter().all(|l| l.fvlc == 0.0 && l.videos <= 8 + 4));
     assert_eq!(prompt_tasks(&s2.model_dir), 0, "no failures, no pools");
-    assert_eq!(cache_listing(&shared, "frame-tokens-").0, 16 + 4);
+    assert_eq!(cache_listing(&shared, "frame-tokens-").0, before, "no new cache files");
 
     // The evaluation cache gives the same report as computing the features afresh.
     let eval = |cache: Option<PathBuf>| {

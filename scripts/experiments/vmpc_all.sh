@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 5's closed-loop evaluation: MetaWorld visual MPC (random shooting, G candidates of 60
+# Issue 5 closed-loop evaluation: MetaWorld visual MPC (random shooting, G candidates of 60
 # actions, 4 frames each scored, the best executed) on the 4 target tasks, for every trained model
 # (each served by its own a2r-server) and the random and oracle rows. Environment-generalisation
 # models run in test1-test3, task-generalisation models in train; random/oracle in all four.
@@ -7,6 +7,8 @@
 # MAX_TRIALS or the wall-clock DEADLINE (unix seconds), so stopping any time leaves a balanced table.
 #   usage: DEADLINE=$(( $(date +%s) + 3600 )) scripts/experiments/vmpc_all.sh MODEL_RUN...
 # Output: runs/vmpc/<name>/{trials.jsonl,success.md,success.csv,success.png}.
+# BASELINES="" skips the random and oracle rows (e.g. in a second instance on another PORT);
+# RAYON_NUM_THREADS sets the server's compute threads; REWARD_FIELD picks what is maximised.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 RUNS=${RUNS:-runs}
@@ -19,9 +21,10 @@ DEADLINE=${DEADLINE:-0}
 PORT=${PORT:-50181}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 eval_args=(--candidates "$G" --seeds $SEEDS)
+REWARD_FIELD=${REWARD_FIELD:-reward}
 past() { [ "$DEADLINE" -gt 0 ] && [ "$(date +%s)" -ge "$DEADLINE" ]; }
 for ((n = ROUND; n <= MAX_TRIALS; n += ROUND)); do
-  for src in random oracle; do
+  for src in ${BASELINES-random oracle}; do
     past && exit 0
     "$PY" -m adapt2reward_sim.metaworld.evaluate --source "$src" --trials "$n" "${eval_args[@]}" \
       --variants train test1 test2 test3 --out "$RUNS/vmpc/$src" > "$RUNS/vmpc-$src.log" 2>&1
@@ -35,6 +38,7 @@ for ((n = ROUND; n <= MAX_TRIALS; n += ROUND)); do
     pid=$!
     "$PY" -m adapt2reward_sim.metaworld.evaluate --source server --addr "127.0.0.1:$PORT" \
       --trials "$n" "${eval_args[@]}" --variants "${variants[@]}" --out "$RUNS/vmpc/$name" \
+      --reward-field "$REWARD_FIELD" \
       >> "$RUNS/vmpc-$name.log" 2>&1 || { kill "$pid"; wait "$pid" || true; exit 1; }
     kill -TERM "$pid"; wait "$pid" || true
   done

@@ -38,6 +38,10 @@ pub struct GroupReport {
     pub failures: usize,
     /// ROC-AUC of the reward, success vs failure (None without both).
     pub auc: Option<f64>,
+    /// ROC-AUC of the success probability (softmax over the task text and its failure prompts;
+    /// None where the task has no pool).
+    #[serde(default)]
+    pub auc_success_probability: Option<f64>,
     pub mean_reward_success: Option<f64>,
     pub mean_reward_failure: Option<f64>,
     /// Successful videos whose best-scoring instruction (among the dataset's) is their own.
@@ -183,6 +187,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
         };
         per_task.insert(task.clone(), (r, sims));
     }
+    let tau = model.temperature()? as f32;
     let mut groups: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
     for (i, r) in records.iter().enumerate() {
         groups
@@ -214,6 +219,19 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
                 best == Some(task)
             })
             .count();
+        let prob = |i: usize| -> Option<f32> {
+            let s = sims.as_ref()?;
+            let z: f32 = s[i].iter().map(|&x| ((x - r[i]) / tau).exp()).sum();
+            Some(1.0 / (1.0 + z))
+        };
+        let (ps, pf): (Vec<(bool, f32)>, Vec<(bool, f32)>) = idx
+            .iter()
+            .filter_map(|&i| prob(i).map(|p| (records[i].success, p)))
+            .partition(|(ok, _)| *ok);
+        let auc_success_probability = roc_auc(
+            &ps.iter().map(|x| x.1).collect::<Vec<_>>(),
+            &pf.iter().map(|x| x.1).collect::<Vec<_>>(),
+        );
         let cluster_sizes = match sims {
             Some(s) => {
                 let k = s.first().map(|x| x.len()).unwrap_or(0);
@@ -238,6 +256,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             successes: succ.len(),
             failures: fail.len(),
             auc: roc_auc(&succ, &fail),
+            auc_success_probability,
             mean_reward_success: mean(&succ),
             mean_reward_failure: mean(&fail),
             instruction_accuracy: (!succ.is_empty()).then(|| correct as f64 / succ.len() as f64),
@@ -263,18 +282,19 @@ fn fmt(v: Option<f64>) -> String {
 pub fn markdown(r: &EvalReport) -> String {
     let mut s = format!(
         "model `{}` (adapter trained: {}), {} episodes, mean AUC {}\n\n\
-         | task | variant | successes | failures | AUC | mean reward (success) | mean reward (failure) | instruction accuracy | failure clusters |\n\
-         | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
+         | task | variant | successes | failures | AUC | AUC (success probability) | mean reward (success) | mean reward (failure) | instruction accuracy | failure clusters |\n\
+         | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
         r.model_id, r.adapter_trained, r.episodes, fmt(r.mean_auc)
     );
     for g in &r.groups {
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {:?} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:?} |\n",
             g.task,
             g.variant,
             g.successes,
             g.failures,
             fmt(g.auc),
+            fmt(g.auc_success_probability),
             fmt(g.mean_reward_success),
             fmt(g.mean_reward_failure),
             fmt(g.instruction_accuracy),

@@ -97,6 +97,10 @@ pub struct TrainConfig {
     /// Sample one random frame per segment (true) or always the segment middles, the frames
     /// inference uses (false; the frozen-encoder cache then holds only those T frames).
     pub temporal_jitter: bool,
+    /// With a frozen (cached) encoder: augmented copies of each video to cache as well, drawn
+    /// once per (video, copy) from `augment`; each training sample picks the clean video or one
+    /// copy at random (0: augmentations are not applied to cached features).
+    pub cached_augmentations: usize,
     /// Train on the robot failures at all (false: the "no failure data" ablation drops them).
     pub failure_data: bool,
     /// Learn failure prompts for the tasks with failures (false: no pools, as in the BCE
@@ -133,6 +137,7 @@ impl Default for TrainConfig {
             train_frame_blocks: 0,
             cache_dir: None,
             temporal_jitter: true,
+            cached_augmentations: 0,
             failure_data: true,
             failure_prompts: true,
             losses: LossWeights::default(),
@@ -234,6 +239,13 @@ fn vars_of(vm: &candle_nn::VarMap) -> Result<Vec<(String, Var)>> {
     let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(v)
+}
+
+/// 64-bit FNV-1a (a stable hash: std's is salted per process).
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 fn scalar(t: &Tensor) -> f64 {
@@ -447,9 +459,23 @@ impl Run {
         }
     }
 
-    /// Frame tokens [n, 2, D] of every frame of a video, from the disk cache (frozen encoder).
-    fn cached_tokens(&self, v: &Video, dir: &Path) -> Result<Tensor> {
-        let path = dir.join(format!("{}.safetensors", v.key.replace('/', "__")));
+    /// Frame tokens [n, 2, D] of every frame of a video (or of augmented copy `copy` > 0), from
+    /// the disk cache (frozen encoder).
+    fn cached_tokens(&self, v: &Video, dir: &Path, copy: usize) -> Result<Tensor> {
+        let stem = v.key.replace('/', "__");
+        let (path, aug) = if copy == 0 {
+            (dir.join(format!("{stem}.safetensors")), None)
+        } else {
+            // The copy's draw depends only on the video, the copy and the augmentation config,
+            // so runs sharing the cache see the same copies.
+            let conf = serde_json::to_string(&self.cfg.augment).unwrap_or_default();
+            let key = fnv1a(format!("{stem}|{copy}|{conf}").as_bytes());
+            let mut r = rand::rngs::StdRng::seed_from_u64(key);
+            (
+                dir.join(format!("{stem}.aug{copy}-{:08x}.safetensors", key as u32)),
+                Some(AugmentDraw::sample(&self.cfg.augment, &mut r)),
+            )
+        };
         if path.is_file() {
             if let Ok(mut t) = load_tensors(&path) {
                 if let Some(x) = t.remove("tokens") {
@@ -463,7 +489,7 @@ impl Run {
         } else {
             segment_middle_indices(frames.t, self.model.config.frames)
         };
-        let images = self.preprocess(&frames, &idx, None)?;
+        let images = self.preprocess(&frames, &idx, aug)?;
         let tokens = self.model.frame_tokens(&images)?.detach();
         let mut m = HashMap::new();
         m.insert("tokens".to_string(), tokens.clone());
@@ -500,7 +526,12 @@ impl Run {
     fn video_tokens<R: Rng>(&self, v: &Video, rng: Option<&mut R>) -> Result<Tensor> {
         let t = self.model.config.frames;
         if let Some(dir) = &self.cache_dir {
-            let all = self.cached_tokens(v, dir)?;
+            let mut rng = rng;
+            let copy = match (&mut rng, self.cfg.cached_augmentations) {
+                (Some(r), a) if a > 0 => r.random_range(0..=a),
+                _ => 0,
+            };
+            let all = self.cached_tokens(v, dir, copy)?;
             if !self.cfg.temporal_jitter {
                 return Ok(all);
             }

@@ -60,6 +60,18 @@ pub fn real_model_dir() -> PathBuf {
     d
 }
 
+/// The committed trained model (`models/adapt2reward-metaworld`: manifest + adapter; its
+/// backbones come from the backbone directory, checked by hash).
+pub fn committed_model_dir() -> PathBuf {
+    let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/adapt2reward-metaworld");
+    assert!(
+        d.join("model.json").is_file(),
+        "no model at {}",
+        d.display()
+    );
+    d
+}
+
 /// A running server process.
 pub struct ServerProc {
     pub child: Child,

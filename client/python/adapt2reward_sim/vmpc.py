@@ -44,14 +44,23 @@ class PlanningEnv(Protocol):
 RewardSource = Callable[[str, Sequence[np.ndarray], Sequence[float]], np.ndarray]
 
 
-def server_reward(client: RewardClient) -> RewardSource:
-    """Rewards from the reward service (the client splits by the server's limits)."""
+def server_reward(client: RewardClient, field: str = "reward") -> RewardSource:
+    """Rewards from the reward service (the client splits by the server's limits). `field`:
+    ``reward`` (the similarity v·t) or ``success_probability`` (where the instruction has a
+    failure-prompt pool; the similarity otherwise)."""
+    if field not in ("reward", "success_probability"):
+        raise ValueError(f"unknown reward field {field!r}")
 
     def score(
         instruction: str, videos: Sequence[np.ndarray], _oracle: Sequence[float]
     ) -> np.ndarray:
         # The videos already hold only the sampled frames: send them as they are.
-        return np.array([s.reward for s in client.score(instruction, list(videos), sample=False)])
+        out = client.score(instruction, list(videos), sample=False)
+        if field == "success_probability":
+            return np.array(
+                [s.reward if s.success_probability is None else s.success_probability for s in out]
+            )
+        return np.array([s.reward for s in out])
 
     return score
 

@@ -48,6 +48,9 @@ pub struct TrainArgs {
     /// Always train on the segment-middle frames (no temporal jitter; a smaller cache).
     #[arg(long)]
     no_temporal_jitter: bool,
+    /// Augmented copies of each video cached with a frozen encoder (0: none).
+    #[arg(long)]
+    cached_augmentations: Option<usize>,
     /// Train without the robot failures (the "no failure data" ablation).
     #[arg(long)]
     no_failure_data: bool,
@@ -141,6 +144,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     if a.no_temporal_jitter {
         cfg.temporal_jitter = false;
     }
+    if let Some(n) = a.cached_augmentations {
+        cfg.cached_augmentations = n;
+    }
     if a.no_failure_data {
         cfg.failure_data = false;
     }
@@ -184,13 +190,24 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    // Without a terminal (logs, CI) the bar is hidden: print a line every 10 steps instead.
+    let plain = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let started = std::time::Instant::now();
     let summary = train(cfg, a.resume, None, |log, total| {
-        bar.set_length(total as u64);
-        bar.set_position(log.step as u64 + 1);
-        bar.set_message(format!(
+        let msg = format!(
             "epoch {} loss {:.3} (cdc {:.3} vlc {:.3} fvlc {:.3} bce {:.3}) τ {:.4}",
             log.epoch, log.loss, log.cdc, log.vlc, log.fvlc, log.bce, log.temperature
-        ));
+        );
+        if plain && (log.step % 10 == 9 || log.step + 1 == total) {
+            eprintln!(
+                "step {}/{total} [{:.0} s] {msg}",
+                log.step + 1,
+                started.elapsed().as_secs_f64()
+            );
+        }
+        bar.set_length(total as u64);
+        bar.set_position(log.step as u64 + 1);
+        bar.set_message(msg);
     })?;
     bar.finish();
     println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -44,6 +44,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=100, help="trials per task, variant and seed")
     ap.add_argument("--candidates", type=int, default=300)
     ap.add_argument("--cem-iterations", type=int, default=0)
+    ap.add_argument(
+        "--reward-field",
+        choices=["reward", "success_probability"],
+        default="reward",
+        help="what the planner maximises (--source server)",
+    )
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
 
@@ -57,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         info = client.info()
         model_id = info.model_id
         frames_per_video = info.frames_per_trajectory
-        reward = server_reward(client)
+        reward = server_reward(client, args.reward_field)
     elif args.source == "random":
         reward = random_reward(0)
     else:

@@ -1,0 +1,59 @@
+"""The committed default model (``models/adapt2reward-metaworld``, real backbones) on fresh
+MetaWorld episodes it never saw: episodes collected here with seeds unlike those of training and
+of the held-out set, in an unseen scene variant, scored through the real server. Its rewards must
+separate successes from failures (ROC-AUC) and rank a scripted success above doing nothing."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapt2reward_client import RewardClient
+from adapt2reward_client.episodes import EpisodeDataset
+from adapt2reward_sim.metaworld import collect
+from adapt2reward_sim.metaworld.tasks import get_task
+
+_CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
+sys.path.insert(0, str(_CLIENT_TESTS))
+from helpers import REPO_ROOT, ServerProcess, start_server, stop_server  # noqa: E402
+
+MODEL = REPO_ROOT / "models" / "adapt2reward-metaworld"
+# (task, variant, minimum AUC on 8 + 8 fresh episodes); the offline tables report 48 per cell.
+CASES = [("close_drawer", "test2", 0.8), ("push_cup_away", "test1", 0.8)]
+
+
+def auc(pos: list[float], neg: list[float]) -> float:
+    wins = sum((p > n) + 0.5 * (p == n) for p in pos for n in neg)
+    return wins / (len(pos) * len(neg))
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    s = start_server(MODEL, tmp_path_factory.mktemp("default-model"))
+    yield s
+    stop_server(s)
+
+
+@pytest.mark.parametrize(("task", "variant", "minimum"), CASES)
+def test_committed_model_separates_fresh_successes_and_failures(
+    server: ServerProcess, tmp_path: Path, task: str, variant: str, minimum: float
+) -> None:
+    out = tmp_path / "episodes"
+    args = ["--task", task, "--variant", variant, "--scene-seed", "7", "--seed", "900"]
+    args += ["--successes", "8", "--failures", "8", "--frames-per-segment", "1"]
+    assert collect.main([*args, "--out", str(out), "--workers", "2"]) == 0
+    data = EpisodeDataset.open(out)
+    with RewardClient(server.address) as c:
+        info = c.info()
+        assert info.adapter_trained
+        videos = [data.load_frames(r) for r in data.records]
+        scores = c.score(get_task(task).instruction, videos)
+    rewards = np.array([s.reward for s in scores])
+    labels = np.array([r.success for r in data.records])
+    assert labels.sum() == 8 and (~labels).sum() == 8
+    a = auc(list(rewards[labels]), list(rewards[~labels]))
+    assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"

@@ -1,0 +1,220 @@
+"""Issue 5's result tables from the runs: offline AUC (``runs/*/eval/report.json``) and
+closed-loop VMPC success (``runs/vmpc/*/trials.jsonl``), as markdown, CSV and a PNG chart.
+
+usage: python scripts/experiments/report.py [--runs runs] [--out docs/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+TARGETS = {
+    "closing drawer": "close_drawer",
+    "moving cup away from the camera": "push_cup_away",
+    "moving the handle of the faucet": "move_faucet_handle",
+    "pushing cup from left to right": "push_cup_left_to_right",
+}
+TRAIN_TASKS = {
+    "opening drawer": "open_drawer",
+    "pushing cup from right to left": "push_cup_right_to_left",
+    "poking cup so lightly that it doesn't or almost doesn't move": "poke_cup",
+}
+VARIANTS = ["train", "test1", "test2", "test3"]
+KIND_NAMES = {"a2r": "Adapt2Reward", "bce": "BCE ablation", "nofail": "no failure data"}
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "-" if x is None or np.isnan(x) else f"{x:.{digits}f}"
+
+
+def load_evals(runs: Path) -> dict[str, dict[tuple[str, str], float]]:
+    out: dict[str, dict[tuple[str, str], float]] = {}
+    for rep in sorted(runs.glob("*/eval/report.json")):
+        name = rep.parent.parent.name
+        groups = json.loads(rep.read_text())["groups"]
+        out[name] = {
+            (g["task"], g["variant"]): (np.nan if g["auc"] is None else float(g["auc"]))
+            for g in groups
+        }
+    return out
+
+
+def auc_tables(evals: dict[str, dict[tuple[str, str], float]], out: Path) -> list[str]:
+    lines = ["## Offline: success-vs-failure ROC-AUC on held-out episodes", ""]
+    lines += [
+        "Mean over the task set named; 48 episodes (24 successes, 24 failures) per task and "
+        "variant, over 3 scene seeds.",
+        "",
+        "| model | tasks | " + " | ".join(VARIANTS) + " |",
+        "| --- | --- |" + " ---: |" * len(VARIANTS),
+    ]
+    rows = []
+    for name, g in evals.items():
+        split = name.split("-")[0]
+        sets = [("4 targets (trained)" if split == "env" else "4 targets (unseen)", TARGETS)]
+        if split == "task":
+            sets.append(("3 training tasks", TRAIN_TASKS))
+        for label, tasks in sets:
+            vals = [float(np.nanmean([g.get((t, v), np.nan) for t in tasks])) for v in VARIANTS]
+            rows.append([name, label, *vals])
+            lines.append(f"| {name} | {label} | " + " | ".join(_fmt(x) for x in vals) + " |")
+    with (out / "auc_summary.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["model", "tasks", *VARIANTS])
+        w.writerows(rows)
+    lines += ["", "Per task (each model's own evaluation tasks):", ""]
+    for name, g in evals.items():
+        tasks = {**TARGETS, **(TRAIN_TASKS if name.startswith("task-") else {})}
+        lines += [f"**{name}**", "", "| task | " + " | ".join(VARIANTS) + " |"]
+        lines.append("| --- |" + " ---: |" * len(VARIANTS))
+        for t in tasks:
+            lines.append(f"| {t} | " + " | ".join(_fmt(g.get((t, v))) for v in VARIANTS) + " |")
+        lines.append("")
+    with (out / "auc_by_task.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["model", "task", "variant", "auc"])
+        for name, g in evals.items():
+            for (t, v), a in sorted(g.items()):
+                w.writerow([name, t, v, a])
+    return lines
+
+
+def load_vmpc(runs: Path) -> dict[str, list[dict[str, object]]]:
+    out = {}
+    for p in sorted((runs / "vmpc").glob("*/trials.jsonl")):
+        out[p.parent.name] = [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+    return out
+
+
+def vmpc_tables(vmpc: dict[str, list[dict[str, object]]], out: Path) -> list[str]:
+    # Success per (row, task, variant), balanced: only trial indices every row has.
+    cells: dict[tuple[str, str, str], dict[tuple[int, int], bool]] = defaultdict(dict)
+    floors: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for name, trials in vmpc.items():
+        for r in trials:
+            key = (name, str(r["task"]), str(r["variant"]))
+            cells[key][(int(r["seed"]), int(r["trial"]))] = bool(r["success"])  # type: ignore[arg-type]
+            if name == "oracle":
+                floors[(str(r["task"]), str(r["variant"]))].append(
+                    float(r["candidate_success_rate"])  # type: ignore[arg-type]
+                )
+    models = [n for n in vmpc if n not in ("random", "oracle")]
+    lines = ["## Closed loop: MetaWorld visual-MPC success (%)", ""]
+    lines += [
+        "Rows: random (a random candidate executed), floor (the mean fraction of each trial's "
+        "candidates that succeed: what a random pick gets on average, on the same candidates), "
+        "oracle (the simulator's progress measure picks), then the models. All rows of a cell "
+        "use the same start states and the same candidates; `n` is the trials per cell.",
+        "",
+    ]
+    csv_rows = []
+    for split, variants in (("env", ["test1", "test2", "test3"]), ("task", ["train"])):
+        mine = [m for m in models if m.startswith(split + "-")]
+        if not mine:
+            continue
+        title = (
+            "Environment generalisation (trained on the 4 targets in `train`)"
+            if split == "env"
+            else "Task generalisation (trained on the 3 training tasks; targets unseen)"
+        )
+        lines += [f"### {title}", ""]
+        cols = ["random", "floor", "oracle", *mine]
+        lines.append("| task | variant | n | " + " | ".join(cols) + " |")
+        lines.append("| --- | --- | ---: |" + " ---: |" * len(cols))
+        sums: dict[str, list[float]] = defaultdict(list)
+        for task, key in TARGETS.items():
+            for v in variants:
+                sets = [set(cells[(m, key, v)]) for m in ["random", "oracle", *mine]]
+                common = set.intersection(*sets) if sets else set()
+                n = len(common)
+                vals = {}
+                for m in ["random", "oracle", *mine]:
+                    c = cells[(m, key, v)]
+                    vals[m] = 100.0 * np.mean([c[k] for k in common]) if n else np.nan
+                fl = floors.get((key, v), [])
+                vals["floor"] = 100.0 * float(np.mean(fl)) if fl else np.nan
+                for m in cols:
+                    sums[m].append(vals[m])
+                csv_rows.append([split, task, v, n, *[vals[m] for m in cols]])
+                lines.append(
+                    f"| {task} | {v} | {n} | " + " | ".join(_fmt(vals[m], 1) for m in cols) + " |"
+                )
+        lines.append(
+            "| **mean** | | | "
+            + " | ".join(_fmt(float(np.nanmean(sums[m])), 1) for m in cols)
+            + " |"
+        )
+        lines.append("")
+        bar_chart(title, cols, csv_rows, split, out / f"vmpc_{split}.png")
+    with (out / "vmpc.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["split", "task", "variant", "n", "values (see vmpc.md columns)"])
+        w.writerows(csv_rows)
+    return lines
+
+
+_COLOURS = [
+    (150, 150, 150),
+    (200, 200, 200),
+    (44, 160, 44),
+    (31, 119, 180),
+    (255, 127, 14),
+    (214, 39, 40),
+    (148, 103, 189),
+]
+
+
+def bar_chart(
+    title: str, cols: list[str], rows: list[list[object]], split: str, path: Path
+) -> None:
+    mine = [r for r in rows if r[0] == split]
+    width, height = max(500, 80 + len(mine) * (14 * len(cols) + 24)), 440
+    img = Image.new("RGB", (width, height), "white")
+    d = ImageDraw.Draw(img)
+    top, bottom, left = 40, height - 130, 40
+    d.text((left, 10), title + ": VMPC success (%)", fill="black")
+    for pct in range(0, 101, 20):
+        y = bottom - (bottom - top) * pct / 100
+        d.line([(left, y), (width - 10, y)], fill=(225, 225, 225))
+        d.text((8, y - 6), str(pct), fill="black")
+    x = left + 8
+    for r in mine:
+        for i, val in enumerate(r[4:]):
+            v = float(val)  # type: ignore[arg-type]
+            if not np.isnan(v):
+                y = bottom - (bottom - top) * v / 100
+                d.rectangle([x, y, x + 12, bottom], fill=_COLOURS[i % len(_COLOURS)])
+            x += 14
+        d.text((x - 14 * len(cols), bottom + 6), str(r[1])[:22], fill="black")
+        d.text((x - 14 * len(cols), bottom + 20), f"[{r[2]}]", fill="black")
+        x += 24
+    for i, c in enumerate(cols):
+        xx = left + (i % 4) * 150
+        yy = height - 60 + (i // 4) * 18
+        d.rectangle([xx, yy, xx + 12, yy + 12], fill=_COLOURS[i % len(_COLOURS)])
+        d.text((xx + 16, yy), c, fill="black")
+    img.save(path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--runs", type=Path, default=Path("runs"))
+    ap.add_argument("--out", type=Path, default=Path("docs/results"))
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    lines = ["# Issue 5 results (generated by scripts/experiments/report.py)", ""]
+    lines += auc_tables(load_evals(a.runs), a.out)
+    lines += vmpc_tables(load_vmpc(a.runs), a.out)
+    (a.out / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
