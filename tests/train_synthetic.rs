@@ -472,7 +472,11 @@ fn ablation_switches_and_shared_caches() {
     let s2 = train(cfg2, false, None, |log, _| logs2.push(log.clone())).expect("train");
     assert!(logs2.iter().all(|l| l.fvlc == 0.0 && l.videos <= 8 + 4));
     assert_eq!(prompt_tasks(&s2.model_dir), 0, "no failures, no pools");
-    assert_eq!(cache_listing(&shared, "frame-tokens-").0, before, "no new cache files");
+    assert_eq!(
+        cache_listing(&shared, "frame-tokens-").0,
+        before,
+        "no new cache files"
+    );
 
     // The evaluation cache gives the same report as computing the features afresh.
     let eval = |cache: Option<PathBuf>| {

@@ -224,14 +224,13 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             let z: f32 = s[i].iter().map(|&x| ((x - r[i]) / tau).exp()).sum();
             Some(1.0 / (1.0 + z))
         };
-        let (ps, pf): (Vec<(bool, f32)>, Vec<(bool, f32)>) = idx
-            .iter()
-            .filter_map(|&i| prob(i).map(|p| (records[i].success, p)))
-            .partition(|(ok, _)| *ok);
-        let auc_success_probability = roc_auc(
-            &ps.iter().map(|x| x.1).collect::<Vec<_>>(),
-            &pf.iter().map(|x| x.1).collect::<Vec<_>>(),
-        );
+        let probs_of = |want: bool| -> Vec<f32> {
+            idx.iter()
+                .filter(|&&i| records[i].success == want)
+                .filter_map(|&i| prob(i))
+                .collect()
+        };
+        let auc_success_probability = roc_auc(&probs_of(true), &probs_of(false));
         let cluster_sizes = match sims {
             Some(s) => {
                 let k = s.first().map(|x| x.len()).unwrap_or(0);

@@ -1125,7 +1125,7 @@ mod tests {
         let mut run = Run::new(cfg).expect("run");
         run.recluster(0).expect("clusters");
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-        let (loss, parts) = run.batch_loss(&mut rng).expect("loss");
+        let (loss, parts, _) = run.batch_loss(&mut rng).expect("loss");
         for p in &parts {
             assert!(scalar(p).is_finite());
         }

@@ -81,7 +81,7 @@ enum Cmd {
         cmd: dataset::DatasetCmd,
     },
     /// Train Adapt2Reward (docs/training.md).
-    Train(train::TrainArgs),
+    Train(Box<train::TrainArgs>),
     /// Evaluate a model on a robot-episode dataset split.
     Eval(train::EvalArgs),
     /// Time local scoring of N trajectories of T frames (no server).
@@ -198,7 +198,7 @@ fn main() -> anyhow::Result<()> {
             eprintln!("wrote {} to {}", m.model_id, out.display());
         }
         Cmd::Dataset { cmd } => dataset::run(cmd)?,
-        Cmd::Train(a) => train::run_train(a)?,
+        Cmd::Train(a) => train::run_train(*a)?,
         Cmd::Eval(a) => train::run_eval(a)?,
         Cmd::Bench {
             model_dir,
