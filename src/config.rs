@@ -120,14 +120,15 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
-    /// The default model: DINOv2-S at 168×112 (the cameras' 3:2 aspect), MiniLM-L6, T = 4.
+    /// The default model: DINOv2-S at 112×84 (8×6 patches; chosen by measurement over 168×112:
+    /// the same held-out AUC on average, 2.2× faster, docs/experiments.md), MiniLM-L6, T = 4.
     pub fn default_backbones() -> Self {
         Self {
             frame_encoder: FrameEncoderConfig::dinov2_small(),
             text_encoder: TextEncoderConfig::minilm_l6(),
             temporal: TemporalConfig::default(),
-            image_width: 168,
-            image_height: 112,
+            image_width: 112,
+            image_height: 84,
             frames: 4,
             embed_dim: 256,
             text_pooling: TextPooling::Mean,

@@ -274,7 +274,7 @@ fn default_model_serves_health_scores_cancels_and_drains() {
                 info.image_height,
                 info.frames_per_trajectory
             ),
-            (168, 112, 4)
+            (112, 84, 4)
         );
         assert!(info
             .failure_prompt_instructions

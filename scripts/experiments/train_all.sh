@@ -14,6 +14,9 @@ EPOCHS=${EPOCHS:-8}
 STEPS=${STEPS:-100}
 SPLITS=${SPLITS:-env task}
 KINDS=${KINDS:-a2r bce nofail}
+# AUG=N caches N augmented copies of every video (random crop + colour jitter, drawn once per
+# copy) and trains on them with the clean one; the run names get an -augN suffix.
+AUG=${AUG:-0}
 # NO_EVAL=1 trains only (e.g. while the held-out episodes are still being collected).
 A2R=./target/release/a2r
 mkdir -p "$RUNS"
@@ -34,12 +37,13 @@ for size in "${SIZES[@]}"; do
         bce) extra=(--no-failure-prompts --loss-weights 1,1,0,1) ;;
         nofail) extra=(--no-failure-data --no-failure-prompts) ;;
       esac
-      run="$RUNS/$split-$kind-$size"
+      run="$RUNS/$split-$kind-$size"; [ "$AUG" -gt 0 ] && run="$run-aug$AUG"
       if [ ! -f "$run/model/model.json" ]; then
         s=$SECONDS
         "$A2R" train --base-model "$base" --robot-data "$DATA/train" "${targs[@]}" --variant train \
           --out "$run" --cache-dir "$RUNS/cache" --no-temporal-jitter --epochs "$EPOCHS" \
-          --steps-per-epoch "$STEPS" --seed 0 --model-id "a2r-metaworld-$split-$kind-$size" \
+          --steps-per-epoch "$STEPS" --seed 0 --model-id "a2r-metaworld-$(basename "$run")" \
+          --cached-augmentations "$AUG" \
           --resume "${extra[@]}" > "$run.train.log" 2>&1
         echo "trained $run in $((SECONDS - s)) s"
       fi

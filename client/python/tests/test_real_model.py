@@ -1,11 +1,11 @@
-"""The default model on the real backbones (written by ``a2r fetch-backbones --default-model``):
-a 60-frame 180x120 robot video scored from Python and from grpcurl, with reflection."""
+"""The default model (the committed ``models/adapt2reward-metaworld`` on the real backbones that
+``a2r fetch-backbones`` installs): a 60-frame 180x120 robot video scored from Python and from
+grpcurl, with reflection."""
 
 from __future__ import annotations
 
 import base64
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -14,20 +14,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import start_server, stop_server
+from helpers import REPO_ROOT, start_server, stop_server
 
 from adapt2reward_client import RewardClient
 
 
 def default_model_dir() -> Path:
-    home = os.environ.get("A2R_HOME")
-    if home:
-        base = Path(home)
-    elif os.environ.get("XDG_CACHE_HOME"):
-        base = Path(os.environ["XDG_CACHE_HOME"]) / "adapt2reward"
-    else:
-        base = Path.home() / ".cache" / "adapt2reward"
-    return base / "models" / "default"
+    return REPO_ROOT / "models" / "adapt2reward-metaworld"
 
 
 def grpcurl() -> str:
@@ -41,7 +34,7 @@ def grpcurl() -> str:
 def real_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     model = default_model_dir()
     if not (model / "model.json").is_file():
-        pytest.fail(f"no default model at {model}: run `a2r fetch-backbones --default-model`")
+        pytest.fail(f"no default model at {model}")
     server = start_server(model, tmp_path_factory.mktemp("real"))
     yield server.address
     stop_server(server)
@@ -62,8 +55,8 @@ def robot_video() -> np.ndarray:
 def test_python_scores_a_60_frame_video(real_server: str) -> None:
     with RewardClient(real_server) as client:
         info = client.info()
-        assert not info.adapter_trained
-        assert (info.image_width, info.image_height) == (168, 112)
+        assert info.adapter_trained
+        assert (info.image_width, info.image_height) == (112, 84)
         video = robot_video()
         sampled = client.score("closing drawer", [video])
         full = client.score("closing drawer", [video], sample=False)

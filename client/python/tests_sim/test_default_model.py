@@ -22,8 +22,13 @@ sys.path.insert(0, str(_CLIENT_TESTS))
 from helpers import REPO_ROOT, ServerProcess, start_server, stop_server  # noqa: E402
 
 MODEL = REPO_ROOT / "models" / "adapt2reward-metaworld"
-# (task, variant, minimum AUC on 8 + 8 fresh episodes); the offline tables report 48 per cell.
-CASES = [("close_drawer", "test2", 0.8), ("push_cup_away", "test1", 0.8)]
+# (task, variant, minimum AUC on 8 + 8 fresh episodes; the offline tables report 48 per cell).
+# The episodes are seeded, so the figures are fixed: 1.000 in all three cases when written.
+CASES = [
+    ("close_drawer", "test2", 0.85),
+    ("push_cup_away", "test1", 0.85),
+    ("move_faucet_handle", "test3", 0.85),
+]
 
 
 def auc(pos: list[float], neg: list[float]) -> float:
