@@ -43,6 +43,13 @@ def load_evals(runs: Path) -> dict[str, dict[tuple[str, str], float]]:
             (g["task"], g["variant"]): (np.nan if g["auc"] is None else float(g["auc"]))
             for g in groups
         }
+        probs = {
+            (g["task"], g["variant"]): float(g["auc_success_probability"])
+            for g in groups
+            if g.get("auc_success_probability") is not None
+        }
+        if probs:
+            out[name + " (success probability)"] = probs
     return out
 
 
@@ -58,6 +65,8 @@ def auc_tables(evals: dict[str, dict[tuple[str, str], float]], out: Path) -> lis
     rows = []
     for name, g in evals.items():
         split = name.split("-")[0]
+        if name.endswith("(success probability)") and split == "task":
+            continue  # no pools for the unseen targets
         sets = [("4 targets (trained)" if split == "env" else "4 targets (unseen)", TARGETS)]
         if split == "task":
             sets.append(("3 training tasks", TRAIN_TASKS))
@@ -94,27 +103,29 @@ def load_vmpc(runs: Path) -> dict[str, list[dict[str, object]]]:
 
 
 def vmpc_tables(vmpc: dict[str, list[dict[str, object]]], out: Path) -> list[str]:
-    # Success per (row, task, variant), balanced: only trial indices every row has.
+    # Success per (row, task, variant) and trial (seed, index).
     cells: dict[tuple[str, str, str], dict[tuple[int, int], bool]] = defaultdict(dict)
-    floors: dict[tuple[str, str], list[float]] = defaultdict(list)
+    floors: dict[tuple[str, str], dict[tuple[int, int], float]] = defaultdict(dict)
     for name, trials in vmpc.items():
         for r in trials:
             key = (name, str(r["task"]), str(r["variant"]))
-            cells[key][(int(r["seed"]), int(r["trial"]))] = bool(r["success"])  # type: ignore[arg-type]
+            tid = (int(r["seed"]), int(r["trial"]))  # type: ignore[call-overload]
+            cells[key][tid] = bool(r["success"])
             if name == "oracle":
-                floors[(str(r["task"]), str(r["variant"]))].append(
-                    float(r["candidate_success_rate"])  # type: ignore[arg-type]
+                floors[(str(r["task"]), str(r["variant"]))][tid] = float(
+                    r["candidate_success_rate"]  # type: ignore[arg-type]
                 )
     models = [n for n in vmpc if n not in ("random", "oracle")]
     lines = ["## Closed loop: MetaWorld visual-MPC success (%)", ""]
     lines += [
-        "Rows: random (a random candidate executed), floor (the mean fraction of each trial's "
+        "Columns: random (a random candidate executed), floor (the mean fraction of each trial's "
         "candidates that succeed: what a random pick gets on average, on the same candidates), "
-        "oracle (the simulator's progress measure picks), then the models. All rows of a cell "
-        "use the same start states and the same candidates; `n` is the trials per cell.",
+        "oracle (the simulator's progress measure picks), then the models. Trial (seed, i) has "
+        "the same start state and the same candidates in every column. Cells are "
+        "`success % (trials)`; a model's trials are those it shares with random and oracle.",
         "",
     ]
-    csv_rows = []
+    csv_rows: list[list[object]] = []
     for split, variants in (("env", ["test1", "test2", "test3"]), ("task", ["train"])):
         mine = [m for m in models if m.startswith(split + "-")]
         if not mine:
@@ -126,36 +137,45 @@ def vmpc_tables(vmpc: dict[str, list[dict[str, object]]], out: Path) -> list[str
         )
         lines += [f"### {title}", ""]
         cols = ["random", "floor", "oracle", *mine]
-        lines.append("| task | variant | n | " + " | ".join(cols) + " |")
-        lines.append("| --- | --- | ---: |" + " ---: |" * len(cols))
-        sums: dict[str, list[float]] = defaultdict(list)
+        lines.append("| task | variant | " + " | ".join(cols) + " |")
+        lines.append("| --- | --- |" + " ---: |" * len(cols))
+        pooled: dict[tuple[str, str], list[float]] = defaultdict(list)
+        chart: list[list[object]] = []
         for task, key in TARGETS.items():
             for v in variants:
-                sets = [set(cells[(m, key, v)]) for m in ["random", "oracle", *mine]]
-                common = set.intersection(*sets) if sets else set()
-                n = len(common)
-                vals = {}
-                for m in ["random", "oracle", *mine]:
-                    c = cells[(m, key, v)]
-                    vals[m] = 100.0 * np.mean([c[k] for k in common]) if n else np.nan
-                fl = floors.get((key, v), [])
-                vals["floor"] = 100.0 * float(np.mean(fl)) if fl else np.nan
+                base = set(cells[("random", key, v)]) & set(cells[("oracle", key, v)])
+                vals: dict[str, tuple[float, int]] = {}
                 for m in cols:
-                    sums[m].append(vals[m])
-                csv_rows.append([split, task, v, n, *[vals[m] for m in cols]])
+                    if m == "floor":
+                        got = [floors[(key, v)][k] for k in base if k in floors[(key, v)]]
+                    else:
+                        c = cells[(m, key, v)]
+                        got = [float(c[k]) for k in base if k in c]
+                    vals[m] = (100.0 * float(np.mean(got)) if got else np.nan, len(got))
+                    pooled[(task, m)] += got
+                    csv_rows.append([split, task, v, m, vals[m][0], vals[m][1]])
+                chart.append([split, task, v, 0, *[vals[m][0] for m in cols]])
                 lines.append(
-                    f"| {task} | {v} | {n} | " + " | ".join(_fmt(vals[m], 1) for m in cols) + " |"
+                    f"| {task} | {v} | "
+                    + " | ".join(f"{_fmt(x, 1)} ({k})" for x, k in (vals[m] for m in cols))
+                    + " |"
                 )
-        lines.append(
-            "| **mean** | | | "
-            + " | ".join(_fmt(float(np.nanmean(sums[m])), 1) for m in cols)
-            + " |"
-        )
+        lines += ["", "Pooled over the variants above:", ""]
+        lines.append("| task | " + " | ".join(cols) + " |")
+        lines.append("| --- |" + " ---: |" * len(cols))
+        for task in TARGETS:
+            cells_txt = []
+            for m in cols:
+                got = pooled[(task, m)]
+                cells_txt.append(
+                    f"{_fmt(100.0 * float(np.mean(got)) if got else np.nan, 1)} ({len(got)})"
+                )
+            lines.append(f"| {task} | " + " | ".join(cells_txt) + " |")
         lines.append("")
-        bar_chart(title, cols, csv_rows, split, out / f"vmpc_{split}.png")
+        bar_chart(title, cols, chart, split, out / f"vmpc_{split}.png")
     with (out / "vmpc.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["split", "task", "variant", "n", "values (see vmpc.md columns)"])
+        w.writerow(["split", "task", "variant", "column", "success_percent", "trials"])
         w.writerows(csv_rows)
     return lines
 
