@@ -6,5 +6,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -p adapt2reward -p a2r-server -p a2r-client --bins
-./target/release/a2r fetch-backbones --default-model ${A2R_PIP:+--pip "$A2R_PIP"}
+./target/release/a2r fetch-backbones ${A2R_PIP:+--pip "$A2R_PIP"}
 exec ./target/release/a2r-server --model-dir "${A2R_MODEL_DIR:-models/adapt2reward-metaworld}" "$@"

@@ -1,4 +1,4 @@
-//! Tests on the real pretrained backbones (fetched by `a2r fetch-backbones --default-model`):
+//! Tests on the real pretrained backbones (fetched by `a2r fetch-backbones`):
 //! parity of the frame encoder with onnxruntime on the original ONNX graph, parity of the text
 //! encoder with an independent numpy implementation, and the server end to end on the default
 //! model (health transitions, scoring a 60-frame video, cancellation, draining on SIGTERM).

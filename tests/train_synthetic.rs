@@ -162,6 +162,49 @@ fn config(
     }
 }
 
+/// A temporary directory holding a tiny base model, a synthetic robot dataset and human videos.
+struct Fixture {
+    tmp: tempfile::TempDir,
+    base: PathBuf,
+    robot: PathBuf,
+    human_root: PathBuf,
+    labels: PathBuf,
+}
+
+impl Fixture {
+    fn new(model_seed: u64, robot_per_task: usize, robot_seed: u64, human_per_task: usize) -> Self {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let t = tmp.path();
+        let base = t.join("base");
+        init_model(&base, BackboneSource::Tiny, &[], model_seed, None).expect("tiny model");
+        let robot = write_robot(&t.join("robot"), robot_per_task, robot_seed);
+        let human_root = t.join("human");
+        let labels = write_human(&human_root, human_per_task);
+        Self {
+            tmp,
+            base,
+            robot,
+            human_root,
+            labels,
+        }
+    }
+
+    fn dir(&self) -> &Path {
+        self.tmp.path()
+    }
+
+    fn config(&self, out: &str) -> TrainConfig {
+        config(
+            self.dir(),
+            &self.base,
+            &self.robot,
+            &self.human_root,
+            &self.labels,
+            out,
+        )
+    }
+}
+
 fn auc(model: &Path, data: &Path) -> f64 {
     evaluate(&EvalConfig {
         model_dir: model.to_path_buf(),
@@ -177,17 +220,12 @@ fn auc(model: &Path, data: &Path) -> f64 {
 
 #[test]
 fn trainer_learns_clusters_reloads_and_resumes() {
-    let tmp = tempfile::tempdir().expect("tmp");
-    let t = tmp.path();
-    let base = t.join("base");
-    init_model(&base, BackboneSource::Tiny, &[], 3, None).expect("tiny model");
-    let robot = write_robot(&t.join("robot"), 36, 1);
+    let fx = Fixture::new(3, 36, 1, 6);
+    let (t, base, robot) = (fx.dir(), &fx.base, &fx.robot);
     let held_out = write_robot(&t.join("held-out"), 24, 2);
-    let human_root = t.join("human");
-    let labels = write_human(&human_root, 6);
 
-    let before = auc(&base, &held_out);
-    let cfg = config(t, &base, &robot, &human_root, &labels, "run");
+    let before = auc(base, &held_out);
+    let cfg = fx.config("run");
     let summary = train(cfg.clone(), false, None, |l, _| {
         if l.step % 20 == 0 {
             eprintln!(
@@ -211,7 +249,7 @@ fn trainer_learns_clusters_reloads_and_resumes() {
         &std::fs::read_to_string(cfg.out.join("checkpoints/epoch-005/state.json")).expect("state"),
     )
     .expect("json");
-    let data = adapt2reward::data::episodes::EpisodeDataset::open(&robot).expect("open");
+    let data = adapt2reward::data::episodes::EpisodeDataset::open(robot).expect("open");
     for task in TASKS {
         let keys = state["failure_keys"][task].as_array().expect("keys");
         let assign: Vec<usize> = state["clusters"][task]["assignments"]
@@ -249,7 +287,7 @@ fn trainer_learns_clusters_reloads_and_resumes() {
     );
 
     // Interrupted after 2 epochs, then resumed: the same model as the uninterrupted run.
-    let cfg2 = config(t, &base, &robot, &human_root, &labels, "run2");
+    let cfg2 = fx.config("run2");
     let part = train(cfg2.clone(), false, Some(2), |_, _| {}).expect("first part");
     assert_eq!(part.epochs_run, 2);
     assert!(
@@ -272,14 +310,9 @@ fn trainer_learns_clusters_reloads_and_resumes() {
 
 #[test]
 fn frozen_encoder_caches_frame_features() {
-    let tmp = tempfile::tempdir().expect("tmp");
-    let t = tmp.path();
-    let base = t.join("base");
-    init_model(&base, BackboneSource::Tiny, &[], 4, None).expect("tiny model");
-    let robot = write_robot(&t.join("robot"), 8, 3);
-    let human_root = t.join("human");
-    let labels = write_human(&human_root, 2);
-    let mut cfg = config(t, &base, &robot, &human_root, &labels, "frozen");
+    let fx = Fixture::new(4, 8, 3, 2);
+    let (t, robot) = (fx.dir(), &fx.robot);
+    let mut cfg = fx.config("frozen");
     cfg.train_frame_blocks = 0;
     cfg.epochs = 2;
     cfg.steps_per_epoch = Some(2);
@@ -301,7 +334,7 @@ fn frozen_encoder_caches_frame_features() {
     )
     .expect("json");
     assert_eq!(m["adapter_trained"], true);
-    assert!(auc(&s.model_dir, &robot).is_finite());
+    assert!(auc(&s.model_dir, robot).is_finite());
 
     // `a2r eval` writes its tables and the reward histograms.
     let report = t.join("report");
@@ -309,7 +342,7 @@ fn frozen_encoder_caches_frame_features() {
         .args(["eval", "--model-dir"])
         .arg(&s.model_dir)
         .arg("--data")
-        .arg(&robot)
+        .arg(robot)
         .arg("--out")
         .arg(&report)
         .output()
@@ -381,13 +414,8 @@ fn cache_listing(dir: &Path, prefix: &str) -> (usize, usize) {
 #[test]
 fn ablation_switches_and_shared_caches() {
     use adapt2reward::train::trainer::LossWeights;
-    let tmp = tempfile::tempdir().expect("tmp");
-    let t = tmp.path();
-    let base = t.join("base");
-    init_model(&base, BackboneSource::Tiny, &[], 4, None).expect("tiny model");
-    let robot = write_robot(&t.join("robot"), 8, 3);
-    let human_root = t.join("human");
-    let labels = write_human(&human_root, 2);
+    let fx = Fixture::new(4, 8, 3, 2);
+    let (t, robot) = (fx.dir(), &fx.robot);
     let shared = t.join("shared-cache");
     let prompt_tasks = |dir: &Path| -> usize {
         let m: serde_json::Value = serde_json::from_str(
@@ -398,7 +426,7 @@ fn ablation_switches_and_shared_caches() {
     };
 
     // The BCE ablation: no prompt pools, BCE on, fVLC off; middle frames only, shared cache.
-    let mut cfg = config(t, &base, &robot, &human_root, &labels, "bce");
+    let mut cfg = fx.config("bce");
     cfg.train_frame_blocks = 0;
     cfg.epochs = 1;
     cfg.steps_per_epoch = Some(3);
@@ -461,7 +489,7 @@ fn ablation_switches_and_shared_caches() {
     );
 
     // No failure data: failures never enter the batches; the shared cache gains nothing.
-    let mut cfg2 = config(t, &base, &robot, &human_root, &labels, "nofail");
+    let mut cfg2 = fx.config("nofail");
     cfg2.train_frame_blocks = 0;
     cfg2.epochs = 1;
     cfg2.steps_per_epoch = Some(3);

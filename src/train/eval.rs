@@ -8,14 +8,15 @@ use std::path::PathBuf;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use super::token_cache;
 use crate::data::episodes::{EpisodeDataset, EpisodeRecord};
 use crate::data::splits::SplitSpec;
 use crate::error::{Error, Result};
 use crate::manifest::load_model;
 use crate::model::normalize_instruction;
+use crate::model::reward_model::{scores_from_features, TrajectoryScore};
 use crate::preprocess::{FrameRef, Preprocessor};
 use crate::sampling::segment_middle_indices;
-use crate::weights::{load_tensors, save_tensors};
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -122,10 +123,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
         for (i, r) in chunk.iter().enumerate() {
             let cached = cache
                 .as_ref()
-                .map(|d| d.join(format!("{}.safetensors", r.id.replace('/', "__"))))
-                .filter(|p| p.is_file())
-                .and_then(|p| load_tensors(&p).ok())
-                .and_then(|mut m| m.remove("tokens"));
+                .and_then(|d| token_cache::load(&token_cache::file(d, &r.id, "")));
             if cached.is_none() {
                 todo.push(i);
             }
@@ -156,13 +154,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             for (j, &i) in todo.iter().enumerate() {
                 let tk = computed.narrow(0, j * t, t)?;
                 if let Some(d) = &cache {
-                    std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
-                    let mut m = std::collections::HashMap::new();
-                    m.insert("tokens".to_string(), tk.clone());
-                    save_tensors(
-                        &m,
-                        &d.join(format!("{}.safetensors", chunk[i].id.replace('/', "__"))),
-                    )?;
+                    token_cache::store(&token_cache::file(d, &chunk[i].id, ""), &tk)?;
                 }
                 tokens[i] = Some(tk);
             }
@@ -177,17 +169,14 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
         .collect();
     tasks.sort();
     tasks.dedup();
-    let mut per_task = BTreeMap::new();
+    // Every episode scored with every task text (the model's own scoring: reward, success
+    // probability, failure-prompt similarities).
+    let tau = model.temperature()?;
+    let mut per_task: BTreeMap<String, Vec<TrajectoryScore>> = BTreeMap::new();
     for task in &tasks {
         let f = model.instruction_features(task)?;
-        let r: Vec<f32> = video.matmul(&f.text.unsqueeze(1)?)?.squeeze(1)?.to_vec1()?;
-        let sims: Option<Vec<Vec<f32>>> = match &f.failures {
-            Some(fl) => Some(video.matmul(&fl.t()?)?.to_vec2()?),
-            None => None,
-        };
-        per_task.insert(task.clone(), (r, sims));
+        per_task.insert(task.clone(), scores_from_features(&video, &f, tau)?);
     }
-    let tau = model.temperature()? as f32;
     let mut groups: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
     for (i, r) in records.iter().enumerate() {
         groups
@@ -198,56 +187,46 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     let mut out = Vec::new();
     let mut rewards = Vec::new();
     for ((task, variant), idx) in &groups {
-        let (r, sims) = &per_task[task];
-        let succ: Vec<f32> = idx
-            .iter()
-            .filter(|&&i| records[i].success)
-            .map(|&i| r[i])
-            .collect();
-        let fail: Vec<f32> = idx
-            .iter()
-            .filter(|&&i| !records[i].success)
-            .map(|&i| r[i])
-            .collect();
+        let scores = &per_task[task];
+        let of = |want: bool, f: &dyn Fn(&TrajectoryScore) -> Option<f32>| -> Vec<f32> {
+            idx.iter()
+                .filter(|&&i| records[i].success == want)
+                .filter_map(|&i| f(&scores[i]))
+                .collect()
+        };
+        let succ = of(true, &|s| Some(s.reward));
+        let fail = of(false, &|s| Some(s.reward));
+        let auc_success_probability = roc_auc(
+            &of(true, &|s| s.success_probability),
+            &of(false, &|s| s.success_probability),
+        );
         let correct = idx
             .iter()
             .filter(|&&i| records[i].success)
             .filter(|&&i| {
                 let best = tasks
                     .iter()
-                    .max_by(|a, b| per_task[*a].0[i].total_cmp(&per_task[*b].0[i]));
+                    .max_by(|a, b| per_task[*a][i].reward.total_cmp(&per_task[*b][i].reward));
                 best == Some(task)
             })
             .count();
-        let prob = |i: usize| -> Option<f32> {
-            let s = sims.as_ref()?;
-            let z: f32 = s[i].iter().map(|&x| ((x - r[i]) / tau).exp()).sum();
-            Some(1.0 / (1.0 + z))
-        };
-        let probs_of = |want: bool| -> Vec<f32> {
-            idx.iter()
-                .filter(|&&i| records[i].success == want)
-                .filter_map(|&i| prob(i))
-                .collect()
-        };
-        let auc_success_probability = roc_auc(&probs_of(true), &probs_of(false));
-        let cluster_sizes = match sims {
-            Some(s) => {
-                let k = s.first().map(|x| x.len()).unwrap_or(0);
-                let mut sizes = vec![0usize; k];
-                for &i in idx.iter().filter(|&&i| !records[i].success) {
-                    if let Some((best, _)) =
-                        s[i].iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1))
-                    {
-                        sizes[best] += 1;
-                    }
-                }
-                sizes
+        let k = idx
+            .first()
+            .map_or(0, |&i| scores[i].failure_similarities.len());
+        let mut cluster_sizes = vec![0usize; k];
+        for &i in idx.iter().filter(|&&i| !records[i].success) {
+            let sims = &scores[i].failure_similarities;
+            if let Some((best, _)) = sims.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)) {
+                cluster_sizes[best] += 1;
             }
-            None => Vec::new(),
-        };
+        }
         for &i in idx {
-            rewards.push((task.clone(), variant.clone(), records[i].success, r[i]));
+            rewards.push((
+                task.clone(),
+                variant.clone(),
+                records[i].success,
+                scores[i].reward,
+            ));
         }
         out.push(GroupReport {
             task: task.clone(),

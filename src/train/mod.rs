@@ -4,4 +4,5 @@ pub mod clustering;
 pub mod eval;
 pub mod losses;
 pub mod optim;
+pub mod token_cache;
 pub mod trainer;

@@ -18,6 +18,7 @@ use super::augment::{AugmentConfig, AugmentDraw};
 use super::clustering::{align_to_previous, spherical_kmeans, Clustering};
 use super::losses::{bce_loss, cdc_loss, fvlc_loss, vlc_loss};
 use super::optim::{cosine_with_warmup, AdamW, GroupConfig, ParamGroup};
+use super::token_cache;
 use crate::config::ModelConfig;
 use crate::data::episodes::{EpisodeDataset, Frames};
 use crate::data::splits::SplitSpec;
@@ -462,26 +463,22 @@ impl Run {
     /// Frame tokens [n, 2, D] of every frame of a video (or of augmented copy `copy` > 0), from
     /// the disk cache (frozen encoder).
     fn cached_tokens(&self, v: &Video, dir: &Path, copy: usize) -> Result<Tensor> {
-        let stem = v.key.replace('/', "__");
         let (path, aug) = if copy == 0 {
-            (dir.join(format!("{stem}.safetensors")), None)
+            (token_cache::file(dir, &v.key, ""), None)
         } else {
             // The copy's draw depends only on the video, the copy and the augmentation config,
             // so runs sharing the cache see the same copies.
             let conf = serde_json::to_string(&self.cfg.augment).unwrap_or_default();
+            let stem = v.key.replace('/', "__");
             let key = fnv1a(format!("{stem}|{copy}|{conf}").as_bytes());
             let mut r = rand::rngs::StdRng::seed_from_u64(key);
             (
-                dir.join(format!("{stem}.aug{copy}-{:08x}.safetensors", key as u32)),
+                token_cache::file(dir, &v.key, &format!(".aug{copy}-{:08x}", key as u32)),
                 Some(AugmentDraw::sample(&self.cfg.augment, &mut r)),
             )
         };
-        if path.is_file() {
-            if let Ok(mut t) = load_tensors(&path) {
-                if let Some(x) = t.remove("tokens") {
-                    return Ok(x);
-                }
-            }
+        if let Some(x) = token_cache::load(&path) {
+            return Ok(x);
         }
         let frames = self.load_frames(v)?;
         let idx = if self.cfg.temporal_jitter {
@@ -491,9 +488,7 @@ impl Run {
         };
         let images = self.preprocess(&frames, &idx, aug)?;
         let tokens = self.model.frame_tokens(&images)?.detach();
-        let mut m = HashMap::new();
-        m.insert("tokens".to_string(), tokens.clone());
-        save_tensors(&m, &path)?;
+        token_cache::store(&path, &tokens)?;
         Ok(tokens)
     }
 

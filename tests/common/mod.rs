@@ -49,17 +49,6 @@ pub fn tiny_model(dir: &Path, seed: u64) -> PathBuf {
     out
 }
 
-/// The default model on the real backbones (written by `a2r fetch-backbones --default-model`).
-pub fn real_model_dir() -> PathBuf {
-    let d = adapt2reward::paths::default_model_dir();
-    assert!(
-        d.join("model.json").is_file(),
-        "no default model at {}: run `a2r fetch-backbones --default-model` (CI does)",
-        d.display()
-    );
-    d
-}
-
 /// The committed trained model (`models/adapt2reward-metaworld`: manifest + adapter; its
 /// backbones come from the backbone directory, checked by hash).
 pub fn committed_model_dir() -> PathBuf {

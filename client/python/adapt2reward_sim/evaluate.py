@@ -107,6 +107,12 @@ def hash_trial(t: Trial) -> int:
     return sum((i + 1) * b for i, b in enumerate(t.key.encode())) % 1_000_003
 
 
+def _mean_percent(values: list[float]) -> float:
+    """Mean of the recorded (non-NaN) fractions, in percent; NaN when none is recorded."""
+    known = [v for v in values if not np.isnan(v)]
+    return 100.0 * float(np.mean(known)) if known else float("nan")
+
+
 def table(results: list[TrialResult]) -> list[dict[str, object]]:
     """Success rate (%) per (source, task, variant): mean and std over seeds."""
     per_seed: dict[tuple[str, str, str], dict[int, list[bool]]] = defaultdict(
@@ -128,9 +134,7 @@ def table(results: list[TrialResult]) -> list[dict[str, object]]:
                 "trials": sum(len(v) for v in seeds.values()),
                 "success_mean": float(np.mean(rates)),
                 "success_std": float(np.std(rates)),
-                "candidates_success": 100.0 * float(np.nanmean(floor[(source, task, variant)]))
-                if not all(np.isnan(floor[(source, task, variant)]))
-                else float("nan"),
+                "candidates_success": _mean_percent(floor[(source, task, variant)]),
             }
         )
     return rows

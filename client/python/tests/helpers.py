@@ -17,6 +17,8 @@ import pytest
 from adapt2reward_client import RewardClient, TrajectoryScore
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
+# The committed default model (manifest + adapter; backbones from `a2r fetch-backbones`).
+DEFAULT_MODEL = REPO_ROOT / "models" / "adapt2reward-metaworld"
 SERVER_START_TIMEOUT_S = 120.0
 SHUTDOWN_TIMEOUT_S = 30.0
 _ADDR_RE = re.compile(r"^[0-9.]+:[0-9]+$|^\[[0-9a-fA-F:]+\]:[0-9]+$")

@@ -14,13 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import REPO_ROOT, start_server, stop_server
+from helpers import DEFAULT_MODEL, start_server, stop_server
 
 from adapt2reward_client import RewardClient
-
-
-def default_model_dir() -> Path:
-    return REPO_ROOT / "models" / "adapt2reward-metaworld"
 
 
 def grpcurl() -> str:
@@ -32,7 +28,7 @@ def grpcurl() -> str:
 
 @pytest.fixture(scope="module")
 def real_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    model = default_model_dir()
+    model = DEFAULT_MODEL
     if not (model / "model.json").is_file():
         pytest.fail(f"no default model at {model}")
     server = start_server(model, tmp_path_factory.mktemp("real"))

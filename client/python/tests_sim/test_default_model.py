@@ -19,9 +19,8 @@ from adapt2reward_sim.metaworld.tasks import get_task
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
-from helpers import REPO_ROOT, ServerProcess, start_server, stop_server  # noqa: E402
+from helpers import DEFAULT_MODEL, ServerProcess, start_server, stop_server  # noqa: E402
 
-MODEL = REPO_ROOT / "models" / "adapt2reward-metaworld"
 # (task, variant, minimum AUC on 8 + 8 fresh episodes; the offline tables report 48 per cell).
 # The episodes are seeded, so the figures are fixed: 1.000 in all three cases when written.
 CASES = [
@@ -38,7 +37,7 @@ def auc(pos: list[float], neg: list[float]) -> float:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    s = start_server(MODEL, tmp_path_factory.mktemp("default-model"))
+    s = start_server(DEFAULT_MODEL, tmp_path_factory.mktemp("default-model"))
     yield s
     stop_server(s)
 
