@@ -1,6 +1,9 @@
-//! Model configuration: backbone architectures, image size, frames, heads and prompts.
-//! Every choice `method.md` leaves open is a value here, stored in the model manifest.
+//! Model configuration: backbone architectures, image size, frames and their sampling rule,
+//! heads and prompts. Every choice `method.md` leaves open is a value here, stored in the model
+//! manifest.
 use serde::{Deserialize, Serialize};
+
+use crate::sampling::SamplingRule;
 
 /// DINOv2-style ViT frame encoder (HF `Dinov2Model` names).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -69,6 +72,13 @@ impl TextEncoderConfig {
     }
 }
 
+/// A grid of image regions (columns × rows) over the frame encoder's patch grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RegionGrid {
+    pub columns: usize,
+    pub rows: usize,
+}
+
 /// The temporal encoder over the frames of a trajectory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TemporalConfig {
@@ -76,6 +86,19 @@ pub struct TemporalConfig {
     pub num_heads: usize,
     pub mlp_ratio: usize,
     pub layer_norm_eps: f64,
+    /// Region tokens per frame besides [CLS] and the mean patch: the patch tokens averaged over
+    /// each region of this grid, taken relative to their mean over the trajectory's frames, so
+    /// that where something moved survives the pooling. None (manifests written before the
+    /// setting, and the default backbones): [CLS] and the mean patch only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub region_grid: Option<RegionGrid>,
+}
+
+impl TemporalConfig {
+    /// Tokens per frame the temporal encoder sees: [CLS], the mean patch, then the regions.
+    pub fn positions_per_frame(&self) -> usize {
+        2 + self.region_grid.map_or(0, |g| g.columns * g.rows)
+    }
 }
 
 impl Default for TemporalConfig {
@@ -85,6 +108,7 @@ impl Default for TemporalConfig {
             num_heads: 6,
             mlp_ratio: 4,
             layer_norm_eps: 1e-6,
+            region_grid: None,
         }
     }
 }
@@ -100,6 +124,10 @@ pub struct ModelConfig {
     pub image_height: usize,
     /// Frames per trajectory (T).
     pub frames: usize,
+    /// Which T frames of a trajectory the model looks at at inference (absent in manifests
+    /// written before the rule was a setting: the segment middles).
+    #[serde(default)]
+    pub sampling: SamplingRule,
     /// Shared embedding width of the video and text projections.
     pub embed_dim: usize,
     pub text_pooling: TextPooling,
@@ -130,6 +158,7 @@ impl ModelConfig {
             image_width: 112,
             image_height: 84,
             frames: 4,
+            sampling: SamplingRule::SegmentMiddle,
             embed_dim: 256,
             text_pooling: TextPooling::Mean,
             max_text_tokens: 64,
@@ -171,10 +200,17 @@ impl ModelConfig {
                 num_heads: 2,
                 mlp_ratio: 2,
                 layer_norm_eps: 1e-6,
+                // Every patch of the 4×3 grid: a random frame encoder's [CLS] and mean patch
+                // do not say where a small object is (tests/train_synthetic.rs).
+                region_grid: Some(RegionGrid {
+                    columns: 4,
+                    rows: 3,
+                }),
             },
             image_width: 56,
             image_height: 42,
             frames: 4,
+            sampling: SamplingRule::SegmentMiddle,
             embed_dim: 16,
             text_pooling: TextPooling::Mean,
             max_text_tokens: 96,
@@ -214,6 +250,15 @@ impl ModelConfig {
         if !fe.hidden_size.is_multiple_of(self.temporal.num_heads) {
             return Err("frame_encoder.hidden_size must divide by temporal.num_heads".into());
         }
+        if let Some(g) = self.temporal.region_grid {
+            let (gw, gh) = self.patch_grid();
+            if g.columns == 0 || g.rows == 0 || g.columns > gw || g.rows > gh {
+                return Err(format!(
+                    "temporal.region_grid {}x{} must be at least 1x1 and fit the {gw}x{gh} patch grid",
+                    g.columns, g.rows
+                ));
+            }
+        }
         let te = &self.text_encoder;
         if !te.hidden_size.is_multiple_of(te.num_attention_heads) {
             return Err("text_encoder.hidden_size must divide by its heads".into());
@@ -228,5 +273,36 @@ impl ModelConfig {
     pub fn patch_grid(&self) -> (usize, usize) {
         let p = self.frame_encoder.patch_size;
         (self.image_width / p, self.image_height / p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn manifests_without_a_sampling_rule_mean_segment_middles() {
+        // The committed model's manifest predates the setting and loads unchanged.
+        let m: serde_json::Value =
+            serde_json::from_str(include_str!("../models/adapt2reward-metaworld/model.json"))
+                .expect("committed model.json");
+        assert!(m["config"].get("sampling").is_none());
+        let cfg: ModelConfig = serde_json::from_value(m["config"].clone()).expect("config");
+        assert_eq!(cfg.sampling, SamplingRule::SegmentMiddle);
+        assert_eq!(cfg.frames, 4);
+    }
+
+    #[test]
+    fn the_sampling_rule_round_trips_beside_frames() {
+        let mut cfg = ModelConfig::tiny(10);
+        cfg.frames = 6;
+        cfg.sampling = SamplingRule::SegmentMiddleWithLast;
+        let v = serde_json::to_value(&cfg).expect("json");
+        assert_eq!(v["sampling"], "segment_middle_with_last");
+        let back: ModelConfig = serde_json::from_value(v).expect("back");
+        assert_eq!(back, cfg);
+        let mut v = serde_json::to_value(&cfg).expect("json");
+        v["sampling"] = "segment_start".into();
+        assert!(serde_json::from_value::<ModelConfig>(v).is_err());
     }
 }

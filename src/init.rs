@@ -16,6 +16,7 @@ use crate::manifest::{FileRef, Manifest, ModelFiles, FORMAT};
 use crate::model::frame_encoder::FrameEncoder;
 use crate::model::text_encoder::TextEncoder;
 use crate::model::Adapter;
+use crate::sampling::SamplingRule;
 
 /// A backend that makes up every tensor asked for, deterministically from (seed, name), and
 /// records it, so that building a module with it yields that module's full weight set.
@@ -261,6 +262,14 @@ pub enum BackboneSource {
     Tiny,
 }
 
+/// Frames per trajectory (T) and the rule that picks them, for a new model; `None` keeps the
+/// source's default (T = 4, segment middles).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FrameSettings {
+    pub frames: Option<usize>,
+    pub sampling: Option<SamplingRule>,
+}
+
 /// Writes a model directory with a seeded (untrained) adapter.
 pub fn init_model(
     out: &Path,
@@ -269,8 +278,27 @@ pub fn init_model(
     seed: u64,
     model_id: Option<String>,
 ) -> Result<Manifest> {
+    init_model_with(
+        out,
+        source,
+        failure_tasks,
+        seed,
+        model_id,
+        FrameSettings::default(),
+    )
+}
+
+/// As [`init_model`], with the model's T and frame-sampling rule chosen.
+pub fn init_model_with(
+    out: &Path,
+    source: BackboneSource,
+    failure_tasks: &[String],
+    seed: u64,
+    model_id: Option<String>,
+    frames: FrameSettings,
+) -> Result<Manifest> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
-    let (config, frame_encoder, text_encoder, tokenizer, kind) = match source {
+    let (mut config, frame_encoder, text_encoder, tokenizer, kind) = match source {
         BackboneSource::Files {
             frame_encoder,
             text_encoder,
@@ -305,6 +333,8 @@ pub fn init_model(
             )
         }
     };
+    config.frames = frames.frames.unwrap_or(config.frames);
+    config.sampling = frames.sampling.unwrap_or(config.sampling);
     config.validate().map_err(Error::InvalidInput)?;
     save_safetensors(
         &seeded_adapter(&config, failure_tasks.len(), seed)?,
@@ -365,5 +395,31 @@ mod tests {
         );
         let tau: Vec<f32> = adapter["temperature"].to_vec1().expect("vec");
         assert!((tau[0] - 0.07).abs() < 1e-6);
+    }
+
+    #[test]
+    fn frames_and_sampling_rule_are_chosen_at_init_and_stored() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let settings = FrameSettings {
+            frames: Some(6),
+            sampling: Some(SamplingRule::SegmentEnd),
+        };
+        let m = init_model_with(tmp.path(), BackboneSource::Tiny, &[], 1, None, settings)
+            .expect("init");
+        let back = Manifest::read(tmp.path()).expect("read");
+        assert_eq!(back, m);
+        assert_eq!(
+            (back.config.frames, back.config.sampling),
+            (6, SamplingRule::SegmentEnd)
+        );
+        let loaded = crate::manifest::load_model(tmp.path(), &[], &candle_core::Device::Cpu)
+            .expect("a T=6 model loads");
+        assert_eq!(loaded.model.config.frames, 6);
+        let bad = FrameSettings {
+            frames: Some(0),
+            sampling: None,
+        };
+        let e = init_model_with(tmp.path(), BackboneSource::Tiny, &[], 1, None, bad);
+        assert!(e.is_err_and(|e| e.to_string().contains("frames")));
     }
 }

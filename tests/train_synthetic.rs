@@ -4,11 +4,13 @@
 //! success/failure AUC rises from about 0.5 to at least 0.9, the failure clusters recover the
 //! planted modes, a reloaded model gives identical scores, and an interrupted run resumes to
 //! exactly the result of an uninterrupted one; the trained model directory is served as it is.
+//! The project's own `a2r dataset synth` task (a displacement past a threshold from a random
+//! start, random colours, near misses and random failures) is learned too.
 mod common;
 
 use std::path::{Path, PathBuf};
 
-use adapt2reward::data::episodes::{EpisodeInfo, EpisodeWriter};
+use adapt2reward::data::episodes::{write_synthetic, EpisodeInfo, EpisodeWriter, SynthOptions};
 use adapt2reward::data::splits::SplitSpec;
 use adapt2reward::init::{init_model, BackboneSource};
 use adapt2reward::train::clustering::purity;
@@ -216,6 +218,84 @@ fn auc(model: &Path, data: &Path) -> f64 {
     .expect("evaluate")
     .mean_auc
     .expect("auc")
+}
+
+/// `a2r dataset synth` data: success = the square moved at least a quarter of its travel the
+/// instructed way from a random start; failures are near misses and random motions; the square's
+/// colour is random. Before the temporal encoder saw region tokens ([CLS] and the mean patch
+/// only) this stayed at chance: held-out AUC 0.49 after the same 600 steps (0.52 after 4,000),
+/// CDC at log(B - 1). With them: 0.88. The same run without the region grid must stay low, so
+/// that the test tells the two apart.
+#[test]
+fn trainer_learns_the_synth_dataset() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let t = tmp.path();
+    let base = t.join("base");
+    init_model(&base, BackboneSource::Tiny, &[], 0, None).expect("tiny model");
+    let synth = |dir: &str, episodes: usize, seed: u64| {
+        let d = t.join(dir);
+        let opts = SynthOptions {
+            episodes,
+            seed,
+            ..SynthOptions::default()
+        };
+        write_synthetic(&d, &opts).expect("synthetic data");
+        d
+    };
+    let robot = synth("train", 400, 3);
+    let held_out = synth("held-out", 240, 7);
+    let config = |base: &Path, out: &str| TrainConfig {
+        base_model: base.to_path_buf(),
+        backbones: vec![],
+        robot_data: robot.clone(),
+        robot_split: SplitSpec::all(),
+        human_data: None,
+        out: t.join(out),
+        epochs: 3,
+        steps_per_epoch: Some(200),
+        lr_new: 2e-3,
+        lr_prompts: 1e-2,
+        train_frame_blocks: 0,
+        seed: 0,
+        ..TrainConfig::default()
+    };
+    let log = |l: &adapt2reward::train::trainer::StepLog, _: usize| {
+        if l.step.is_multiple_of(100) {
+            eprintln!(
+                "step {} cdc {:.3} vlc {:.3} fvlc {:.3} tau {:.3}",
+                l.step, l.cdc, l.vlc, l.fvlc, l.temperature
+            )
+        }
+    };
+
+    let before = auc(&base, &held_out);
+    let summary = train(config(&base, "run"), false, None, log).expect("train");
+    let after = auc(&summary.model_dir, &held_out);
+    eprintln!("synth held-out AUC: untrained {before:.3} -> trained {after:.3}");
+    assert!(before < 0.6, "untrained AUC {before} is already high");
+    assert!(after >= 0.8, "trained AUC {after} < 0.8 on the synth task");
+
+    // Without the region tokens (the same backbones; training starts from a fresh seeded
+    // adapter, so the base's own adapter is not read) the same run stays near chance.
+    let plain = t.join("plain");
+    let mut manifest = adapt2reward::Manifest::read(&base).expect("manifest");
+    manifest.config.temporal.region_grid = None;
+    std::fs::create_dir_all(&plain).expect("dir");
+    for f in [
+        &manifest.files.frame_encoder,
+        &manifest.files.text_encoder,
+        &manifest.files.tokenizer,
+    ] {
+        std::fs::copy(base.join(&f.file), plain.join(&f.file)).expect("copy backbone");
+    }
+    manifest.write(&plain).expect("write manifest");
+    let s = train(config(&plain, "run-plain"), false, None, |_, _| {}).expect("train plain");
+    let plain_auc = auc(&s.model_dir, &held_out);
+    eprintln!("synth held-out AUC without region tokens: {plain_auc:.3}");
+    assert!(
+        plain_auc < 0.7,
+        "without region tokens AUC {plain_auc}: the test no longer shows their effect"
+    );
 }
 
 #[test]

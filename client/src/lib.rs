@@ -14,7 +14,7 @@ use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
 pub use adapt2reward_proto::v1 as proto;
-pub use video::{segment_middle_indices, Video};
+pub use video::{sample_indices, Video};
 
 /// Client errors.
 #[derive(Debug, thiserror::Error)]
@@ -54,7 +54,9 @@ pub struct RewardClient {
     channel: Channel,
     info: Option<ModelInfo>,
     max_message_bytes: usize,
-    /// Send only the frames the server samples (same rule), saving bandwidth. On by default.
+    /// Send only the frames the server samples (the model's rule and T from GetModelInfo),
+    /// saving bandwidth; where the server reports no rule this client knows, every frame is
+    /// sent and the server samples. On by default.
     pub sample_client_side: bool,
 }
 
@@ -175,8 +177,13 @@ impl RewardClient {
     ) -> Result<ScoreBatch, ClientError> {
         let info = self.info().await?;
         let t = info.frames_per_trajectory as usize;
-        let videos: Vec<Video> = if self.sample_client_side {
-            videos.iter().map(|v| v.sampled(t)).collect()
+        // `sampling()` reads a value newer than this client as UNSPECIFIED: send every frame.
+        let rule = info.sampling();
+        let videos: Vec<Video> = if self.sample_client_side && t > 0 {
+            videos
+                .iter()
+                .map(|v| v.sampled_by(rule, t).unwrap_or_else(|| v.clone()))
+                .collect()
         } else {
             videos.to_vec()
         };

@@ -1,17 +1,33 @@
 //! Videos from disk for the client: a folder of PNG/JPEG frames (in name order) or a `.npy`
-//! uint8 array of shape (T, H, W, 3); and the server's frame sampling rule.
+//! uint8 array of shape (T, H, W, 3); and the server's frame sampling rules.
 use std::path::Path;
 
-use adapt2reward_proto::v1::{frame, Frame, PackedFrames, Trajectory};
+use adapt2reward_proto::v1::{frame, Frame, FrameSampling, PackedFrames, Trajectory};
 
 use crate::ClientError;
 
-/// The server's sampling rule: frame `floor((2i + 1) n / (2t))` for `i < t`.
-pub fn segment_middle_indices(n: usize, t: usize) -> Vec<usize> {
-    if n == 0 || t == 0 {
-        return Vec::new();
-    }
-    (0..t).map(|i| ((2 * i + 1) * n) / (2 * t)).collect()
+/// Indices of the `t` frames that the model's `rule` (GetModelInfo's `sampling`) picks from a
+/// trajectory of `n` frames, exactly as the server picks them (the formulas are in the proto;
+/// the engine's `adapt2reward::sampling::sample_indices` is the reference, and both reproduce
+/// `tests/fixtures/frame_sampling.json`). Empty when `n` or `t` is zero; `None` for
+/// `FRAME_SAMPLING_UNSPECIFIED`, which a client must answer by sending every frame.
+pub fn sample_indices(rule: FrameSampling, n: usize, t: usize) -> Option<Vec<usize>> {
+    let idx = match rule {
+        FrameSampling::Unspecified => return None,
+        _ if n == 0 || t == 0 => Vec::new(),
+        FrameSampling::SegmentMiddle => (0..t).map(|i| ((2 * i + 1) * n) / (2 * t)).collect(),
+        FrameSampling::SegmentEnd => (0..t)
+            .map(|i| ((i + 1) * n / t).saturating_sub(1))
+            .collect(),
+        FrameSampling::SegmentMiddleWithLast => {
+            let (m, head) = (t - 1, n - 1);
+            (0..m)
+                .map(|i| ((2 * i + 1) * head) / (2 * m))
+                .chain(std::iter::once(n - 1))
+                .collect()
+        }
+    };
+    Some(idx)
 }
 
 /// A video as the client holds it.
@@ -48,9 +64,21 @@ impl Video {
         }
     }
 
-    /// Only the frames the server would sample (`t` per trajectory), in order.
+    /// Only the `t` frames the model's `rule` picks, in order (what the server would sample);
+    /// `None` for a rule this client does not know (send the whole video then).
+    pub fn sampled_by(&self, rule: FrameSampling, t: usize) -> Option<Video> {
+        sample_indices(rule, self.len(), t).map(|idx| self.select(&idx))
+    }
+
+    /// The segment-middle frames (`FRAME_SAMPLING_SEGMENT_MIDDLE`, the default rule); for a
+    /// served model use [`Video::sampled_by`] with its `sampling`.
     pub fn sampled(&self, t: usize) -> Video {
-        let idx = segment_middle_indices(self.len(), t);
+        self.sampled_by(FrameSampling::SegmentMiddle, t)
+            .unwrap_or_else(|| self.clone())
+    }
+
+    /// The frames at `idx` (each `< self.len()`), in that order.
+    fn select(&self, idx: &[usize]) -> Video {
         match self {
             Video::Encoded(f) => Video::Encoded(idx.iter().map(|&i| f[i].clone()).collect()),
             Video::Packed {
@@ -61,7 +89,7 @@ impl Video {
             } => {
                 let size = height * width * 3;
                 let mut out = Vec::with_capacity(idx.len() * size);
-                for &i in &idx {
+                for &i in idx {
                     out.extend_from_slice(&data[i * size..(i + 1) * size]);
                 }
                 Video::Packed {
@@ -254,9 +282,42 @@ mod tests {
             .contains("expected 72"));
     }
 
+    /// The golden cases the engine's `sample_indices` wrote (`tests/fixtures/frame_sampling.json`
+    /// at the workspace root), with the rule's manifest name mapped onto the proto value.
+    #[test]
+    fn sampling_reproduces_the_golden_fixture() {
+        let text = include_str!("../../tests/fixtures/frame_sampling.json");
+        let cases: Vec<serde_json::Value> = serde_json::from_str(text).expect("fixture JSON");
+        assert!(cases.len() >= 3 * 11 * 4, "{} cases", cases.len());
+        let mut rules = std::collections::BTreeSet::new();
+        for c in &cases {
+            let name = c["rule"].as_str().expect("rule");
+            let rule = FrameSampling::from_str_name(&format!(
+                "FRAME_SAMPLING_{}",
+                name.to_ascii_uppercase()
+            ))
+            .unwrap_or_else(|| panic!("no proto value for rule {name:?}"));
+            let n = c["n"].as_u64().expect("n") as usize;
+            let t = c["t"].as_u64().expect("t") as usize;
+            let want: Vec<usize> = serde_json::from_value(c["indices"].clone()).expect("indices");
+            assert_eq!(sample_indices(rule, n, t), Some(want), "{c}");
+            rules.insert(rule as i32);
+        }
+        // Every rule the proto knows is in the fixture.
+        assert_eq!(rules.into_iter().collect::<Vec<_>>(), vec![1, 2, 3]);
+        assert_eq!(sample_indices(FrameSampling::Unspecified, 60, 4), None);
+        assert_eq!(
+            sample_indices(FrameSampling::SegmentEnd, 0, 4),
+            Some(vec![])
+        );
+    }
+
     #[test]
     fn sampling_matches_the_server_rule() {
-        assert_eq!(segment_middle_indices(60, 4), vec![7, 22, 37, 52]);
+        assert_eq!(
+            sample_indices(FrameSampling::SegmentMiddle, 60, 4),
+            Some(vec![7, 22, 37, 52])
+        );
         let data: Vec<u8> = (0..10u8).flat_map(|i| [i, i, i]).collect();
         let v = Video::Packed {
             frames: 10,
@@ -271,5 +332,13 @@ mod tests {
             }
             other => panic!("unexpected {other:?}"),
         }
+        match v.sampled_by(FrameSampling::SegmentEnd, 4) {
+            Some(Video::Packed { frames, data, .. }) => {
+                assert_eq!(frames, 4);
+                assert_eq!(data, vec![1, 1, 1, 4, 4, 4, 6, 6, 6, 9, 9, 9]);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        assert_eq!(v.sampled_by(FrameSampling::Unspecified, 4), None);
     }
 }

@@ -12,6 +12,7 @@ use std::time::Duration;
 
 use adapt2reward::paths;
 use adapt2reward::preprocess::{FrameLimits, Preprocessor};
+use adapt2reward::sampling::SamplingRule;
 use adapt2reward_proto::v1::reward_service_server::RewardServiceServer;
 use adapt2reward_proto::v1::{FrameSampling, ModelInfo, ServerLimits};
 use clap::Parser;
@@ -43,6 +44,15 @@ fn write_bound_addr(path: &Path, addr: &std::net::SocketAddr) -> std::io::Result
     std::fs::rename(&tmp, path)
 }
 
+/// The proto value of the model's frame-sampling rule.
+fn frame_sampling(rule: SamplingRule) -> FrameSampling {
+    match rule {
+        SamplingRule::SegmentMiddle => FrameSampling::SegmentMiddle,
+        SamplingRule::SegmentEnd => FrameSampling::SegmentEnd,
+        SamplingRule::SegmentMiddleWithLast => FrameSampling::SegmentMiddleWithLast,
+    }
+}
+
 fn model_info(loaded: &LoadedInfo, args: &ServerArgs) -> ModelInfo {
     let m = &loaded.manifest;
     let c = &m.config;
@@ -51,7 +61,7 @@ fn model_info(loaded: &LoadedInfo, args: &ServerArgs) -> ModelInfo {
         content_hash: loaded.content_hash.clone(),
         adapter_trained: m.adapter_trained,
         frames_per_trajectory: c.frames as u32,
-        sampling: FrameSampling::SegmentMiddle as i32,
+        sampling: frame_sampling(c.sampling) as i32,
         image_width: c.image_width as u32,
         image_height: c.image_height as u32,
         failure_prompt_instructions: m.failure_prompt_tasks.clone(),
@@ -191,6 +201,7 @@ async fn main() -> anyhow::Result<()> {
                 let ready = Ready {
                     preprocessor: Preprocessor::new(cfg.image_width, cfg.image_height),
                     frames: cfg.frames,
+                    sampling: cfg.sampling,
                     info: model_info(&info, &args),
                     pool,
                 };

@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use adapt2reward::preprocess::Preprocessor;
+use adapt2reward::sampling::SamplingRule;
 use adapt2reward_proto::v1::reward_service_server::RewardService;
 use adapt2reward_proto::v1::{
     GetModelInfoRequest, ModelInfo, ResponseMetadata, ScoreRequest, ScoreResponse, TrajectoryScore,
@@ -22,7 +23,9 @@ pub struct Ready {
     pub pool: InferencePool,
     pub info: ModelInfo,
     pub preprocessor: Preprocessor,
+    /// The model's T and the rule that picks those frames from a trajectory.
     pub frames: usize,
+    pub sampling: SamplingRule,
 }
 
 /// Shared state of the service.
@@ -50,11 +53,12 @@ fn ready(state: &State) -> Result<&Ready, Status> {
 fn prepare(
     req: &ScoreRequest,
     pre: &Preprocessor,
+    rule: SamplingRule,
     frames: usize,
     limits: &RequestLimits,
 ) -> Result<Vec<f32>, Status> {
     use rayon::prelude::*;
-    let sampled = validate(req, frames, limits)?;
+    let sampled = validate(req, rule, frames, limits)?;
     let per = pre.frame_len();
     let mut images = vec![0f32; sampled.len() * frames * per];
     images
@@ -69,7 +73,7 @@ fn prepare(
                     let s = s.strip_prefix("invalid input: ").unwrap_or(&s).to_string();
                     Status::invalid_argument(format!(
                         "trajectory {ti}, frame {}: {s}",
-                        sampled_index(n, frames, k)
+                        sampled_index(rule, n, frames, k)
                     ))
                 })?;
             }
@@ -128,7 +132,7 @@ impl RewardSvc {
                 .ready
                 .get()
                 .ok_or_else(|| Status::unavailable("model not loaded"))?;
-            let images = prepare(&req, &r.preprocessor, r.frames, &state.limits)?;
+            let images = prepare(&req, &r.preprocessor, r.sampling, r.frames, &state.limits)?;
             Ok::<_, Status>((req, images))
         })
         .await

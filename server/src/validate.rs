@@ -2,7 +2,7 @@
 //! problem (and the trajectory and frame it is in). Only the frames the model samples are
 //! decoded; every frame's size and header are checked.
 use adapt2reward::preprocess::{check_frame, FrameLimits, FrameRef};
-use adapt2reward::sampling::segment_middle_indices;
+use adapt2reward::sampling::{sample_indices, SamplingRule};
 use adapt2reward_proto::v1::{frame, ScoreRequest, Trajectory};
 use tonic::Status;
 
@@ -87,9 +87,11 @@ fn strip(e: &adapt2reward::Error) -> String {
     s.strip_prefix("invalid input: ").unwrap_or(&s).to_string()
 }
 
-/// Validates a request and returns, per trajectory, the frames to preprocess.
+/// Validates a request and returns, per trajectory, the frames to preprocess: the
+/// `frames_per_trajectory` frames the model's `rule` picks.
 pub fn validate<'a>(
     req: &'a ScoreRequest,
+    rule: SamplingRule,
     frames_per_trajectory: usize,
     limits: &RequestLimits,
 ) -> Result<Vec<SampledTrajectory<'a>>, Status> {
@@ -128,7 +130,7 @@ pub fn validate<'a>(
                 })?;
             }
         }
-        let frames = segment_middle_indices(n, frames_per_trajectory)
+        let frames = sample_indices(rule, n, frames_per_trajectory)
             .into_iter()
             .map(|i| frame_at(t, i))
             .collect::<Result<Vec<_>, _>>()
@@ -139,6 +141,6 @@ pub fn validate<'a>(
 }
 
 /// Sampled frame index `k` of each trajectory, for error messages.
-pub fn sampled_index(n: usize, t: usize, k: usize) -> usize {
-    segment_middle_indices(n, t).get(k).copied().unwrap_or(0)
+pub fn sampled_index(rule: SamplingRule, n: usize, t: usize, k: usize) -> usize {
+    sample_indices(rule, n, t).get(k).copied().unwrap_or(0)
 }

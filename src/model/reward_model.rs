@@ -9,7 +9,7 @@ use super::frame_encoder::FrameEncoder;
 use super::layers::{l2_normalize, linear};
 use super::temporal::{TemporalEncoder, POSITIONS_PER_FRAME};
 use super::text_encoder::{splice_prompt, TextEncoder, TextTokenizer};
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, RegionGrid};
 
 /// Canonical form of an instruction for matching failure-prompt pools: trimmed, lower-case,
 /// inner whitespace collapsed.
@@ -174,8 +174,9 @@ impl RewardModel {
         Ok(InstructionFeatures { text, failures })
     }
 
-    /// Per-frame tokens for the temporal encoder: images [M, 3, H, W] → [M, 2, D]
-    /// ([CLS], mean of patches), in chunks of `max_batch_frames`.
+    /// Per-frame tokens for the temporal encoder: images [M, 3, H, W] → [M, P, D]
+    /// ([CLS], mean of patches, then the regions of `temporal.region_grid`), in chunks of
+    /// `max_batch_frames`.
     pub fn frame_tokens(&self, images: &Tensor) -> Result<Tensor> {
         self.frame_tokens_cancellable(images, &|| false)
     }
@@ -206,13 +207,17 @@ impl RewardModel {
                     .detach();
                 self.frame_encoder.forward_from(&h, split)?
             };
-            outs.push(pool_frame_tokens(&tokens)?);
+            outs.push(pool_frame_tokens_with_regions(
+                &tokens,
+                self.config.patch_grid(),
+                self.config.temporal.region_grid,
+            )?);
             start += len;
         }
         Tensor::cat(&outs, 0)
     }
 
-    /// Video features [N, E] (L2-normalised) from frame tokens [N·T, 2, D].
+    /// Video features [N, E] (L2-normalised) from frame tokens [N·T, P, D].
     pub fn video_features(&self, frame_tokens: &Tensor) -> Result<Tensor> {
         let (m, p, d) = frame_tokens.dims3()?;
         let t = self.config.frames;
@@ -253,6 +258,51 @@ pub fn pool_frame_tokens(tokens: &Tensor) -> Result<Tensor> {
     let out = Tensor::cat(&[&cls, &patches], 1)?;
     debug_assert_eq!(out.dim(1)?, POSITIONS_PER_FRAME);
     Ok(out)
+}
+
+/// [M, 1 + gw·gh, D] → [M, 2 + R, D]: [CLS], the mean patch, and the mean of the patches of each
+/// of the R = columns·rows regions of `regions` over the `patch_grid` (gw, gh), row by row (the
+/// patches are in row-major order). Without a grid, as [`pool_frame_tokens`].
+pub fn pool_frame_tokens_with_regions(
+    tokens: &Tensor,
+    patch_grid: (usize, usize),
+    regions: Option<RegionGrid>,
+) -> Result<Tensor> {
+    let global = pool_frame_tokens(tokens)?;
+    let Some(g) = regions else {
+        return Ok(global);
+    };
+    let (m, l, d) = tokens.dims3()?;
+    let (gw, gh) = patch_grid;
+    if l != 1 + gw * gh || g.columns == 0 || g.rows == 0 || g.columns > gw || g.rows > gh {
+        candle_core::bail!(
+            "cannot pool {} tokens of a {gw}x{gh} patch grid into {}x{} regions",
+            l,
+            g.columns,
+            g.rows
+        );
+    }
+    // Averaging matrix [R, P]: region (r, c) covers rows [r·gh/R_h, (r+1)·gh/R_h) and columns
+    // likewise, each patch weighted 1 / (patches in the region).
+    let mut weights = vec![0f32; g.rows * g.columns * gw * gh];
+    for r in 0..g.rows {
+        let (y0, y1) = (r * gh / g.rows, (r + 1) * gh / g.rows);
+        for c in 0..g.columns {
+            let (x0, x1) = (c * gw / g.columns, (c + 1) * gw / g.columns);
+            let w = 1.0 / ((y1 - y0) * (x1 - x0)) as f32;
+            let row = (r * g.columns + c) * gw * gh;
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    weights[row + y * gw + x] = w;
+                }
+            }
+        }
+    }
+    let pool = Tensor::from_vec(weights, (1, g.rows * g.columns, gw * gh), tokens.device())?;
+    let patches = tokens.narrow(1, 1, l - 1)?.contiguous()?;
+    let regions = pool.broadcast_matmul(&patches)?;
+    debug_assert_eq!(regions.dims(), &[m, g.rows * g.columns, d]);
+    Tensor::cat(&[&global, &regions], 1)
 }
 
 /// Rewards from video features [N, E] and an instruction's features at temperature τ.

@@ -16,7 +16,7 @@ use crate::manifest::load_model;
 use crate::model::normalize_instruction;
 use crate::model::reward_model::{scores_from_features, TrajectoryScore};
 use crate::preprocess::{FrameRef, Preprocessor};
-use crate::sampling::segment_middle_indices;
+use crate::sampling::{sample_indices, SamplingRule};
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -106,10 +106,16 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     }
     let model = &mut loaded.model;
     let t = model.config.frames;
+    let rule = model.config.sampling;
     let pre = Preprocessor::new(model.config.image_width, model.config.image_height);
     let cache = cfg.cache_dir.as_ref().map(|d| {
+        // The segment-middle name predates the rule setting (existing caches stay valid).
+        let rule_tag = match rule {
+            SamplingRule::SegmentMiddle => String::new(),
+            r => format!("-{}", r.tag()),
+        };
         d.join(format!(
-            "eval-tokens-{}-{}x{}-t{t}",
+            "eval-tokens-{}-{}x{}-t{t}{rule_tag}",
             &loaded.manifest.files.frame_encoder.sha256[..12],
             pre.width,
             pre.height
@@ -121,9 +127,10 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
         let mut tokens = Vec::with_capacity(chunk.len());
         let mut todo = Vec::new();
         for (i, r) in chunk.iter().enumerate() {
-            let cached = cache
-                .as_ref()
-                .and_then(|d| token_cache::load(&token_cache::file(d, &r.id, "")));
+            let cached = cache.as_ref().and_then(|d| {
+                let positions = model.config.temporal.positions_per_frame();
+                token_cache::load(&token_cache::file(d, &r.id, ""), positions)
+            });
             if cached.is_none() {
                 todo.push(i);
             }
@@ -133,7 +140,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             let mut data_f = vec![0f32; todo.len() * t * pre.frame_len()];
             for (j, &i) in todo.iter().enumerate() {
                 let frames = data.load_frames(&chunk[i])?;
-                for (k, idx) in segment_middle_indices(frames.t, t).into_iter().enumerate() {
+                for (k, idx) in sample_indices(rule, frames.t, t).into_iter().enumerate() {
                     let off = (j * t + k) * pre.frame_len();
                     pre.frame_into(
                         FrameRef::Raw {

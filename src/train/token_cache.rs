@@ -13,12 +13,15 @@ pub fn file(dir: &Path, key: &str, suffix: &str) -> PathBuf {
     dir.join(format!("{}{suffix}.safetensors", key.replace('/', "__")))
 }
 
-/// The cached tokens, if the file exists and reads (an unreadable file counts as absent).
-pub fn load(path: &Path) -> Option<Tensor> {
+/// The cached tokens [frames, positions, D], if the file exists, reads and holds `positions`
+/// tokens per frame (an unreadable file, or one pooled for another temporal encoder, counts as
+/// absent).
+pub fn load(path: &Path, positions: usize) -> Option<Tensor> {
     if !path.is_file() {
         return None;
     }
-    load_tensors(path).ok()?.remove("tokens")
+    let t = load_tensors(path).ok()?.remove("tokens")?;
+    (t.dims3().ok()?.1 == positions).then_some(t)
 }
 
 /// Writes `tokens` atomically (the directory is created as needed).

@@ -30,7 +30,7 @@ use crate::model::layers::l2_normalize;
 use crate::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
 use crate::model::{normalize_instruction, Adapter, RewardModel};
 use crate::preprocess::Preprocessor;
-use crate::sampling::{segment_middle_indices, segment_random_indices};
+use crate::sampling::{sample_indices, segment_random_indices};
 use crate::weights::{load_tensors, save_tensors, verify_sha256, CheckedWeights};
 
 /// Human videos in the SSv2 layout.
@@ -95,8 +95,8 @@ pub struct TrainConfig {
     /// Where the frozen encoder's frame tokens are cached (default: `out/cache`). Runs on the
     /// same data, backbone and image size can share one.
     pub cache_dir: Option<PathBuf>,
-    /// Sample one random frame per segment (true) or always the segment middles, the frames
-    /// inference uses (false; the frozen-encoder cache then holds only those T frames).
+    /// Sample one random frame per segment (true) or always the frames inference uses, by the
+    /// model's sampling rule (false; the frozen-encoder cache then holds only those T frames).
     pub temporal_jitter: bool,
     /// With a frozen (cached) encoder: augmented copies of each video to cache as well, drawn
     /// once per (video, copy) from `augment`; each training sample picks the clean video or one
@@ -424,7 +424,8 @@ impl Run {
                 if cfg.temporal_jitter {
                     String::new()
                 } else {
-                    format!("-mid{}", mcfg.frames)
+                    // `-mid{T}` for segment middles, as before the rule was a setting.
+                    format!("-{}{}", mcfg.sampling.tag(), mcfg.frames)
                 }
             ))
         });
@@ -460,7 +461,7 @@ impl Run {
         }
     }
 
-    /// Frame tokens [n, 2, D] of every frame of a video (or of augmented copy `copy` > 0), from
+    /// Frame tokens [n, P, D] of every frame of a video (or of augmented copy `copy` > 0), from
     /// the disk cache (frozen encoder).
     fn cached_tokens(&self, v: &Video, dir: &Path, copy: usize) -> Result<Tensor> {
         let (path, aug) = if copy == 0 {
@@ -477,14 +478,16 @@ impl Run {
                 Some(AugmentDraw::sample(&self.cfg.augment, &mut r)),
             )
         };
-        if let Some(x) = token_cache::load(&path) {
+        let positions = self.model.config.temporal.positions_per_frame();
+        if let Some(x) = token_cache::load(&path, positions) {
             return Ok(x);
         }
         let frames = self.load_frames(v)?;
         let idx = if self.cfg.temporal_jitter {
             (0..frames.t).collect::<Vec<_>>()
         } else {
-            segment_middle_indices(frames.t, self.model.config.frames)
+            let c = &self.model.config;
+            sample_indices(c.sampling, frames.t, c.frames)
         };
         let images = self.preprocess(&frames, &idx, aug)?;
         let tokens = self.model.frame_tokens(&images)?.detach();
@@ -517,9 +520,9 @@ impl Run {
         )?)
     }
 
-    /// Frame tokens [T, 2, D] of the sampled frames of a video.
+    /// Frame tokens [T, P, D] of the sampled frames of a video.
     fn video_tokens<R: Rng>(&self, v: &Video, rng: Option<&mut R>) -> Result<Tensor> {
-        let t = self.model.config.frames;
+        let (t, rule) = (self.model.config.frames, self.model.config.sampling);
         if let Some(dir) = &self.cache_dir {
             let mut rng = rng;
             let copy = match (&mut rng, self.cfg.cached_augmentations) {
@@ -533,7 +536,7 @@ impl Run {
             let n = all.dim(0)?;
             let idx = match rng {
                 Some(r) => segment_random_indices(n, t, r),
-                None => segment_middle_indices(n, t),
+                None => sample_indices(rule, n, t),
             };
             let idx: Vec<u32> = idx.into_iter().map(|i| i as u32).collect();
             return Ok(all.index_select(&Tensor::new(idx.as_slice(), &self.device)?, 0)?);
@@ -544,11 +547,11 @@ impl Run {
                 let idx = if self.cfg.temporal_jitter {
                     segment_random_indices(frames.t, t, r)
                 } else {
-                    segment_middle_indices(frames.t, t)
+                    sample_indices(rule, frames.t, t)
                 };
                 (idx, Some(AugmentDraw::sample(&self.cfg.augment, r)))
             }
-            None => (segment_middle_indices(frames.t, t), None),
+            None => (sample_indices(rule, frames.t, t), None),
         };
         let images = self.preprocess(&frames, &idx, aug)?;
         Ok(self.model.frame_tokens(&images)?)

@@ -15,7 +15,7 @@ from adapt2reward_client.client import (
     ServerLimits,
     TrajectoryScore,
 )
-from adapt2reward_client.sampling import sample_frames, segment_middle_indices
+from adapt2reward_client.sampling import sample_frames, sample_indices, segment_middle_indices
 
 __version__ = "0.1.0"
 
@@ -30,5 +30,6 @@ __all__ = [
     "TrajectoryScore",
     "__version__",
     "sample_frames",
+    "sample_indices",
     "segment_middle_indices",
 ]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import enum
 import queue
 import threading
 import time
@@ -16,7 +15,7 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from adapt2reward_client._proto.adapt2reward.v1 import reward_pb2, reward_pb2_grpc
-from adapt2reward_client.sampling import sample_frames
+from adapt2reward_client.sampling import FrameSampling, sample_frames
 
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
@@ -38,14 +37,6 @@ _GRPC_MAX_INT = 2**31 - 1
 _TRAJECTORY_OVERHEAD_BYTES = 64
 # Bytes a request may add beyond instruction and trajectories (tags, request_id, slack).
 _REQUEST_OVERHEAD_BYTES = 1024
-
-
-class FrameSampling(enum.IntEnum):
-    """How the model's frames are chosen from a trajectory (mirrors the proto enum)."""
-
-    UNSPECIFIED = 0
-    #: Frame ``i`` of ``T`` is ``floor((2i + 1) * n / (2T))`` (see ``sampling``).
-    SEGMENT_MIDDLE = 1
 
 
 class RewardServiceError(RuntimeError, grpc.RpcError):
@@ -406,10 +397,12 @@ class RewardClient:
         """Score ``videos`` against ``instruction``; scores come back in the order of ``videos``.
 
         With ``sample=True`` the model's ``frames_per_trajectory`` frames are chosen on the
-        client by the server's rule (:func:`~adapt2reward_client.sampling.segment_middle_indices`)
-        and only those are sent; with ``sample=False`` every frame is sent and the server
-        samples. The result is the same. Videos are split into as many requests as the server's
-        limits (:meth:`info`) need. An empty ``videos`` gives an empty result without a request.
+        client by the model's rule (``info().sampling``, see
+        :func:`~adapt2reward_client.sampling.sample_indices`) and only those are sent; with
+        ``sample=False``, or where the server reports no rule this client knows, every frame is
+        sent and the server samples. The result is the same. Videos are split into as many
+        requests as the server's limits (:meth:`info`) need. An empty ``videos`` gives an empty
+        result without a request.
 
         Raises:
             TypeError, ValueError: bad arguments (checked before anything is sent).
@@ -568,8 +561,9 @@ class RewardClient:
     @staticmethod
     def _prepare(video: np.ndarray, where: str, model: ModelInfo, sample: bool) -> _Prepared:
         t = model.frames_per_trajectory
-        if sample and t > 0 and model.sampling == FrameSampling.SEGMENT_MIDDLE:
-            video = sample_frames(video, t)
+        # A rule newer than this client reads as UNSPECIFIED (ModelInfo.from_proto): send all.
+        if sample and t > 0 and model.sampling != FrameSampling.UNSPECIFIED:
+            video = sample_frames(video, t, model.sampling)
         limit = model.limits.max_frames_per_trajectory
         if limit and video.shape[0] > limit:
             raise ValueError(

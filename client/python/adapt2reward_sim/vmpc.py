@@ -18,7 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from adapt2reward_client import RewardClient
-from adapt2reward_client.sampling import segment_middle_indices
+from adapt2reward_client.sampling import FrameSampling, sample_indices
 
 
 class PlanningEnv(Protocol):
@@ -94,6 +94,17 @@ class PlanConfig:
     frames: int = 60
     steps_per_frame: int = 1
     frames_per_video: int = 4
+    sampling: int = int(FrameSampling.SEGMENT_MIDDLE)
+    """The served model's frame-sampling rule (``ModelInfo.sampling``): only those frames of
+    each candidate are rendered."""
+    proposal: str = "uniform"
+    """First-round candidates: ``uniform`` (an independent uniform action per frame) or
+    ``smooth`` (``proposal_segments`` piecewise-constant uniform actions: directed motions,
+    which is what pushing a cup needs)."""
+    proposal_segments: int = 6
+    render: bool = True
+    """Render the candidates' frames (False for reward sources that never look at them:
+    random and oracle; the candidates and outcomes are the same)."""
     cem_iterations: int = 0
     cem_elite_fraction: float = 0.1
     action_scale: float = 1.0
@@ -144,10 +155,22 @@ def rollout(
             frames[f] = env.render()
             t0 = time.perf_counter()
             t.rendering += t0 - t1
-    video = np.stack([frames[i] for i in frame_ids])
+    video = np.stack([frames[i] for i in frame_ids]) if frame_ids else np.zeros((0, 1, 1, 3))
     oracle, success = env.oracle_score(), env.success()
     t.simulation += time.perf_counter() - t0
     return video, oracle, success
+
+
+def proposals(rng: np.random.Generator, cfg: PlanConfig, shape: tuple[int, int, int]) -> np.ndarray:
+    """The first round's ``cfg.candidates`` action sequences of ``shape`` (see ``proposal``)."""
+    s = cfg.action_scale
+    if cfg.proposal == "uniform":
+        return rng.uniform(-s, s, (cfg.candidates, *shape))
+    if cfg.proposal != "smooth":
+        raise ValueError(f"unknown proposal {cfg.proposal!r}; expected uniform or smooth")
+    k = max(1, min(cfg.proposal_segments, shape[0]))
+    blocks = rng.uniform(-s, s, (cfg.candidates, k, *shape[1:]))
+    return blocks[:, (np.arange(shape[0]) * k) // shape[0]]
 
 
 def plan_and_execute(
@@ -156,7 +179,8 @@ def plan_and_execute(
     """One visual-MPC trial from the environment's current state."""
     rng = np.random.default_rng(cfg.seed)
     state = env.save_state()
-    frame_ids = segment_middle_indices(cfg.frames, cfg.frames_per_video)
+    frame_ids = sample_indices(cfg.sampling, cfg.frames, cfg.frames_per_video)
+    render_ids = frame_ids if cfg.render else []
     shape = (cfg.frames, cfg.steps_per_frame, env.action_dim)
     mean = np.zeros(shape)
     std = np.full(shape, cfg.action_scale)
@@ -167,13 +191,13 @@ def plan_and_execute(
     first_round_success = 0.0
     for it in range(cfg.cem_iterations + 1):
         if it == 0:
-            cands = rng.uniform(-cfg.action_scale, cfg.action_scale, (cfg.candidates, *shape))
+            cands = proposals(rng, cfg, shape)
         else:
             cands = rng.normal(mean, std, (cfg.candidates, *shape))
         cands = np.clip(cands, -1.0, 1.0)
         videos, oracles, wins = [], [], []
         for a in cands:
-            v, o, ok = rollout(env, state, a, frame_ids, cfg.steps_per_frame, timing)
+            v, o, ok = rollout(env, state, a, render_ids, cfg.steps_per_frame, timing)
             videos.append(v)
             oracles.append(o)
             wins.append(ok)
@@ -189,7 +213,7 @@ def plan_and_execute(
         elite = cands[np.argsort(-r)[: max(1, int(cfg.cem_elite_fraction * len(cands)))]]
         mean, std = elite.mean(axis=0), elite.std(axis=0) + 1e-3
     assert best_actions is not None
-    _, oracle, success = rollout(env, state, best_actions, frame_ids, cfg.steps_per_frame, timing)
+    _, oracle, success = rollout(env, state, best_actions, [], cfg.steps_per_frame, timing)
     return PlanResult(
         success=success,
         best_reward=best_reward,

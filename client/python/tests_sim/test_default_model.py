@@ -14,7 +14,7 @@ import pytest
 
 from adapt2reward_client import RewardClient
 from adapt2reward_client.episodes import EpisodeDataset
-from adapt2reward_sim.metaworld import collect
+from adapt2reward_sim.metaworld import collect, sweep
 from adapt2reward_sim.metaworld.tasks import get_task
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
@@ -61,3 +61,33 @@ def test_committed_model_separates_fresh_successes_and_failures(
     assert labels.sum() == 8 and (~labels).sum() == 8
     a = auc(list(rewards[labels]), list(rewards[~labels]))
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"
+
+
+# (task, sweep cell, minimum AUC on 8 + 8 fresh episodes from a camera far from the training
+# one: the held-out azimuth band, which no training scene used, and the far side of the table).
+# Seed base 7000: episodes unlike the sweep's (1000) and the training data's.
+CAMERA_CASES = [
+    ("close_drawer", "cam_azp060_elm040", 0.85),
+    ("move_faucet_handle", "cam_azp060_elm065", 0.85),
+    ("close_drawer", "cam_azm090_elm040", 0.85),
+]
+
+
+@pytest.mark.parametrize(("task", "cell", "minimum"), CAMERA_CASES)
+def test_committed_model_generalises_to_unseen_cameras(
+    server: ServerProcess, tmp_path: Path, task: str, cell: str, minimum: float
+) -> None:
+    out = tmp_path / "sweep"
+    argv = ["collect", "--out", str(out), "--tasks", task, "--cells", cell, "--per-class", "8"]
+    assert sweep.main([*argv, "--workers", "2", "--seed-base", "7000"]) == 0
+    data = EpisodeDataset.open(out)
+    recs = list(data.records)
+    assert sum(r.success for r in recs) == 8 and sum(not r.success for r in recs) == 8
+    with RewardClient(server.address) as c:
+        rule = sweep.rule_name(c.info())
+        pick = [sweep.STORED_FRAMES.index(f) for f in sweep.RULE_FRAMES[rule]]
+        scores = c.score(get_task(task).instruction, [data.load_frames(r)[pick] for r in recs])
+    pos = [s.reward for s, r in zip(scores, recs, strict=True) if r.success]
+    neg = [s.reward for s, r in zip(scores, recs, strict=True) if not r.success]
+    a = auc(pos, neg)
+    assert a >= minimum, f"{task} [{cell}]: AUC {a:.3f} < {minimum}"

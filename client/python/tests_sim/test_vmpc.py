@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
-from adapt2reward_sim.vmpc import PlanConfig, oracle_reward, plan_and_execute, rollout
+from adapt2reward_sim.vmpc import PlanConfig, oracle_reward, plan_and_execute, proposals, rollout
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
@@ -48,6 +48,29 @@ def test_oracle_plan_executes_the_best_candidate_exactly() -> None:
     env.restore_state(state)
     video, _, _ = rollout(env, state, np.zeros((60, 1, 4)), [7, 22, 37, 52], 1)
     assert video.shape == (4, 120, 180, 3) and video.dtype == np.uint8
+
+
+def test_smooth_proposals_and_unrendered_planning_give_the_same_choice() -> None:
+    rng = np.random.default_rng(0)
+    cfg = PlanConfig(candidates=5, proposal="smooth", proposal_segments=6)
+    c = proposals(rng, cfg, (60, 1, 4))
+    assert c.shape == (5, 60, 1, 4)
+    # Piecewise constant: 6 blocks of 10 frames, each one action.
+    assert np.array_equal(c[:, :10], np.repeat(c[:, :1], 10, axis=1))
+    assert len({tuple(c[0, f, 0]) for f in range(60)}) == 6
+    with pytest.raises(ValueError, match="proposal"):
+        proposals(rng, PlanConfig(proposal="bogus"), (60, 1, 4))
+    # An oracle that never looks at frames plans the same without rendering them.
+    env = MetaWorldTaskEnv("close_drawer", "train", scene_seed=0)
+    results = []
+    for render in (True, False):
+        env.reset(5)
+        cfg = PlanConfig(candidates=6, seed=2, proposal="smooth", render=render)
+        results.append(plan_and_execute(env, "closing drawer", oracle_reward(), cfg))
+    assert results[0].rewards == results[1].rewards
+    assert results[0].success == results[1].success
+    assert results[0].timing.rendering > 0 and results[1].timing.rendering == 0
+    env.close()
 
 
 def test_evaluate_command_writes_tables_and_resumes(tmp_path: Path) -> None:

@@ -8,8 +8,9 @@ use std::time::Instant;
 
 use adapt2reward::backbones::fetch::BackboneFiles;
 use adapt2reward::backbones::{fetch_backbones, FetchOptions};
-use adapt2reward::init::{init_model, BackboneSource};
+use adapt2reward::init::{init_model, init_model_with, BackboneSource, FrameSettings};
 use adapt2reward::paths;
+use adapt2reward::sampling::SamplingRule;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use clap::{Parser, Subcommand};
@@ -69,6 +70,15 @@ enum Cmd {
         image_width: Option<usize>,
         #[arg(long)]
         image_height: Option<usize>,
+        /// Frames per trajectory the model looks at (T) [default: 4].
+        #[arg(long)]
+        frames: Option<usize>,
+        /// How the T frames are picked from a trajectory of n: segment-middle
+        /// (floor((2i+1)n/2T)), segment-end (max(floor((i+1)n/T) - 1, 0): the last frame of
+        /// each segment, so frame n-1 is included) or segment-middle-with-last (T-1 segment
+        /// middles of the first n-1 frames, then frame n-1) [default: segment-middle].
+        #[arg(long)]
+        sampling: Option<SamplingRule>,
         #[arg(long)]
         model_id: Option<String>,
         /// Replace an existing model directory.
@@ -172,6 +182,8 @@ fn main() -> anyhow::Result<()> {
             failure_tasks,
             image_width,
             image_height,
+            frames,
+            sampling,
             model_id,
             force,
         } => {
@@ -194,7 +206,8 @@ fn main() -> anyhow::Result<()> {
             } else {
                 PAPER_TASKS.iter().map(|s| s.to_string()).collect()
             };
-            let m = init_model(&out, source, &tasks, seed, model_id)?;
+            let frames = FrameSettings { frames, sampling };
+            let m = init_model_with(&out, source, &tasks, seed, model_id, frames)?;
             eprintln!("wrote {} to {}", m.model_id, out.display());
         }
         Cmd::Dataset { cmd } => dataset::run(cmd)?,

@@ -14,7 +14,8 @@ pub struct TrainArgs {
     /// JSON config file (fields of `TrainConfig`); flags override it.
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Model directory to start from (backbones + config) [default: the default model].
+    /// Model directory to start from (backbones + config, T and the frame-sampling rule
+    /// included: the trained model keeps them) [default: the default model].
     #[arg(long)]
     base_model: Option<PathBuf>,
     /// Robot-episode dataset.
@@ -45,7 +46,8 @@ pub struct TrainArgs {
     /// Last N frame-encoder blocks to train (0 = frozen, features cached).
     #[arg(long)]
     train_frame_blocks: Option<usize>,
-    /// Always train on the segment-middle frames (no temporal jitter; a smaller cache).
+    /// Always train on the frames inference uses, by the base model's sampling rule (no
+    /// temporal jitter; a smaller cache).
     #[arg(long)]
     no_temporal_jitter: bool,
     /// Augmented copies of each video cached with a frozen encoder (0: none).

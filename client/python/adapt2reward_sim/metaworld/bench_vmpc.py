@@ -28,18 +28,24 @@ def main(argv: list[str] | None = None) -> int:
     env = MetaWorldTaskEnv(spec.key, args.variant)
     client = None
     model_id = "oracle"
-    frames_per_video = 4
+    frames_per_video, sampling = 4, 1
     if args.addr:
         client = RewardClient(args.addr, timeout=3600)
         client.wait_for_health(timeout=120)
         info = client.info()
         model_id, frames_per_video = info.model_id, info.frames_per_trajectory
+        sampling = int(info.sampling)
         reward = server_reward(client)
     else:
         reward = oracle_reward()
     for r in range(args.repeats):
         env.reset(r)
-        cfg = PlanConfig(candidates=args.candidates, frames_per_video=frames_per_video, seed=r)
+        cfg = PlanConfig(
+            candidates=args.candidates,
+            frames_per_video=frames_per_video,
+            sampling=sampling,
+            seed=r,
+        )
         t0 = time.perf_counter()
         res = plan_and_execute(env, spec.instruction, reward, cfg)
         total = time.perf_counter() - t0

@@ -17,10 +17,11 @@ kept are replayed, deterministically, with the frames rendered.
 from __future__ import annotations
 
 import argparse
+import math
 import multiprocessing as mp
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,17 +29,42 @@ import numpy as np
 
 from adapt2reward_client.episodes import EpisodeWriter
 
+from .appearance import Lighting, oriented_task, random_scene
 from .env import MetaWorldTaskEnv
-from .tasks import get_task
+from .tasks import CupPushExpert, TaskSpec, get_task
+from .variants import VARIANTS, SceneVariant
 
 KINDS = ("scripted", "random", "noisy_expert", "truncated_expert", "undo_expert")
+CUP_PUSH_KINDS = (*KINDS, "wrong_direction", "short_push", "high_push")
+"""Cup-pushing tasks add hard near-successes: the cup pushed another way (90° to 180° off),
+not far enough, or pushed high so that it may tip. Labels stay the criterion's."""
 SOURCE = {
     "scripted": "scripted",
     "random": "random",
     "noisy_expert": "near_success",
     "truncated_expert": "near_success",
     "undo_expert": "near_success",
+    "wrong_direction": "near_success",
+    "short_push": "near_success",
+    "high_push": "near_success",
 }
+
+
+def kinds_for(task: TaskSpec) -> tuple[str, ...]:
+    """The attempt kinds of ``task``, cycled by attempt index."""
+    return CUP_PUSH_KINDS if isinstance(task.expert, CupPushExpert) else KINDS
+
+
+def _with_expert(
+    env: MetaWorldTaskEnv, expert: CupPushExpert, seed: int, ids: Sequence[int]
+) -> Any:
+    """Run ``expert`` in place of the task's own (noise 0.03), then restore the task."""
+    task = env.task
+    env.task = replace(task, expert=expert)
+    try:
+        return env.run_expert(seed, render=ids, noise=0.03)
+    finally:
+        env.task = task
 
 
 @dataclass
@@ -49,14 +75,46 @@ class Attempt:
     success: bool
     frames: np.ndarray
     values: dict[str, Any]
+    extra: dict[str, Any]
 
 
 _ENV: MetaWorldTaskEnv | None = None
+_SCENE: FixedScene | None = None
+"""The worker's scene: None for the named variant, a ``FixedScene`` for a custom one (the
+sweep's cells), or ``RANDOMIZED`` for a new random scene per attempt."""
+RANDOMIZED = "randomized"
 
 
-def _init(task: str, variant: str, scene_seed: int) -> None:
-    global _ENV
-    _ENV = MetaWorldTaskEnv(task, variant, scene_seed=scene_seed)
+@dataclass(frozen=True)
+class FixedScene:
+    """A custom scene for every attempt: a variant (camera, colours, arrangement), lighting."""
+
+    variant: SceneVariant | None
+    lighting: Lighting | None = None
+
+
+def _init(task: str, variant: str, scene_seed: int, scene: FixedScene | None = None) -> None:
+    global _ENV, _SCENE
+    base = variant if variant in VARIANTS else "train"
+    _ENV = MetaWorldTaskEnv(task, base, scene_seed=scene_seed)
+    _SCENE = scene
+    if scene is not None and scene.variant is not None:
+        _ENV.set_scene(scene.variant, scene.lighting)
+        _ENV.set_task(oriented_task(get_task(task), scene.variant.camera))
+    _ENV_TASK[0] = get_task(task)
+
+
+_ENV_TASK: list[Any] = [None]
+
+
+def _prepare(env: MetaWorldTaskEnv, seed: int) -> dict[str, Any]:
+    """Set the attempt's scene (randomised scenes only); returns what to record of it."""
+    if _SCENE is None or _SCENE.variant is not None:
+        return {}
+    sc = random_scene(seed)
+    env.set_scene(sc.variant, sc.lighting)
+    env.set_task(oriented_task(_ENV_TASK[0], sc.variant.camera))
+    return {"scene": sc.describe()}
 
 
 def _expert_actions(
@@ -70,6 +128,30 @@ def _expert_actions(
         out.append(a)
         env.step(a)
     return out
+
+
+def parse_offsets(text: str) -> list[int]:
+    """``--segment-frames`` ("3,8,15"): env frames within each segment, 1-based."""
+    try:
+        out = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--segment-frames: {e}") from e
+    if not out or any(v < 1 for v in out) or out != sorted(set(out)):
+        raise argparse.ArgumentTypeError("--segment-frames needs increasing integers >= 1")
+    return out
+
+
+def stored_frames_at(n: int, t: int, offsets: Sequence[int]) -> list[int]:
+    """Env frames stored when each of ``t`` equal segments keeps the frames ``offsets`` (1-based
+    within the segment): ``n = 60, t = 4, offsets = 3,8,15`` stores actions 3, 8, 15, 18, 23,
+    30, ... 60, whose segment middles (8, 23, 38, 53) and segment ends (15, 30, 45, 60) are
+    exactly the frames a 60-frame rollout gives under either sampling rule."""
+    if n % t:
+        raise ValueError(f"{n} frames do not split into {t} equal segments")
+    seg = n // t
+    if max(offsets) > seg:
+        raise ValueError(f"segment frame {max(offsets)} exceeds the segment length {seg}")
+    return [k * seg + o for k in range(t) for o in offsets]
 
 
 def stored_frames(n: int, t: int, per_segment: int) -> list[int]:
@@ -94,8 +176,10 @@ def attempt(index: int, base_seed: int, render: tuple[int, ...] | None = None) -
     env = _ENV
     if env is None:
         raise RuntimeError("worker not initialised")
-    kind = KINDS[index % len(KINDS)]
     seed = base_seed * 1_000_003 + index
+    scene = _prepare(env, seed)
+    kinds = kinds_for(env.task)
+    kind = kinds[index % len(kinds)]
     rng = np.random.default_rng(seed)
     n = env.frames_per_episode
     ids: Sequence[int] = range(1, n + 1) if render is None else render
@@ -109,6 +193,22 @@ def attempt(index: int, base_seed: int, render: tuple[int, ...] | None = None) -
         steps = rng.uniform(-0.4, 0.4, (n, 4))
         actions = np.clip(np.cumsum(steps, axis=0), -1, 1).astype(np.float32)
         ep = env.run(actions, render=ids)
+    elif kind in ("wrong_direction", "short_push", "high_push"):
+        ex = env.task.expert
+        assert isinstance(ex, CupPushExpert)
+        if kind == "wrong_direction":
+            turn = math.radians(float(rng.choice([-1.0, 1.0]) * rng.uniform(90.0, 180.0)))
+            c, s_ = math.cos(turn), math.sin(turn)
+            d = (
+                c * ex.direction[0] - s_ * ex.direction[1],
+                s_ * ex.direction[0] + c * ex.direction[1],
+            )
+            ex = replace(ex, direction=d)
+        elif kind == "short_push":
+            ex = replace(ex, distance=float(rng.uniform(0.1, 0.45)) * ex.distance)
+        else:
+            ex = replace(ex, push_height=float(rng.uniform(0.06, 0.09)))
+        ep = _with_expert(env, ex, seed, ids)
     elif kind == "truncated_expert":
         k = int(rng.integers(n // 10, n // 3))
         actions = _expert_actions(env, seed, 0.03, rng, k)
@@ -134,7 +234,9 @@ def attempt(index: int, base_seed: int, render: tuple[int, ...] | None = None) -
         for k, v in ep.result.values.items()
     }
     frames = ep.frames if ep.frames is not None else np.zeros((0, 0, 0, 3), np.uint8)
-    return Attempt(index, kind, seed, bool(ep.success), frames, values)
+    if ep.success_at:
+        scene["success_at_stored_frames"] = [bool(v) for v in ep.success_at]
+    return Attempt(index, kind, seed, bool(ep.success), frames, values, scene)
 
 
 def _attempt_star(args: tuple[int, int, tuple[int, ...]]) -> Attempt:
@@ -145,6 +247,37 @@ def _outcome_star(args: tuple[int, int]) -> tuple[int, bool]:
     """(index, success) of an attempt played without rendering."""
     a = attempt(args[0], args[1], ())
     return a.index, a.success
+
+
+def write_attempt(
+    writer: EpisodeWriter,
+    episode_id: str,
+    a: Attempt,
+    spec: TaskSpec,
+    variant: str,
+    ids: Sequence[int],
+    **metadata: Any,
+) -> None:
+    """Writes attempt ``a`` as episode ``episode_id``, with its generator, the criterion's
+    values, the stored env frames and ``metadata``."""
+    writer.write(
+        episode_id,
+        a.frames,
+        instruction=spec.instruction,
+        success=a.success,
+        source=SOURCE[a.kind],
+        variant=variant,
+        seed=a.seed,
+        metadata={
+            "attempt": a.index,
+            "generator": a.kind,
+            "criterion": a.values,
+            **metadata,
+            "task_key": spec.key,
+            "frames_after_action": list(ids),
+            **a.extra,
+        },
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -165,7 +298,28 @@ def main(argv: list[str] | None = None) -> int:
         help="store only this many frames in each of --segments segments (0: all 60)",
     )
     ap.add_argument("--segments", type=int, default=4, help="the model's frames per video (T)")
+    ap.add_argument(
+        "--segment-frames",
+        type=parse_offsets,
+        default=None,
+        help="store these env frames (1-based) of each segment, e.g. 3,8,15 (overrides "
+        "--frames-per-segment)",
+    )
+    ap.add_argument(
+        "--randomize",
+        action="store_true",
+        help="a random scene per attempt (appearance.random_scene: camera outside the held-out "
+        "band, colours, lighting, object shift); cup directions follow the camera",
+    )
     args = ap.parse_args(argv)
+    scene = FixedScene(None) if args.randomize else None
+    if args.randomize and args.variant == "train":
+        args.variant = RANDOMIZED
+    return run(args, scene)
+
+
+def run(args: argparse.Namespace, scene: FixedScene | None) -> int:
+    """Collect as ``main`` does, with ``scene`` (None: the named variant) for every attempt."""
 
     spec = get_task(args.task)
     out: Path = args.out
@@ -188,9 +342,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ctx = mp.get_context("spawn")
     with ctx.Pool(
-        args.workers, initializer=_init, initargs=(spec.key, args.variant, args.scene_seed)
+        args.workers, initializer=_init, initargs=(spec.key, args.variant, args.scene_seed, scene)
     ) as pool:
-        ids = tuple(stored_frames(60, args.segments, args.frames_per_segment))
+        if args.segment_frames:
+            ids = tuple(stored_frames_at(60, args.segments, args.segment_frames))
+        else:
+            ids = tuple(stored_frames(60, args.segments, args.frames_per_segment))
         nxt = start
         while nxt < limit and (have[True] < want[True] or have[False] < want[False]):
             need = sum(max(0, want[k] - have[k]) for k in (True, False))
@@ -211,22 +368,14 @@ def main(argv: list[str] | None = None) -> int:
                     raise RuntimeError(
                         f"attempt {a.index} replayed with rendering gave a different outcome"
                     )
-                writer.write(
+                write_attempt(
+                    writer,
                     f"{prefix}-{a.index:06d}",
-                    a.frames,
-                    instruction=spec.instruction,
-                    success=a.success,
-                    source=SOURCE[a.kind],
-                    variant=args.variant,
-                    seed=a.seed,
-                    metadata={
-                        "attempt": a.index,
-                        "generator": a.kind,
-                        "criterion": a.values,
-                        "scene_seed": args.scene_seed,
-                        "task_key": spec.key,
-                        "frames_after_action": list(ids),
-                    },
+                    a,
+                    spec,
+                    args.variant,
+                    ids,
+                    scene_seed=args.scene_seed,
                 )
                 have[a.success] += 1
                 print(

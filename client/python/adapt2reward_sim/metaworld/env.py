@@ -26,6 +26,7 @@ are reproducible across envs created in one process.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import math
 import os
 import pickle
@@ -42,6 +43,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
+from adapt2reward_sim.metaworld.appearance import Lighting
 from adapt2reward_sim.metaworld.tasks import (
     CUP_HALF_HEIGHT,
     CUP_RADIUS,
@@ -213,6 +215,46 @@ def apply_colours(model: mujoco.MjModel, colours: ColourScheme) -> None:
         obj_slot += 1
 
 
+@dataclass(frozen=True)
+class _Look:
+    """The model's original colours and lights, so scenes can be switched and undone."""
+
+    mat_rgba: FloatArray
+    geom_rgba: FloatArray
+    light_diffuse: FloatArray
+    headlight_ambient: FloatArray
+    headlight_diffuse: FloatArray
+
+    @staticmethod
+    def of(model: mujoco.MjModel) -> _Look:
+        return _Look(
+            model.mat_rgba.copy(),
+            model.geom_rgba.copy(),
+            model.light_diffuse.copy(),
+            np.array(model.vis.headlight.ambient),
+            np.array(model.vis.headlight.diffuse),
+        )
+
+    def restore(self, model: mujoco.MjModel) -> None:
+        model.mat_rgba[:] = self.mat_rgba
+        model.geom_rgba[:] = self.geom_rgba
+        model.light_diffuse[:] = self.light_diffuse
+        model.vis.headlight.ambient[:] = self.headlight_ambient
+        model.vis.headlight.diffuse[:] = self.headlight_diffuse
+
+
+def apply_lighting(model: mujoco.MjModel, lighting: Lighting) -> None:
+    """Change the scene's lights in place (see ``appearance.Lighting``)."""
+    if lighting.is_default():
+        return
+    gain = lighting.scale * np.asarray(lighting.tint, dtype=np.float64)
+    model.light_diffuse[:] = np.clip(model.light_diffuse * gain, 0.0, 1.0)
+    if lighting.headlight is not None:
+        h = lighting.headlight * np.asarray(lighting.tint, dtype=np.float64)
+        model.vis.headlight.ambient[:] = h
+        model.vis.headlight.diffuse[:] = h
+
+
 # --------------------------------------------------------------------------------------------
 # The environment
 # --------------------------------------------------------------------------------------------
@@ -244,6 +286,9 @@ class Episode:
     """(60, 4) the actions taken."""
     success: bool
     result: CriterionResult
+    success_at: tuple[bool, ...] = ()
+    """The criterion's verdict at each frame of ``frame_indices`` (where a success or an undo
+    happens late shows here)."""
 
 
 _LIVE_ENVS: weakref.WeakSet[MetaWorldTaskEnv] = weakref.WeakSet()
@@ -302,6 +347,8 @@ class MetaWorldTaskEnv:
         self.model: mujoco.MjModel = self._env.model
         self.data: mujoco.MjData = self._env.data
         apply_fast_render_settings(self.model)
+        self._original_look = _Look.of(self.model)
+        self._lighting = Lighting()
         apply_colours(self.model, self.variant.colours)
 
         m = self.model
@@ -320,7 +367,14 @@ class MetaWorldTaskEnv:
             and (m.geom_contype[g] != 0 or m.geom_conaffinity[g] != 0)
         ]
 
+        roots = m.body_rootid[m.geom_bodyid]
+        scenery = {robot_root, 0}
+        for name in ("tablelink", "RetainingWall", "mocap"):
+            with contextlib.suppress(KeyError):
+                scenery.add(int(m.body_rootid[m.body(name).id]))
+        self._object_geom_mask = np.array([int(r) not in scenery for r in roots], dtype=bool)
         self._renderer: mujoco.Renderer | None = None
+        self._seg_renderer: mujoco.Renderer | None = None
         self._camera = make_camera(self.variant.camera)
         self._scene_option = mujoco.MjvOption()
         self._scene_option.sitegroup[:] = 0
@@ -331,6 +385,47 @@ class MetaWorldTaskEnv:
         self._start: Measures | None = None
         self._cup_start: FloatArray | None = None
         self._track = EpisodeTrack()
+
+    # ---------------------------------------------------------------- scene
+
+    def set_scene(self, variant: SceneVariant, lighting: Lighting | None = None) -> None:
+        """Switch to another scene (camera, colours, object arrangement, lighting) without
+        rebuilding the simulation; takes effect at the next ``reset``/``render``."""
+        self._original_look.restore(self.model)
+        self.variant = variant
+        apply_colours(self.model, variant.colours)
+        self._lighting = lighting or Lighting()
+        apply_lighting(self.model, self._lighting)
+        self._camera = make_camera(variant.camera)
+
+    def set_task(self, task: TaskSpec) -> None:
+        """Swap in a task of the same simulated scene (e.g. ``appearance.oriented_task``: the
+        same cup task with its directions on another camera's axes)."""
+        if task.env_name != self.task.env_name or task.scene != self.task.scene:
+            raise ValueError(f"task {task.key!r} needs another scene than {self.task.key!r}")
+        self.task = task
+
+    def object_pixels(self) -> int:
+        """How many pixels of the current view show the task objects (not the robot, the
+        table, the walls or the floor), from MuJoCo's segmentation rendering: the simulator's
+        own answer to "is the object visible from this camera"."""
+        global _ATEXIT_REGISTERED
+        if self._seg_renderer is None:
+            self._seg_renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
+            self._seg_renderer.enable_segmentation_rendering()
+            if not _ATEXIT_REGISTERED:
+                atexit.register(_close_renderers)
+                _ATEXIT_REGISTERED = True
+            _LIVE_ENVS.add(self)
+        self._seg_renderer.update_scene(
+            self.data, camera=self._camera, scene_option=self._scene_option
+        )
+        seg = self._seg_renderer.render()
+        ids, types = seg[..., 0], seg[..., 1]
+        geoms = ids[(types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)]
+        if geoms.size == 0:
+            return 0
+        return int(self._object_geom_mask[geoms].sum())
 
     # ---------------------------------------------------------------- helpers
 
@@ -581,6 +676,9 @@ class MetaWorldTaskEnv:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self._seg_renderer is not None:
+            self._seg_renderer.close()
+            self._seg_renderer = None
         _LIVE_ENVS.discard(self)
 
     def close(self) -> None:
@@ -635,10 +733,12 @@ class MetaWorldTaskEnv:
             wanted = {int(i) for i in render}
         frames: list[Frame] = []
         indices: list[int] = []
+        success_at: list[bool] = []
         actions: list[np.ndarray] = []
         if self._frame in wanted:
             frames.append(self.render())
             indices.append(self._frame)
+            success_at.append(self.evaluate().success)
         while not self.done:
             a = np.clip(np.asarray(act(self._frame), dtype=np.float32).reshape(4), -1, 1)
             actions.append(a)
@@ -646,6 +746,7 @@ class MetaWorldTaskEnv:
             if self._frame in wanted:
                 frames.append(self.render())
                 indices.append(self._frame)
+                success_at.append(self.evaluate().success)
         result = self.evaluate()
         return Episode(
             frames=np.stack(frames) if frames else None,
@@ -653,6 +754,7 @@ class MetaWorldTaskEnv:
             actions=np.stack(actions) if actions else np.zeros((0, 4), np.float32),
             success=result.success,
             result=result,
+            success_at=tuple(success_at),
         )
 
     def run_expert(

@@ -45,6 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--candidates", type=int, default=300)
     ap.add_argument("--cem-iterations", type=int, default=0)
     ap.add_argument(
+        "--proposal",
+        choices=["uniform", "smooth"],
+        default="uniform",
+        help="first-round candidates: iid uniform actions, or piecewise-constant (smooth)",
+    )
+    ap.add_argument(
         "--reward-field",
         choices=["reward", "success_probability"],
         default="reward",
@@ -56,13 +62,14 @@ def main(argv: list[str] | None = None) -> int:
     model_id = args.source
     reward: RewardSource
     client: RewardClient | None = None
-    frames_per_video = 4
+    frames_per_video, sampling = 4, 1
     if args.source == "server":
         client = RewardClient(args.addr, timeout=600)
         client.wait_for_health(timeout=120)
         info = client.info()
         model_id = info.model_id
         frames_per_video = info.frames_per_trajectory
+        sampling = int(info.sampling)
         reward = server_reward(client, args.reward_field)
     elif args.source == "random":
         reward = random_reward(0)
@@ -73,7 +80,10 @@ def main(argv: list[str] | None = None) -> int:
         frames=60,
         steps_per_frame=1,
         frames_per_video=frames_per_video,
+        sampling=sampling,
         cem_iterations=args.cem_iterations,
+        proposal=args.proposal,
+        render=args.source == "server",
     )
     todo = trials(args.tasks, args.variants, args.seeds, args.trials)
 

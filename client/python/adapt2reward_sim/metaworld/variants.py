@@ -105,7 +105,9 @@ def _hsv(h: float, s: float, v: float) -> tuple[float, float, float]:
     return (round(r, 4), round(g, 4), round(b, 4))
 
 
-def _random_colours(scene_seed: int) -> ColourScheme:
+def random_colours(scene_seed: int) -> ColourScheme:
+    """The colour scheme of ``scene_seed`` (test variants use seeds 0-2; training scenes of
+    ``appearance.random_scene`` use seeds from 10,000 on)."""
     rng = np.random.default_rng([scene_seed, _SALT_COLOURS])
     # Hues are spread around the wheel from a random start so parts stay distinguishable, and
     # kept away from the training scene's dominant hues (red arm, brown wood, green drawer).
@@ -169,7 +171,7 @@ def make_variant(name: VariantName | str, scene_seed: int = 0) -> SceneVariant:
         raise ValueError(f"unknown variant {name!r}; expected one of {VARIANTS}")
     if name == "train":
         return SceneVariant(name="train", scene_seed=scene_seed)
-    colours = _random_colours(scene_seed)
+    colours = random_colours(scene_seed)
     camera = _random_camera(scene_seed) if name in ("test2", "test3") else TRAIN_CAMERA
     arrangement = _random_arrangement(scene_seed) if name == "test3" else Arrangement()
     return SceneVariant(

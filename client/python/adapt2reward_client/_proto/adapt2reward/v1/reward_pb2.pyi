@@ -11,8 +11,12 @@ class FrameSampling(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     FRAME_SAMPLING_UNSPECIFIED: _ClassVar[FrameSampling]
     FRAME_SAMPLING_SEGMENT_MIDDLE: _ClassVar[FrameSampling]
+    FRAME_SAMPLING_SEGMENT_END: _ClassVar[FrameSampling]
+    FRAME_SAMPLING_SEGMENT_MIDDLE_WITH_LAST: _ClassVar[FrameSampling]
 FRAME_SAMPLING_UNSPECIFIED: FrameSampling
 FRAME_SAMPLING_SEGMENT_MIDDLE: FrameSampling
+FRAME_SAMPLING_SEGMENT_END: FrameSampling
+FRAME_SAMPLING_SEGMENT_MIDDLE_WITH_LAST: FrameSampling
 
 class RawImage(_message.Message):
     __slots__ = ("width", "height", "rgb8")

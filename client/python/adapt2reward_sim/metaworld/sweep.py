@@ -1,0 +1,551 @@
+"""``python -m adapt2reward_sim.metaworld.sweep``: how well a served reward separates success
+from failure from cameras, lights and colours it was not trained on.
+
+Three steps, each resumable (rerun the same command to continue):
+
+- ``collect --out DATA``: held-out episodes for every *cell* of the sweep and every target task,
+  balanced successes and failures (labels from the simulator's criteria; cup directions follow
+  the cell's camera, see ``appearance.oriented_task``), fresh attempt seeds (``1000 + cell``).
+  The cells (``cells()``):
+  - a camera grid around the table: azimuth offsets from the training camera of -120° to +120°
+    in steps of 30°, elevations -15°, -40°, -65°, at 1.3 m, with a per-cell look-at jitter;
+  - distances 0.8 m and 1.8 m at offsets 0° and +60°;
+  - at the training camera: the three test colour schemes and three lighting changes.
+  A cell only counts where the task's objects are visible: MuJoCo's segmentation rendering
+  counts their pixels at the start (``MetaWorldTaskEnv.object_pixels``); a cell with fewer
+  than ``max(30, 0.35 x the training camera's count x (0.95 m / distance)²)`` is recorded as
+  not visible and skipped.
+  Episodes keep 8 frames: the segment middles (env frames 8, 23, 38, 53) and the segment ends
+  (15, 30, 45, 60) of T = 4, and the criterion's verdict at each (``success_at_stored_frames``).
+  Output: the robot-episode format (docs/datasets.md) plus ``cells.jsonl``.
+- ``score --data DATA --addr HOST:PORT --out DIR``: scores every episode through the server
+  (the frames of the served model's sampling rule), caches the scores per episode
+  (``scores.jsonl``), and writes per task x cell the ROC-AUC of the reward and of the success
+  probability: ``auc.csv``, ``auc.md``, ``auc.png`` (a heat map over azimuth x elevation per
+  task, and the appearance cells).
+- ``report --runs DIR... --out OUT``: one table and plot comparing models (one row per model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from adapt2reward_client.episodes import EpisodeDataset, EpisodeWriter
+
+from . import collect
+from .appearance import (
+    NAMED_LIGHTINGS,
+    Lighting,
+    camera_at,
+    in_heldout_band,
+    oriented_task,
+)
+from .env import MetaWorldTaskEnv
+from .tasks import TARGET_TASKS, get_task
+from .variants import TRAIN_CAMERA, SceneVariant, random_colours
+
+AZIMUTHS = (-120, -90, -60, -30, 0, 30, 60, 90, 120)
+ELEVATIONS = (-15, -40, -65)
+GRID_DISTANCE = 1.3
+STORED_FRAMES = (8, 15, 23, 30, 38, 45, 53, 60)
+"""Env frames kept per episode: segment middles and ends of T = 4 over 60 actions."""
+RULE_FRAMES = {
+    "segment_middle": (8, 23, 38, 53),
+    "segment_end": (15, 30, 45, 60),
+}
+SEED_BASE = 1000
+MAX_ATTEMPTS = 240
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One scene of the sweep."""
+
+    name: str
+    kind: str
+    """``camera``, ``distance``, ``colours`` or ``lighting``."""
+    index: int
+    azimuth_offset: float
+    elevation: float
+    distance: float
+    lookat_jitter: tuple[float, float] = (0.0, 0.0)
+    colour_seed: int | None = None
+    lighting: str | None = None
+
+    def variant(self) -> SceneVariant:
+        cam = camera_at(self.azimuth_offset, self.elevation, self.distance, self.lookat_jitter)
+        if self.kind in ("colours", "lighting"):
+            cam = TRAIN_CAMERA
+        colours = random_colours(self.colour_seed) if self.colour_seed is not None else None
+        v = SceneVariant(name=self.name, camera=cam)  # type: ignore[arg-type]
+        return replace(v, colours=colours) if colours is not None else v
+
+    def light(self) -> Lighting:
+        return NAMED_LIGHTINGS[self.lighting] if self.lighting else Lighting()
+
+    def heldout_band(self) -> bool:
+        return in_heldout_band(self.variant().camera)
+
+
+def _signed(v: float) -> str:
+    """``p060``, ``m120``, ``000``: a signed angle as episode ids allow it."""
+    n = round(v)
+    return f"{'p' if n > 0 else 'm' if n < 0 else ''}{abs(n):03d}"
+
+
+def cells() -> list[Cell]:
+    """Every cell of the sweep, in a fixed order (the order seeds them)."""
+    out: list[Cell] = []
+
+    def jitter(i: int) -> tuple[float, float]:
+        rng = np.random.default_rng([i, 0x5EE])
+        return (
+            round(float(rng.uniform(-0.04, 0.04)), 4),
+            round(float(rng.uniform(-0.04, 0.04)), 4),
+        )
+
+    for el in ELEVATIONS:
+        for az in AZIMUTHS:
+            i = len(out)
+            out.append(
+                Cell(
+                    f"cam_az{_signed(az)}_el{_signed(el)}",
+                    "camera",
+                    i,
+                    az,
+                    el,
+                    GRID_DISTANCE,
+                    jitter(i),
+                )
+            )
+    for az in (0, 60):
+        for d in (0.8, 1.8):
+            i = len(out)
+            out.append(
+                Cell(f"dist_az{_signed(az)}_d{d:.1f}", "distance", i, az, -40.0, d, jitter(i))
+            )
+    for s in (0, 1, 2):
+        out.append(Cell(f"colours_test{s}", "colours", len(out), 0.0, -40.0, 0.95, colour_seed=s))
+    for name in NAMED_LIGHTINGS:
+        out.append(Cell(f"light_{name}", "lighting", len(out), 0.0, -40.0, 0.95, lighting=name))
+    return out
+
+
+# ------------------------------------------------------------------------------ collection
+
+_ENVS: dict[str, MetaWorldTaskEnv] = {}
+_REF_PIXELS: dict[str, int] = {}
+
+
+def _env_for(task: str) -> MetaWorldTaskEnv:
+    if task not in _ENVS:
+        env = MetaWorldTaskEnv(task, "train")
+        env.reset(SEED_BASE)
+        _REF_PIXELS[task] = env.object_pixels()
+        _ENVS[task] = env
+    return _ENVS[task]
+
+
+def _collect_cell(job: tuple[str, Cell, int, set[str], int]) -> dict[str, Any]:
+    """Collect one (task, cell) in this worker: visibility first, then balanced episodes."""
+    task, cell, per_class, have, seed_base = job
+    env = _env_for(task)
+    variant = cell.variant()
+    env.set_scene(variant, cell.light())
+    env.set_task(oriented_task(get_task(task), variant.camera))
+    collect._ENV = env  # collect.attempt plays on the worker's env
+    collect._SCENE = None
+    seed = seed_base + cell.index
+    env.reset(seed * 1_000_003)
+    px = env.object_pixels()
+    # Apparent size falls as 1/distance²: compare with the training camera's count at its
+    # distance, scaled to this camera's.
+    scale = (TRAIN_CAMERA.distance / variant.camera.distance) ** 2
+    threshold = max(30, int(0.35 * _REF_PIXELS[task] * scale))
+    info: dict[str, Any] = {
+        "task": task,
+        "cell": cell.name,
+        "object_pixels": px,
+        "threshold": threshold,
+        "visible": px >= threshold,
+        "episodes": [],
+    }
+    if not info["visible"]:
+        return info
+    want = {True: per_class, False: per_class}
+    got = {True: 0, False: 0}
+    for i in range(MAX_ATTEMPTS):
+        if got[True] >= want[True] and got[False] >= want[False]:
+            break
+        a = collect.attempt(i, seed, ())
+        if got[a.success] >= want[a.success]:
+            continue
+        got[a.success] += 1
+        ep_id = f"{get_task(task).key}-{cell.name}-{i:06d}"
+        if ep_id in have:
+            continue
+        r = collect.attempt(i, seed, STORED_FRAMES)
+        if r.success != a.success:
+            raise RuntimeError(f"{ep_id}: replay with rendering gave another outcome")
+        info["episodes"].append((ep_id, r))
+    info["successes"], info["failures"] = got[True], got[False]
+    return info
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    out: Path = args.out
+    writer = (
+        EpisodeWriter.append(out)
+        if (out / "episodes.jsonl").is_file()
+        else EpisodeWriter.create(out)
+    )
+    have = {r.id for r in writer.records}
+    cells_path = out / "cells.jsonl"
+    done = set()
+    if cells_path.is_file():
+        for line in cells_path.read_text().splitlines():
+            if line.strip():
+                o = json.loads(line)
+                done.add((o["task"], o["cell"]))
+    all_cells = [c for c in cells() if not args.cells or c.name in args.cells]
+    jobs = [
+        (get_task(t).key, c, args.per_class, have, args.seed_base)
+        for c in all_cells
+        for t in args.tasks
+        if (get_task(t).key, c.name) not in done
+    ]
+    total = len(jobs) + len(done)
+    print(f"sweep collect: {len(done)}/{total} cells done, {len(jobs)} to go", file=sys.stderr)
+    t0 = time.time()
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(args.workers) as pool, cells_path.open("a") as cf:
+        for k, info in enumerate(pool.imap_unordered(_collect_cell, jobs), 1):
+            task = info["task"]
+            spec = get_task(task)
+            cell = next(c for c in all_cells if c.name == info["cell"])
+            for ep_id, a in info.pop("episodes"):
+                collect.write_attempt(writer, ep_id, a, spec, cell.name, STORED_FRAMES)
+            cf.write(json.dumps(info) + "\n")
+            cf.flush()
+            el = time.time() - t0
+            print(
+                f"[{len(done) + k}/{total}] {task} {info['cell']}: "
+                f"{'visible' if info['visible'] else 'NOT visible'} ({info['object_pixels']} px)"
+                f" {info.get('successes', 0)}+{info.get('failures', 0)} episodes; "
+                f"{el:.0f} s, ~{el / k * (len(jobs) - k):.0f} s left",
+                file=sys.stderr,
+                flush=True,
+            )
+    writer.close()
+    return 0
+
+
+# ------------------------------------------------------------------------------ scoring
+
+
+def roc_auc(pos: Sequence[float], neg: Sequence[float]) -> float:
+    """P(score of a success > score of a failure), ties counting half; NaN without both."""
+    if not pos or not neg:
+        return math.nan
+    p = np.asarray(pos, dtype=np.float64)[:, None]
+    n = np.asarray(neg, dtype=np.float64)[None, :]
+    return float(((p > n).sum() + 0.5 * (p == n).sum()) / (p.size * n.size))
+
+
+def rule_name(info: Any) -> str:
+    """The served model's sampling rule, if the sweep's stored frames serve it."""
+    name = getattr(info.sampling, "name", str(info.sampling)).lower()
+    if info.frames_per_trajectory != 4 or name not in RULE_FRAMES:
+        raise SystemExit(
+            f"the sweep stores the frames of T = 4 under {sorted(RULE_FRAMES)}; the served model "
+            f"has T = {info.frames_per_trajectory} and rule {name!r}"
+        )
+    return name
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    from adapt2reward_client import RewardClient
+
+    ds = EpisodeDataset.open(args.data)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    scores_path = out / "scores.jsonl"
+    with RewardClient(args.addr) as client:
+        client.wait_for_health(timeout=args.wait)
+        info = client.info()
+        rule = rule_name(info)
+        pick = [STORED_FRAMES.index(f) for f in RULE_FRAMES[rule]]
+        scored: dict[str, dict[str, Any]] = {}
+        if scores_path.is_file():
+            for line in scores_path.read_text().splitlines():
+                o = json.loads(line)
+                if o["model_id"] == info.model_id and o["rule"] == rule:
+                    scored[o["id"]] = o
+        todo = [r for r in ds.records if r.id not in scored]
+        print(
+            f"sweep score: model {info.model_id} ({rule}), {len(scored)} scored, {len(todo)} to go",
+            file=sys.stderr,
+        )
+        by_instr: dict[str, list[Any]] = {}
+        for r in todo:
+            by_instr.setdefault(r.instruction, []).append(r)
+        t0 = time.time()
+        n_done = 0
+        with scores_path.open("a") as f:
+            for instr, recs in by_instr.items():
+                for i in range(0, len(recs), args.batch):
+                    chunk = recs[i : i + args.batch]
+                    videos = [ds.load_frames(r.id)[pick] for r in chunk]
+                    res = client.score(instr, videos)
+                    for r, s in zip(chunk, res, strict=True):
+                        o = {
+                            "id": r.id,
+                            "model_id": info.model_id,
+                            "rule": rule,
+                            "reward": s.reward,
+                            "success_probability": s.success_probability,
+                        }
+                        scored[r.id] = o
+                        f.write(json.dumps(o) + "\n")
+                    f.flush()
+                    n_done += len(chunk)
+                    el = time.time() - t0
+                    print(
+                        f"[{n_done}/{len(todo)}] {el:.0f} s, "
+                        f"~{el / n_done * (len(todo) - n_done):.0f} s left",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+    rows = auc_rows(ds, scored)
+    meta = {"model_id": info.model_id, "rule": rule, "label": args.label or info.model_id}
+    write_run(rows, meta, out)
+    print(summary_line(rows, meta["label"]))
+    return 0
+
+
+def auc_rows(ds: Any, scored: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (task, cell): AUCs of the reward and the success probability, counts."""
+    by_cell = {c.name: c for c in cells()}
+    groups: dict[tuple[str, str], list[tuple[Any, dict[str, Any]]]] = {}
+    for r in ds.records:
+        if r.id in scored and r.variant in by_cell:
+            groups.setdefault((str(r.metadata.get("task_key")), r.variant), []).append(
+                (r, scored[r.id])
+            )
+    rows = []
+    for (task, cname), items in sorted(groups.items()):
+        c = by_cell[cname]
+        pos = [s["reward"] for r, s in items if r.success]
+        neg = [s["reward"] for r, s in items if not r.success]
+        pp = [s["success_probability"] for r, s in items if r.success]
+        pn = [s["success_probability"] for r, s in items if not r.success]
+        has_p = all(v is not None for v in pp + pn)
+        late = sum(
+            1
+            for r, _ in items
+            if len(r.metadata.get("success_at_stored_frames", [])) == len(STORED_FRAMES)
+            and r.metadata["success_at_stored_frames"][6] != r.success
+        )
+        rows.append(
+            {
+                "task": task,
+                "instruction": get_task(task).instruction,
+                "cell": cname,
+                "kind": c.kind,
+                "azimuth_offset": c.azimuth_offset,
+                "elevation": c.elevation,
+                "distance": c.distance,
+                "heldout_band": c.heldout_band() if c.kind in ("camera", "distance") else False,
+                "successes": len(pos),
+                "failures": len(neg),
+                "late_changes": late,
+                "auc_reward": roc_auc(pos, neg),
+                "auc_success_probability": roc_auc(pp, pn) if has_p else math.nan,
+                "mean_reward_success": float(np.mean(pos)) if pos else math.nan,
+                "mean_reward_failure": float(np.mean(neg)) if neg else math.nan,
+            }
+        )
+    return rows
+
+
+def _fmt(v: float) -> str:
+    return "n/a" if isinstance(v, float) and math.isnan(v) else f"{v:.3f}"
+
+
+def _aucs(rows: list[dict[str, Any]], task: str, keep: Any) -> list[float]:
+    return [
+        r["auc_reward"]
+        for r in rows
+        if r["task"] == task and keep(r) and not math.isnan(r["auc_reward"])
+    ]
+
+
+def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per task: mean and minimum reward AUC over visible camera cells, the held-out band's
+    mean, the appearance cells' mean."""
+    out: dict[str, dict[str, float]] = {}
+    for task in sorted({r["task"] for r in rows}):
+        cam = _aucs(rows, task, lambda r: r["kind"] in ("camera", "distance"))
+        band = _aucs(rows, task, lambda r: r["heldout_band"])
+        app = _aucs(rows, task, lambda r: r["kind"] in ("colours", "lighting"))
+        out[task] = {
+            "camera_mean": float(np.mean(cam)) if cam else math.nan,
+            "camera_min": float(np.min(cam)) if cam else math.nan,
+            "band_mean": float(np.mean(band)) if band else math.nan,
+            "appearance_mean": float(np.mean(app)) if app else math.nan,
+            "cells": float(len(cam)),
+        }
+    return out
+
+
+def summary_line(rows: list[dict[str, Any]], label: str) -> str:
+    s = summary(rows)
+    parts = [
+        f"{t}: mean {_fmt(v['camera_mean'])} min {_fmt(v['camera_min'])}" for t, v in s.items()
+    ]
+    return f"{label}: " + "; ".join(parts)
+
+
+def write_run(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -> None:
+    keys = list(rows[0].keys()) if rows else []
+    with (out / "auc.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    (out / "run.json").write_text(json.dumps({**meta, "summary": summary(rows)}, indent=1))
+    lines = [
+        f"# Camera and scene sweep: {meta['label']}",
+        "",
+        f"Model `{meta['model_id']}`, sampling rule `{meta['rule']}`. ROC-AUC of the reward "
+        "(success probability in brackets) per task and cell; `*` marks cells in the held-out "
+        "azimuth band of the randomised training scenes; n/a: not both labels.",
+        "",
+        "| task | cell | az | el | dist | S+F | AUC reward (p) |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        band = "*" if r["heldout_band"] else ""
+        lines.append(
+            f"| {r['instruction']} | {r['cell']}{band} | {r['azimuth_offset']:+.0f} | "
+            f"{r['elevation']:.0f} | {r['distance']:.1f} | {r['successes']}+{r['failures']} | "
+            f"{_fmt(r['auc_reward'])} ({_fmt(r['auc_success_probability'])}) |"
+        )
+    (out / "auc.md").write_text("\n".join(lines) + "\n")
+    heatmap(rows, meta["label"], out / "auc.png")
+
+
+def heatmap(rows: list[dict[str, Any]], label: str, path: Path) -> None:
+    """AUC of the reward over azimuth offset x elevation, one panel per task."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in rows})
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks), 3.2), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        grid = np.full((len(ELEVATIONS), len(AZIMUTHS)), np.nan)
+        for r in rows:
+            if r["task"] == task and r["kind"] == "camera":
+                i = ELEVATIONS.index(int(r["elevation"]))
+                j = AZIMUTHS.index(int(r["azimuth_offset"]))
+                grid[i, j] = r["auc_reward"]
+        im = ax.imshow(grid, vmin=0.3, vmax=1.0, cmap="RdYlGn", aspect="auto")
+        for i in range(len(ELEVATIONS)):
+            for j in range(len(AZIMUTHS)):
+                v = grid[i, j]
+                ax.text(
+                    j, i, "x" if math.isnan(v) else f"{v:.2f}", ha="center", va="center", fontsize=7
+                )
+        ax.set_xticks(range(len(AZIMUTHS)), [f"{a:+d}" for a in AZIMUTHS], fontsize=7)
+        ax.set_yticks(range(len(ELEVATIONS)), [f"{e}°" for e in ELEVATIONS], fontsize=7)
+        lo, hi = AZIMUTHS.index(30), AZIMUTHS.index(90)
+        ax.axvspan(lo + 0.5, hi - 0.5, fill=False, edgecolor="black", linewidth=1.2, linestyle="--")
+        ax.set_title(get_task(task).instruction, fontsize=9)
+        ax.set_xlabel("azimuth offset from the training camera (°)", fontsize=7)
+    axes[0][0].set_ylabel("elevation", fontsize=8)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="ROC-AUC of the reward")
+    fig.suptitle(
+        f"{label}: success-vs-failure AUC by camera (dashed: held-out band; x: not visible)",
+        fontsize=9,
+    )
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ report
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """One row per model: per task the mean and minimum AUC over the camera cells, the held-out
+    band's mean, the appearance cells' mean."""
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    table: list[dict[str, Any]] = []
+    for run in args.runs:
+        meta = json.loads((run / "run.json").read_text())
+        for task, v in meta["summary"].items():
+            table.append({"model": meta["label"], "task": task, **v})
+    keys = ["model", "task", "camera_mean", "camera_min", "band_mean", "appearance_mean", "cells"]
+    with (out / "sweep_summary.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(table)
+    lines = [
+        "| model | task | cameras: mean AUC | min | held-out band | colours + lighting | cells |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in table:
+        lines.append(
+            f"| {r['model']} | {get_task(r['task']).instruction} | {_fmt(r['camera_mean'])} | "
+            f"{_fmt(r['camera_min'])} | {_fmt(r['band_mean'])} | {_fmt(r['appearance_mean'])} | "
+            f"{int(r['cells'])} |"
+        )
+    (out / "sweep_summary.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect", help="render the sweep's held-out episodes")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--tasks", nargs="+", default=list(TARGET_TASKS))
+    c.add_argument("--cells", nargs="*", default=[], help="only these cells (default: all)")
+    c.add_argument("--per-class", type=int, default=8, help="successes (and failures) per cell")
+    c.add_argument("--workers", type=int, default=max(1, (mp.cpu_count() or 2)))
+    c.add_argument(
+        "--seed-base",
+        type=int,
+        default=SEED_BASE,
+        help="attempt seeds of cell i are seed-base + i (another base: other fresh episodes)",
+    )
+    s = sub.add_parser("score", help="score the episodes through a server; AUC tables and plot")
+    s.add_argument("--data", type=Path, required=True)
+    s.add_argument("--addr", default="127.0.0.1:50051")
+    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--label", default="")
+    s.add_argument("--batch", type=int, default=64)
+    s.add_argument("--wait", type=float, default=300.0, help="seconds to wait for SERVING")
+    r = sub.add_parser("report", help="compare scored runs")
+    r.add_argument("--runs", type=Path, nargs="+", required=True)
+    r.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    return {"collect": cmd_collect, "score": cmd_score, "report": cmd_report}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,167 @@
+"""Randomised scenes and the camera sweep's pieces on the real simulator: camera-relative task
+directions, the held-out band, reversible scene switches, visibility from segmentation, hard
+cup failures, the sweep's cells and AUC."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapt2reward_client.episodes import EpisodeDataset
+from adapt2reward_sim.metaworld import collect, sweep
+from adapt2reward_sim.metaworld.appearance import (
+    HELDOUT_AZIMUTH_BAND,
+    NAMED_LIGHTINGS,
+    azimuth_offset,
+    camera_at,
+    in_heldout_band,
+    oriented_task,
+    random_scene,
+)
+from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
+from adapt2reward_sim.metaworld.tasks import CupMoved, get_task
+from adapt2reward_sim.metaworld.variants import TRAIN_CAMERA, SceneVariant, make_variant
+
+
+def test_oriented_task_follows_the_camera_axes() -> None:
+    task = get_task("push_cup_left_to_right")
+    assert oriented_task(task, TRAIN_CAMERA) is task
+    for off in (-120.0, -30.0, 45.0, 90.0, 120.0):
+        cam = camera_at(off, -40.0, 1.3)
+        crit = oriented_task(task, cam).criterion
+        assert isinstance(crit, CupMoved)
+        # "Left to right" is the camera's own image-right direction on the table.
+        assert np.allclose(crit.direction, cam.right_xy(), atol=1e-5), (off, crit.direction)
+    away = oriented_task(get_task("push_cup_away"), camera_at(90.0, -40.0, 1.3)).criterion
+    assert isinstance(away, CupMoved)
+    assert np.allclose(away.direction, camera_at(90.0, -40.0, 1.3).forward_xy(), atol=1e-5)
+    # Tasks without a direction are unchanged.
+    drawer = get_task("close_drawer")
+    assert oriented_task(drawer, camera_at(60.0, -20.0, 1.0)) == drawer
+
+
+def test_random_scenes_are_deterministic_and_never_in_the_heldout_band() -> None:
+    assert random_scene(7) == random_scene(7)
+    offsets = []
+    colour_seeds = set()
+    for seed in range(400):
+        sc = random_scene(seed)
+        cam = sc.variant.camera
+        offsets.append(azimuth_offset(cam))
+        assert not in_heldout_band(cam), (seed, azimuth_offset(cam))
+        assert -65.0 <= cam.elevation <= -15.0 and 0.8 <= cam.distance <= 1.8
+        if sc.colour_seed is not None:
+            colour_seeds.add(sc.colour_seed)
+    # The test variants' colour schemes (scene seeds 0-2) are never drawn.
+    assert not colour_seeds & {0, 1, 2}
+    lo, hi = HELDOUT_AZIMUTH_BAND
+    assert min(offsets) < -100 and max(offsets) > 100
+    assert any(o < lo for o in offsets) and any(o > hi for o in offsets)
+
+
+def test_set_scene_switches_and_undoes_appearance() -> None:
+    env = MetaWorldTaskEnv("close_drawer", "train")
+    env.reset(3)
+    base = env.render()
+    sc = random_scene(11)
+    env.set_scene(sc.variant, NAMED_LIGHTINGS["warm"])
+    env.reset(3)
+    other = env.render()
+    assert np.abs(other.astype(int) - base.astype(int)).mean() > 10
+    # Back to the training scene: the same image as a fresh env's.
+    env.set_scene(make_variant("train"))
+    env.reset(3)
+    assert np.array_equal(env.render(), base)
+    env.close()
+
+
+def test_object_pixels_sees_occlusion_from_the_simulator() -> None:
+    env = MetaWorldTaskEnv("push_cup_away", "train")
+    env.reset(0)
+    seen = env.object_pixels()
+    assert seen > 50
+    # Looking at the table from below it: the cup is hidden by the table top.
+    env.set_scene(SceneVariant(name="x", camera=replace(TRAIN_CAMERA, elevation=25.0)))  # type: ignore[arg-type]
+    env.reset(0)
+    assert env.object_pixels() < seen // 4
+    env.close()
+
+
+def test_cup_hard_failures_are_labelled_by_the_criterion() -> None:
+    task = get_task("push_cup_left_to_right")
+    assert collect.kinds_for(task)[-3:] == ("wrong_direction", "short_push", "high_push")
+    assert collect.kinds_for(get_task("close_drawer")) == collect.KINDS
+    collect._init(task.key, "train", 0)
+    n = len(collect.CUP_PUSH_KINDS)
+    results = {}
+    for kind in ("wrong_direction", "short_push"):
+        i = collect.CUP_PUSH_KINDS.index(kind) + n  # the second attempt of that kind
+        a = collect.attempt(i, 0, ())
+        assert a.kind == kind
+        results[kind] = a
+    crit = task.criterion
+    assert isinstance(crit, CupMoved)
+    for a in results.values():
+        v = a.values
+        assert a.success == (v["along"] >= crit.min_distance and v["upright"] >= 0.9)
+    # Pushed the other way: the cup moved, but not along the instruction's direction.
+    assert results["wrong_direction"].values["along"] < crit.min_distance
+    assert (
+        results["wrong_direction"].values["lateral"]
+        + abs(results["wrong_direction"].values["along"])
+        > 0.02
+    )
+    assert results["short_push"].values["along"] < 0.08  # less than the expert's own push
+
+
+def test_sweep_cells_and_auc() -> None:
+    cells = sweep.cells()
+    names = [c.name for c in cells]
+    assert len(set(names)) == len(names)
+    cams = [c for c in cells if c.kind == "camera"]
+    assert {c.azimuth_offset for c in cams} == set(sweep.AZIMUTHS)
+    assert max(b - a for a, b in zip(sweep.AZIMUTHS, sweep.AZIMUTHS[1:], strict=False)) <= 30
+    assert {c.elevation for c in cams} == set(sweep.ELEVATIONS)
+    assert any(c.heldout_band() for c in cams) and not all(c.heldout_band() for c in cams)
+    assert {c.kind for c in cells} == {"camera", "distance", "colours", "lighting"}
+    assert sweep.roc_auc([1, 2, 3], [0, 0.5]) == 1.0
+    assert sweep.roc_auc([0, 0.5], [1, 2, 3]) == 0.0
+    assert sweep.roc_auc([1.0], [1.0]) == 0.5
+    assert math.isnan(sweep.roc_auc([], [1.0]))
+
+
+def test_sweep_collect_is_balanced_visible_and_resumable(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    argv = ["collect", "--out", str(out), "--tasks", "close_drawer", "--per-class", "2"]
+    argv += ["--workers", "2", "--cells", "cam_azm030_elm040", "light_dim"]
+    assert sweep.main(argv) == 0
+    ds = EpisodeDataset.open(out)
+    recs = list(ds.records)
+    assert len(recs) == 8
+    for cell in ("cam_azm030_elm040", "light_dim"):
+        mine = [r for r in recs if r.variant == cell]
+        assert sum(r.success for r in mine) == 2 and sum(not r.success for r in mine) == 2
+    r = recs[0]
+    assert r.metadata["frames_after_action"] == list(sweep.STORED_FRAMES)
+    assert len(r.metadata["success_at_stored_frames"]) == len(sweep.STORED_FRAMES)
+    assert r.metadata["success_at_stored_frames"][-1] == r.success
+    assert ds.load_frames(r).shape == (8, 120, 180, 3)
+    # A rerun finds everything done and adds nothing.
+    assert sweep.main(argv) == 0
+    assert len(EpisodeDataset.open(out).records) == 8
+    lines = (out / "cells.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+
+
+@pytest.mark.parametrize("cell", ["cam_azm120_elm065"])
+def test_sweep_skips_cells_where_the_object_is_hidden(tmp_path: Path, cell: str) -> None:
+    out = tmp_path / "sweep"
+    argv = ["collect", "--out", str(out), "--tasks", "push_cup_left_to_right", "--per-class", "1"]
+    assert sweep.main([*argv, "--workers", "1", "--cells", cell]) == 0
+    info = (out / "cells.jsonl").read_text()
+    assert '"visible": false' in info
+    assert len(EpisodeDataset.open(out).records) == 0

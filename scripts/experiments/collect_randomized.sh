@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Issue 9's training data: the 4 target tasks in randomised scenes (appearance.random_scene: a
+# camera anywhere within ±120° azimuth of the training camera except the held-out band
+# 40°..80°, elevation -15°..-65°, distance 0.8-1.8 m, look-at jitter; random colour schemes
+# other than the test variants'; random lighting; random object shift). Cup directions follow
+# each episode's camera. Seeded and resumable (rerun to continue). 12 frames per episode: env
+# frames 3, 8, 15 of each of the 4 segments, so both sampling rules (segment middles 8, 23, 38,
+# 53; segment ends 15, 30, 45, 60) find their exact frames. Output: $DATA/randomized.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+DATA=${DATA:-data/metaworld}
+PY=${PY:-.venv/bin/python}
+N=${N:-200}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+TASKS=(close_drawer move_faucet_handle push_cup_away push_cup_left_to_right)
+for t in "${TASKS[@]}"; do
+  s=$SECONDS
+  "$PY" -m adapt2reward_sim.metaworld.collect --task "$t" --randomize --segment-frames 3,8,15 \
+    --successes "$N" --failures "$N" --seed 0 --out "$DATA/randomized" 2>&1 | tail -n 1
+  echo "randomized $t: $((SECONDS - s)) s"
+done
