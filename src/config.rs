@@ -79,6 +79,28 @@ pub struct RegionGrid {
     pub rows: usize,
 }
 
+impl std::str::FromStr for RegionGrid {
+    type Err = String;
+
+    /// `COLUMNSxROWS`, e.g. `4x3`.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (c, r) = s
+            .split_once(['x', 'X'])
+            .ok_or_else(|| format!("region grid {s:?}: expected COLUMNSxROWS, e.g. 4x3"))?;
+        let parse = |v: &str| {
+            v.trim()
+                .parse::<usize>()
+                .ok()
+                .filter(|&n| n > 0)
+                .ok_or_else(|| format!("region grid {s:?}: {v:?} is not a positive integer"))
+        };
+        Ok(Self {
+            columns: parse(c)?,
+            rows: parse(r)?,
+        })
+    }
+}
+
 /// The temporal encoder over the frames of a trajectory.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TemporalConfig {
@@ -282,10 +304,11 @@ mod tests {
 
     #[test]
     fn manifests_without_a_sampling_rule_mean_segment_middles() {
-        // The committed model's manifest predates the setting and loads unchanged.
-        let m: serde_json::Value =
-            serde_json::from_str(include_str!("../models/adapt2reward-metaworld/model.json"))
-                .expect("committed model.json");
+        // The paper-protocol model's manifest predates the setting and loads unchanged.
+        let m: serde_json::Value = serde_json::from_str(include_str!(
+            "../models/adapt2reward-metaworld-paper/model.json"
+        ))
+        .expect("committed model.json");
         assert!(m["config"].get("sampling").is_none());
         let cfg: ModelConfig = serde_json::from_value(m["config"].clone()).expect("config");
         assert_eq!(cfg.sampling, SamplingRule::SegmentMiddle);

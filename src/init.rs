@@ -10,7 +10,7 @@ use candle_nn::{Init, VarBuilder};
 use rand::{Rng, SeedableRng};
 use sha2::{Digest, Sha256};
 
-use crate::config::ModelConfig;
+use crate::config::{ModelConfig, RegionGrid};
 use crate::error::{Error, Result};
 use crate::manifest::{FileRef, Manifest, ModelFiles, FORMAT};
 use crate::model::frame_encoder::FrameEncoder;
@@ -268,6 +268,9 @@ pub enum BackboneSource {
 pub struct FrameSettings {
     pub frames: Option<usize>,
     pub sampling: Option<SamplingRule>,
+    /// Region tokens for the temporal encoder (`temporal.region_grid`); None keeps the
+    /// configuration's own (off for the real backbones, on for `--tiny`).
+    pub region_grid: Option<RegionGrid>,
 }
 
 /// Writes a model directory with a seeded (untrained) adapter.
@@ -335,6 +338,9 @@ pub fn init_model_with(
     };
     config.frames = frames.frames.unwrap_or(config.frames);
     config.sampling = frames.sampling.unwrap_or(config.sampling);
+    if let Some(g) = frames.region_grid {
+        config.temporal.region_grid = Some(g);
+    }
     config.validate().map_err(Error::InvalidInput)?;
     save_safetensors(
         &seeded_adapter(&config, failure_tasks.len(), seed)?,
@@ -398,11 +404,16 @@ mod tests {
     }
 
     #[test]
-    fn frames_and_sampling_rule_are_chosen_at_init_and_stored() {
+    fn frames_sampling_rule_and_region_grid_are_chosen_at_init_and_stored() {
         let tmp = tempfile::tempdir().expect("tmp");
+        let grid = RegionGrid {
+            columns: 2,
+            rows: 3,
+        };
         let settings = FrameSettings {
             frames: Some(6),
             sampling: Some(SamplingRule::SegmentEnd),
+            region_grid: Some(grid),
         };
         let m = init_model_with(tmp.path(), BackboneSource::Tiny, &[], 1, None, settings)
             .expect("init");
@@ -415,9 +426,13 @@ mod tests {
         let loaded = crate::manifest::load_model(tmp.path(), &[], &candle_core::Device::Cpu)
             .expect("a T=6 model loads");
         assert_eq!(loaded.model.config.frames, 6);
+        assert_eq!(loaded.model.config.temporal.region_grid, Some(grid));
+        assert_eq!("2x3".parse::<RegionGrid>(), Ok(grid));
+        assert!("2x0".parse::<RegionGrid>().is_err() && "23".parse::<RegionGrid>().is_err());
         let bad = FrameSettings {
             frames: Some(0),
             sampling: None,
+            region_grid: None,
         };
         let e = init_model_with(tmp.path(), BackboneSource::Tiny, &[], 1, None, bad);
         assert!(e.is_err_and(|e| e.to_string().contains("frames")));

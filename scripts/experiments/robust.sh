@@ -2,9 +2,9 @@
 # Issue 9: robust reward models and their measurements, resumable (rerun to continue).
 #   1. held-out episodes of the 4 target tasks in train/test1-3 × scene seeds 0-2 (8 + 8 each,
 #      attempt seeds 100 + scene seed), frames 3, 8, 15 of each segment ($DATA/heldout);
-#   2. models trained on the randomised scenes ($DATA/randomized, collect_randomized.sh) with
-#      cached augmented copies (crop, colour, perspective warp + rotation) — one per sampling
-#      rule in RULES;
+#   2. models trained on the randomised scenes ($DATA/randomized, collect_randomized.sh): the
+#      [CLS, mean patch] model with 2 cached augmented copies (crop, colour, perspective warp +
+#      rotation), and a region-token model (4x3 regions, no augmented copies);
 #   3. `a2r eval` of each on $DATA/heldout, and the camera sweep (sweep.py score) of each, the
 #      committed paper-protocol default (models/adapt2reward-metaworld) included.
 # Output: runs/<name>/ (model, eval), runs/sweep/<name>/ (auc.csv, auc.md, auc.png).
@@ -19,7 +19,6 @@ EPOCHS=${EPOCHS:-8}
 STEPS=${STEPS:-100}
 AUG=${AUG:-2}
 SIZE=${SIZE:-112x84}
-RULES=${RULES:-segment-middle segment-end}
 PORT=${PORT:-50191}
 A2R=./target/release/a2r
 export MUJOCO_GL=${MUJOCO_GL:-egl}
@@ -42,29 +41,36 @@ fi
 w=${SIZE%x*}; h=${SIZE#*x}
 targs=(); for t in "${INSTR[@]}"; do targs+=(--task "$t"); done
 models=("default=models/adapt2reward-metaworld")
-for rule in $RULES; do
-  base="$RUNS/base-$SIZE-$rule"
+# train NAME RULE AUG EPOCHS [GRID]: a model on the randomised scenes, AUG cached augmented
+# copies, EPOCHS x STEPS steps; GRID (e.g. 4x3) adds region tokens (temporal.region_grid).
+# Region models keep their frame tokens in their own caches (more positions per frame).
+train() {
+  local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-}
+  local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}" cache="$RUNS/cache-rand${grid:+-regions}"
   [ -f "$base/model.json" ] || "$A2R" init-model --out "$base" --image-width "$w" --image-height "$h" \
-    --sampling "$rule" --model-id "dinov2-s-minilm-$SIZE-$rule-untrained"
-  run="$RUNS/rand-a2r-$SIZE-aug$AUG-$rule"
+    --sampling "$rule" ${grid:+--region-grid "$grid"} --model-id "dinov2-s-minilm-$SIZE-untrained"
+  local run="$RUNS/$name"
   if [ ! -f "$run/model/model.json" ]; then
     s=$SECONDS
     "$A2R" train --base-model "$base" --robot-data "$DATA/randomized" "${targs[@]}" \
-      --variant randomized --out "$run" --cache-dir "$RUNS/cache-rand" --no-temporal-jitter \
-      --epochs "$EPOCHS" --steps-per-epoch "$STEPS" --seed 0 --cached-augmentations "$AUG" \
-      --model-id "a2r-metaworld-$(basename "$run")" --resume > "$run.train.log" 2>&1
+      --variant randomized --out "$run" --cache-dir "$cache" --no-temporal-jitter \
+      --epochs "$epochs" --steps-per-epoch "$STEPS" --seed 0 --cached-augmentations "$aug" \
+      --model-id "a2r-metaworld-$name" --resume > "$run.train.log" 2>&1
     echo "trained $run in $((SECONDS - s)) s"
   fi
-  models+=("$(basename "$run")=$run/model")
-done
+  models+=("$name=$run/model")
+}
+train rand-a2r-112x84-aug2-segment-middle segment-middle 2 8
+train rand-a2r-112x84-aug0-regions segment-middle 0 4 4x3
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do
   name=${m%%=*}; dir=${m#*=}
   out="$RUNS/eval9-$name"
   if [ ! -f "$out/report.json" ]; then
+    cache="$RUNS/cache-heldout"; grep -q region_grid "$dir/model.json" && cache="$RUNS/cache-heldout-regions"
     "$A2R" eval --model-dir "$dir" --data "$DATA/heldout" --out "$out" \
-      --cache-dir "$RUNS/cache-heldout" > "$out.log" 2>&1
+      --cache-dir "$cache" > "$out.log" 2>&1
     echo "evaluated $name"
   fi
   if [ ! -f "$RUNS/sweep/$name/run.json" ] || [ -n "${RESCORE:-}" ]; then

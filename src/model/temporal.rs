@@ -130,10 +130,10 @@ mod tests {
     use crate::weights::CheckedWeights;
 
     #[test]
-    fn the_committed_adapter_loads_without_region_tokens() {
-        // The committed model predates the region grid: its manifest has none (and writes none
+    fn the_paper_protocol_adapter_loads_without_region_tokens() {
+        // The paper-protocol model predates the region grid: its manifest has none (and writes none
         // back, so its content hash is unchanged), and its adapter's keys and shapes load.
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/adapt2reward-metaworld");
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/adapt2reward-metaworld-paper");
         let m = Manifest::read(&dir).expect("committed manifest");
         assert_eq!(m.config.temporal.region_grid, None);
         assert_eq!(m.config.temporal.positions_per_frame(), POSITIONS_PER_FRAME);

@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use adapt2reward::backbones::fetch::BackboneFiles;
 use adapt2reward::backbones::{fetch_backbones, FetchOptions};
+use adapt2reward::config::RegionGrid;
 use adapt2reward::init::{init_model, init_model_with, BackboneSource, FrameSettings};
 use adapt2reward::paths;
 use adapt2reward::sampling::SamplingRule;
@@ -79,6 +80,11 @@ enum Cmd {
         /// middles of the first n-1 frames, then frame n-1) [default: segment-middle].
         #[arg(long)]
         sampling: Option<SamplingRule>,
+        /// Region tokens for the temporal encoder, COLUMNSxROWS over the patch grid (e.g.
+        /// 4x3): besides [CLS] and the mean patch it sees each region's mean patch, relative
+        /// to that region's mean over the trajectory (what changed where).
+        #[arg(long)]
+        region_grid: Option<RegionGrid>,
         #[arg(long)]
         model_id: Option<String>,
         /// Replace an existing model directory.
@@ -184,6 +190,7 @@ fn main() -> anyhow::Result<()> {
             image_height,
             frames,
             sampling,
+            region_grid,
             model_id,
             force,
         } => {
@@ -206,7 +213,11 @@ fn main() -> anyhow::Result<()> {
             } else {
                 PAPER_TASKS.iter().map(|s| s.to_string()).collect()
             };
-            let frames = FrameSettings { frames, sampling };
+            let frames = FrameSettings {
+                frames,
+                sampling,
+                region_grid,
+            };
             let m = init_model_with(&out, source, &tasks, seed, model_id, frames)?;
             eprintln!("wrote {} to {}", m.model_id, out.display());
         }
