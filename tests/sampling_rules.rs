@@ -9,7 +9,7 @@ use std::time::Duration;
 use a2r_client::proto::FrameSampling;
 use a2r_client::{sample_indices, RewardClient, Video};
 use adapt2reward::sampling::SamplingRule;
-use common::{bin, moving_square, ServerProc};
+use common::{bin, moving_square, packed_parts, ServerProc};
 
 fn rt() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread()
@@ -29,24 +29,16 @@ fn init_tiny(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
 
 /// A copy of `v` (packed) with every frame outside `keep` blacked out.
 fn only(v: &Video, keep: &[usize]) -> Video {
-    let Video::Packed {
-        frames,
-        height,
-        width,
-        data,
-    } = v
-    else {
-        panic!("packed video expected")
-    };
+    let (frames, height, width, data) = packed_parts(v);
     let size = height * width * 3;
-    let mut out = data.clone();
-    for i in (0..*frames).filter(|i| !keep.contains(i)) {
+    let mut out = data.to_vec();
+    for i in (0..frames).filter(|i| !keep.contains(i)) {
         out[i * size..(i + 1) * size].fill(0);
     }
     Video::Packed {
-        frames: *frames,
-        height: *height,
-        width: *width,
+        frames,
+        height,
+        width,
         data: out,
     }
 }

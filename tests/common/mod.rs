@@ -196,21 +196,27 @@ pub fn moving_square(frames: usize, seed: u8) -> Video {
     }
 }
 
-/// A PNG encoding of frame `t` of a packed video.
-pub fn png_frame(v: &Video, t: usize) -> Vec<u8> {
+/// (frames, height, width, RGB8 bytes) of a packed video.
+pub fn packed_parts(v: &Video) -> (usize, usize, usize, &[u8]) {
     let Video::Packed {
+        frames,
         height,
         width,
         data,
-        ..
     } = v
     else {
         panic!("packed video expected")
     };
+    (*frames, *height, *width, data)
+}
+
+/// A PNG encoding of frame `t` of a packed video.
+pub fn png_frame(v: &Video, t: usize) -> Vec<u8> {
+    let (_, height, width, data) = packed_parts(v);
     let size = height * width * 3;
     let img = image::RgbImage::from_raw(
-        *width as u32,
-        *height as u32,
+        width as u32,
+        height as u32,
         data[t * size..(t + 1) * size].to_vec(),
     )
     .expect("image");
