@@ -6,7 +6,7 @@
 #      [CLS, mean patch] model with 2 cached augmented copies (crop, colour, perspective warp +
 #      rotation), and a region-token model (4x3 regions, no augmented copies);
 #   3. `a2r eval` of each on $DATA/heldout, and the camera sweep (sweep.py score) of each, the
-#      committed paper-protocol default (models/adapt2reward-metaworld) included.
+#      committed paper-protocol model (models/adapt2reward-metaworld-paper) included.
 # Output: runs/<name>/ (model, eval), runs/sweep/<name>/ (auc.csv, auc.md, auc.png).
 # SKIP_HELDOUT=1 skips step 1 (collected elsewhere); TRAIN_ONLY=1 stops after step 2.
 set -euo pipefail
@@ -40,7 +40,7 @@ fi
 
 w=${SIZE%x*}; h=${SIZE#*x}
 targs=(); for t in "${INSTR[@]}"; do targs+=(--task "$t"); done
-models=("default=models/adapt2reward-metaworld")
+models=("paper=models/adapt2reward-metaworld-paper")
 # train NAME RULE AUG EPOCHS [GRID]: a model on the randomised scenes, AUG cached augmented
 # copies, EPOCHS x STEPS steps; GRID (e.g. 4x3) adds region tokens (temporal.region_grid).
 # Region models keep their frame tokens in their own caches (more positions per frame).
