@@ -85,6 +85,10 @@ sweep's cells), or ``RANDOMIZED`` for a new random scene per attempt."""
 RANDOMIZED = "randomized"
 
 
+_ENV_TASK: list[Any] = [None]
+"""The worker's task as named (randomised scenes re-orient it per attempt)."""
+
+
 @dataclass(frozen=True)
 class FixedScene:
     """A custom scene for every attempt: a variant (camera, colours, arrangement), lighting."""
@@ -102,9 +106,6 @@ def _init(task: str, variant: str, scene_seed: int, scene: FixedScene | None = N
         _ENV.set_scene(scene.variant, scene.lighting)
         _ENV.set_task(oriented_task(get_task(task), scene.variant.camera))
     _ENV_TASK[0] = get_task(task)
-
-
-_ENV_TASK: list[Any] = [None]
 
 
 def _prepare(env: MetaWorldTaskEnv, seed: int) -> dict[str, Any]:
