@@ -151,3 +151,12 @@ def assert_scores_close(a: TrajectoryScore, b: TrajectoryScore, tol: float = TOL
     assert len(a.failure_similarities) == len(b.failure_similarities)
     for x, y in zip(a.failure_similarities, b.failure_similarities, strict=True):
         assert x == pytest.approx(y, abs=tol)
+
+
+def blank_except(video: np.ndarray, keep: Sequence[int]) -> np.ndarray:
+    """A copy of ``video`` with every frame outside ``keep`` set to black."""
+    out = video.copy()
+    mask = np.ones(len(video), dtype=bool)
+    mask[list(keep)] = False
+    out[mask] = 0
+    return out

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import assert_scores_close, find_binary, start_server, stop_server
+from helpers import assert_scores_close, blank_except, find_binary, start_server, stop_server
 
 from adapt2reward_client import FrameSampling, RewardClient, sample_indices
 
@@ -64,10 +64,7 @@ def test_only_the_rules_frames_count(rule_client, make_video):
     video = make_video(frames=60)
     keep = sample_indices(rule, 60, t)
     assert keep[-1] == 59
-    other = video.copy()
-    mask = np.ones(60, dtype=bool)
-    mask[keep] = False
-    other[mask] = 0
+    other = blank_except(video, keep)
     (a,) = client.score(INSTRUCTION, [video], sample=False)
     (b,) = client.score(INSTRUCTION, [other], sample=False)
     assert_scores_close(a, b)

@@ -7,7 +7,7 @@ import time
 import grpc
 import numpy as np
 import pytest
-from helpers import assert_scores_close
+from helpers import assert_scores_close, blank_except
 
 from adapt2reward_client import (
     FrameSampling,
@@ -110,11 +110,7 @@ def test_client_sampling_matches_server_sampling(client: RewardClient, make_vide
 def test_sampling_keeps_only_segment_middles(client: RewardClient, make_video):
     """Frames outside the sampled indices do not change the score."""
     video = make_video(frames=60)
-    other = video.copy()
-    keep = [7, 22, 37, 52]
-    mask = np.ones(60, dtype=bool)
-    mask[keep] = False
-    other[mask] = 0
+    other = blank_except(video, [7, 22, 37, 52])
     (a,) = client.score(POOL_INSTRUCTION, [video], sample=False)
     (b,) = client.score(POOL_INSTRUCTION, [other], sample=False)
     assert_scores_close(a, b)

@@ -32,11 +32,6 @@ CASES = [
 ]
 
 
-def auc(pos: list[float], neg: list[float]) -> float:
-    wins = sum((p > n) + 0.5 * (p == n) for p in pos for n in neg)
-    return wins / (len(pos) * len(neg))
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     s = start_server(DEFAULT_MODEL, tmp_path_factory.mktemp("default-model"))
@@ -61,7 +56,7 @@ def test_committed_model_separates_fresh_successes_and_failures(
     rewards = np.array([s.reward for s in scores])
     labels = np.array([r.success for r in data.records])
     assert labels.sum() == 8 and (~labels).sum() == 8
-    a = auc(list(rewards[labels]), list(rewards[~labels]))
+    a = sweep.roc_auc(list(rewards[labels]), list(rewards[~labels]))
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"
 
 
@@ -94,5 +89,5 @@ def test_committed_model_generalises_to_unseen_cameras(
         scores = c.score(get_task(task).instruction, [data.load_frames(r)[pick] for r in recs])
     pos = [s.reward for s, r in zip(scores, recs, strict=True) if r.success]
     neg = [s.reward for s, r in zip(scores, recs, strict=True) if not r.success]
-    a = auc(pos, neg)
+    a = sweep.roc_auc(pos, neg)
     assert a >= minimum, f"{task} [{cell}]: AUC {a:.3f} < {minimum}"

@@ -409,14 +409,10 @@ class MetaWorldTaskEnv:
         """How many pixels of the current view show the task objects (not the robot, the
         table, the walls or the floor), from MuJoCo's segmentation rendering: the simulator's
         own answer to "is the object visible from this camera"."""
-        global _ATEXIT_REGISTERED
         if self._seg_renderer is None:
             self._seg_renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
             self._seg_renderer.enable_segmentation_rendering()
-            if not _ATEXIT_REGISTERED:
-                atexit.register(_close_renderers)
-                _ATEXIT_REGISTERED = True
-            _LIVE_ENVS.add(self)
+            self._register_renderer()
         self._seg_renderer.update_scene(
             self.data, camera=self._camera, scene_option=self._scene_option
         )
@@ -654,7 +650,6 @@ class MetaWorldTaskEnv:
 
     def render(self) -> Frame:
         """The current view: (height, width, 3) uint8, upright."""
-        global _ATEXIT_REGISTERED
         if self._renderer is None:
             try:
                 self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
@@ -665,12 +660,17 @@ class MetaWorldTaskEnv:
                     "adapt2reward_sim.metaworld first does it), and see docs/metaworld.md for "
                     "the system libraries"
                 ) from e
-            if not _ATEXIT_REGISTERED:
-                atexit.register(_close_renderers)
-                _ATEXIT_REGISTERED = True
-            _LIVE_ENVS.add(self)
+            self._register_renderer()
         self._renderer.update_scene(self.data, camera=self._camera, scene_option=self._scene_option)
         return self._renderer.render()
+
+    def _register_renderer(self) -> None:
+        """Have this env's GL contexts freed before MuJoCo's own exit handler runs."""
+        global _ATEXIT_REGISTERED
+        if not _ATEXIT_REGISTERED:
+            atexit.register(_close_renderers)
+            _ATEXIT_REGISTERED = True
+        _LIVE_ENVS.add(self)
 
     def _close_renderer(self) -> None:
         if self._renderer is not None:

@@ -221,7 +221,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
                 done.add((o["task"], o["cell"]))
     all_cells = [c for c in cells() if not args.cells or c.name in args.cells]
     jobs = [
-        (get_task(t).key, c, args.per_class, have, args.seed_base)
+        (
+            get_task(t).key,
+            c,
+            args.per_class,
+            {i for i in have if i.startswith(f"{get_task(t).key}-{c.name}-")},
+            args.seed_base,
+        )
         for c in all_cells
         for t in args.tasks
         if (get_task(t).key, c.name) not in done
