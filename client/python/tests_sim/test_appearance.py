@@ -5,6 +5,8 @@ cup failures, the sweep's cells and AUC."""
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,6 +27,9 @@ from adapt2reward_sim.metaworld.appearance import (
 from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
 from adapt2reward_sim.metaworld.tasks import CupMoved, get_task
 from adapt2reward_sim.metaworld.variants import TRAIN_CAMERA, SceneVariant, make_variant
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import find_binary, start_server, stop_server
 
 
 def test_oriented_task_follows_the_camera_axes() -> None:
@@ -165,3 +170,30 @@ def test_sweep_skips_cells_where_the_object_is_hidden(tmp_path: Path, cell: str)
     info = (out / "cells.jsonl").read_text()
     assert '"visible": false' in info
     assert len(EpisodeDataset.open(out).records) == 0
+
+
+def test_sweep_score_caches_scores_and_writes_its_tables(tmp_path: Path) -> None:
+    data = tmp_path / "sweep"
+    argv = ["collect", "--out", str(data), "--tasks", "close_drawer", "--per-class", "2"]
+    assert sweep.main([*argv, "--workers", "1", "--cells", "light_dim"]) == 0
+    model = tmp_path / "tiny"
+    subprocess.run(
+        [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(model)],
+        check=True,
+        capture_output=True,
+    )
+    server = start_server(model, tmp_path / "server")
+    try:
+        out = tmp_path / "scored"
+        score = ["score", "--data", str(data), "--addr", server.address, "--out", str(out)]
+        assert sweep.main(score) == 0
+        lines = (out / "scores.jsonl").read_text().splitlines()
+        assert len(lines) == 4
+        # A rerun scores nothing again: every episode's score is cached for this model.
+        assert sweep.main(score) == 0
+        assert (out / "scores.jsonl").read_text().splitlines() == lines
+        rows = (out / "auc.csv").read_text().splitlines()
+        assert len(rows) == 2 and "light_dim" in rows[1]
+        assert (out / "auc.png").stat().st_size > 0 and (out / "auc.md").is_file()
+    finally:
+        stop_server(server)
