@@ -3,12 +3,15 @@
 # backbones), and the Python client's tests against the real server. Sets up what it needs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# Headless MuJoCo rendering (EGL on Mesa) for the simulator tests.
-if ! ldconfig -p | grep -q 'libEGL_mesa.so.0' || ! ldconfig -p | grep -q 'libEGL.so.1'; then
+# Headless MuJoCo rendering (EGL on Mesa) for the simulator tests, and oneDNN (libdnnl2) for
+# the server's bf16 frame encoder (loaded at run time; the build does not need it).
+if ! ldconfig -p | grep -q 'libEGL_mesa.so.0' || ! ldconfig -p | grep -q 'libEGL.so.1' \
+  || ! ldconfig -p | grep -q 'libdnnl.so.2'; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    apt-get update -qq && apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+    apt-get update -qq
+    apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri libdnnl2 >/dev/null
   else
-    echo "install libegl1 libegl-mesa0 libgl1-mesa-dri for headless rendering" >&2
+    echo "install libegl1 libegl-mesa0 libgl1-mesa-dri libdnnl2 (headless rendering, bf16)" >&2
     exit 1
   fi
 fi

@@ -72,6 +72,46 @@ impl TextEncoderConfig {
     }
 }
 
+/// Arithmetic of the frame encoder's large matmuls at inference (a serving choice, not part of
+/// the model: the weights stay f32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// f32 everywhere (candle's matmul).
+    #[default]
+    F32,
+    /// bf16 inputs and weights, f32 accumulation and output, through oneDNN on AMX-BF16 or
+    /// AVX512-BF16; LayerNorm, softmax and attention scores stay f32.
+    Bf16,
+}
+
+impl Precision {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            other => Err(format!("precision {other:?}: expected f32 or bf16")),
+        }
+    }
+}
+
 /// A grid of image regions (columns × rows) over the frame encoder's patch grid.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RegionGrid {

@@ -33,11 +33,13 @@ fn packed_traj(v: &Video) -> Trajectory {
 fn rpcs_scores_and_stream() {
     let tmp = tempfile::tempdir().expect("tmp");
     let model = tiny_model(tmp.path(), 7);
-    let server = ServerProc::start(&model, &[]);
+    // f32: the exact-equality checks below compare one rollout scored in different batches.
+    let server = ServerProc::start(&model, &["--precision", "f32"]);
     rt().block_on(async {
         let mut c = serving_client(&server.addr).await;
         let info = c.info().await.expect("info");
         assert_eq!(info.model_id, "a2r-tiny-untrained-seed7");
+        assert_eq!(info.precision, "f32");
         assert!(!info.adapter_trained);
         assert_eq!(info.frames_per_trajectory, 4);
         assert_eq!((info.image_width, info.image_height), (56, 42));
@@ -523,4 +525,77 @@ fn sigterm_exits_cleanly() {
     let st = server.wait_exit(Duration::from_secs(30));
     assert!(st.success(), "exit status {st}:\n{}", server.log_text());
     assert!(server.log_text().contains("drained"));
+}
+
+#[test]
+fn concurrent_requests_share_a_frame_encoder_batch_and_shared_frames_are_encoded_once() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 11);
+    // A long batching window, so that the concurrent requests below surely meet.
+    let server = ServerProc::start(&model, &["--batch-max-wait-ms", "400"]);
+    rt().block_on(async {
+        let mut c = serving_client(&server.addr).await;
+        let info = c.info().await.expect("info");
+        assert!(
+            info.precision == "f32" || info.precision == "bf16",
+            "{}",
+            info.precision
+        );
+        let t = info.frames_per_trajectory;
+        // Alone: one request, its own batch; two identical trajectories are encoded once.
+        let v = moving_square(12, 3);
+        let alone = c
+            .score_batch("closing drawer", &[v.clone(), v.clone()])
+            .await
+            .expect("score");
+        let m = &alone.metadata[0];
+        assert_eq!((m.batch_requests, m.batch_frames), (1, 2 * t));
+        assert_eq!(m.batch_unique_frames, t);
+        assert!((alone.scores[0].reward - alone.scores[1].reward).abs() < 1e-6);
+
+        // Six concurrent single-rollout requests, different instructions.
+        let videos: Vec<Video> = (0..6).map(|i| moving_square(12, 20 * i as u8)).collect();
+        let calls = videos.iter().enumerate().map(|(i, v)| {
+            let mut c = c.clone();
+            let v = v.clone();
+            let instr = if i % 2 == 0 {
+                "closing drawer"
+            } else {
+                "opening drawer"
+            };
+            async move { c.score_batch(instr, &[v]).await.expect("score") }
+        });
+        let answers = futures::future::join_all(calls).await;
+        let most = answers
+            .iter()
+            .map(|a| a.metadata[0].batch_requests)
+            .max()
+            .unwrap_or(0);
+        assert!(
+            most >= 2,
+            "no two of six concurrent requests shared a batch"
+        );
+        // Each answer is the request's own: the same as scoring it alone.
+        for (i, (a, v)) in answers.iter().zip(&videos).enumerate() {
+            let instr = if i % 2 == 0 {
+                "closing drawer"
+            } else {
+                "opening drawer"
+            };
+            let own = c
+                .score(instr, std::slice::from_ref(v))
+                .await
+                .expect("alone");
+            // f32 matmuls round differently with the batch's row count (at 1e-7); in bf16 such
+            // a difference can flip a rounding, so a reward may move in the 4th decimal.
+            let tol = if info.precision == "bf16" { 2e-3 } else { 1e-5 };
+            let d = (own[0].reward - a.scores[0].reward).abs();
+            assert!(
+                d < tol,
+                "request {i}: {} alone vs {} batched",
+                own[0].reward,
+                a.scores[0].reward
+            );
+        }
+    });
 }

@@ -176,11 +176,10 @@ fn text_encoder_matches_numpy_reference() {
     let mut ours = Vec::new();
     for s in sentences {
         let ids = tok.encode(s).expect("encode");
-        let (emb, mask) =
-            adapt2reward::model::text_encoder::splice_prompt(&enc, &ids, None, &Device::Cpu)
-                .expect("embed");
-        let h = enc.forward_embeds(&emb, &mask).expect("forward");
-        let e = l2_normalize(&TextEncoder::pool(&h, &mask, TextPooling::Mean).expect("pool"))
+        let emb = adapt2reward::model::text_encoder::splice_prompt(&enc, &ids, None, &Device::Cpu)
+            .expect("embed");
+        let h = enc.forward_embeds(&emb, None).expect("forward");
+        let e = l2_normalize(&TextEncoder::pool(&h, None, TextPooling::Mean).expect("pool"))
             .expect("norm");
         ours.extend(
             e.flatten_all()
@@ -331,14 +330,14 @@ fn default_model_serves_health_scores_cancels_and_drains() {
         );
 
         // Drain: a call in flight at SIGTERM completes; watchers see NOT_SERVING; exit 0.
-        let before = server.log_text().matches("job started").count();
+        let before = server.log_text().matches("batch started").count();
         let mut c2 = c.clone();
         let inflight = tokio::spawn(async move {
             let v: Vec<Video> = (0..12).map(|i| moving_square(4, i as u8)).collect();
             c2.score("opening drawer", &v).await
         });
         let start = std::time::Instant::now();
-        while server.log_text().matches("job started").count() == before {
+        while server.log_text().matches("batch started").count() == before {
             assert!(
                 start.elapsed() < Duration::from_secs(120),
                 "job never started:\n{}",

@@ -214,6 +214,7 @@ fn auc(model: &Path, data: &Path) -> f64 {
         data: data.to_path_buf(),
         split: SplitSpec::all(),
         cache_dir: None,
+        precision: None,
     })
     .expect("evaluate")
     .mean_auc
@@ -594,6 +595,7 @@ fn ablation_switches_and_shared_caches() {
             data: robot.clone(),
             split: SplitSpec::all(),
             cache_dir: cache,
+            precision: None,
         })
         .expect("evaluate")
     };

@@ -45,6 +45,8 @@ pub struct ScoreBatch {
     pub queue_time_us: u64,
     pub compute_time_us: u64,
     pub requests: usize,
+    /// Each request's metadata, in order (its server-side batch included).
+    pub metadata: Vec<proto::ResponseMetadata>,
 }
 
 /// A connection to one server.
@@ -195,6 +197,7 @@ impl RewardClient {
             queue_time_us: 0,
             compute_time_us: 0,
             requests: 0,
+            metadata: Vec::new(),
         };
         let mut raw = self.raw();
         for range in chunks {
@@ -207,7 +210,8 @@ impl RewardClient {
             if let Some(m) = r.metadata {
                 out.queue_time_us += m.queue_time_us;
                 out.compute_time_us += m.compute_time_us;
-                out.model_id = m.model_id;
+                out.model_id = m.model_id.clone();
+                out.metadata.push(m);
             }
             out.scores.extend(r.scores);
             out.requests += 1;

@@ -51,6 +51,24 @@ pub struct ServerArgs {
     /// Inference threads, each with its own copy of the model.
     #[arg(long, env = "A2R_INFERENCE_THREADS", default_value_t = 1)]
     pub inference_threads: usize,
+    /// Frame-encoder arithmetic: `bf16` (oneDNN on AMX-BF16/AVX512-BF16, falling back to f32
+    /// with a warning where the CPU or libdnnl2 lacks it) or `f32`.
+    #[arg(long, env = "A2R_PRECISION", default_value = "bf16")]
+    pub precision: adapt2reward::config::Precision,
+    /// Frames per frame-encoder chunk [default: the model's max_batch_frames].
+    #[arg(long, env = "A2R_FRAME_CHUNK")]
+    pub frame_chunk: Option<usize>,
+    /// Dynamic batching: the most sampled frames one frame-encoder batch gathers from queued
+    /// requests (a larger request still runs, alone).
+    #[arg(long, env = "A2R_BATCH_MAX_FRAMES", default_value_t = 1024)]
+    pub batch_max_frames: usize,
+    /// Dynamic batching: how long a batch waits for more requests after its first, in
+    /// milliseconds (0: only what is already queued).
+    #[arg(long, env = "A2R_BATCH_MAX_WAIT_MS", default_value_t = 2)]
+    pub batch_max_wait_ms: u64,
+    /// Instructions whose text features are kept (LRU).
+    #[arg(long, env = "A2R_TEXT_CACHE_ENTRIES", default_value_t = 256)]
+    pub text_cache_entries: usize,
     /// Longest a drain on SIGTERM/SIGINT waits for in-flight calls, in seconds.
     #[arg(long, env = "A2R_SHUTDOWN_GRACE_SECONDS", default_value_t = 30)]
     pub shutdown_grace_seconds: u64,

@@ -23,7 +23,7 @@ use tonic_health::ServingStatus;
 use config::{LogFormat, ServerArgs};
 use service::{Ready, RewardSvc, State};
 use validate::RequestLimits;
-use worker::{InferencePool, LoadedInfo};
+use worker::{InferencePool, LoadedInfo, PoolSettings};
 
 fn init_tracing(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
@@ -80,6 +80,7 @@ fn model_info(loaded: &LoadedInfo, args: &ServerArgs) -> ModelInfo {
         }),
         frame_encoder: c.frame_encoder_name.clone(),
         text_encoder: c.text_encoder_name.clone(),
+        precision: loaded.precision.to_string(),
     }
 }
 
@@ -182,9 +183,16 @@ async fn main() -> anyhow::Result<()> {
         );
     let mut server = tokio::spawn(server);
 
-    let threads = args.inference_threads;
+    let settings = PoolSettings {
+        threads: args.inference_threads,
+        precision: args.precision,
+        frame_chunk: args.frame_chunk,
+        batch_max_frames: args.batch_max_frames,
+        batch_max_wait: Duration::from_millis(args.batch_max_wait_ms),
+        text_cache_entries: args.text_cache_entries,
+    };
     let dir = model_dir.clone();
-    let load = tokio::task::spawn_blocking(move || InferencePool::start(dir, search, threads));
+    let load = tokio::task::spawn_blocking(move || InferencePool::start(dir, search, settings));
     let signal = shutdown_signal();
     tokio::pin!(signal);
     tokio::select! {

@@ -167,6 +167,9 @@ impl RewardSvc {
                 queue_time_us: out.queue_time.as_micros() as u64,
                 compute_time_us: (prep_time + out.compute_time).as_micros() as u64,
                 frames_per_trajectory: r.frames as u32,
+                batch_requests: out.batch.requests as u32,
+                batch_frames: out.batch.frames as u32,
+                batch_unique_frames: out.batch.unique_frames as u32,
             }),
             request_id: req.request_id,
         })

@@ -1,11 +1,15 @@
 //! Inference off the async runtime: worker threads, each owning a copy of the model, fed by a
-//! queue of jobs. A job whose caller went away (deadline, cancel) is skipped before compute and
-//! abandoned between frame chunks.
+//! queue of jobs. A worker takes the first queued job, gathers more (any instructions) up to a
+//! frame budget or a short wait — dynamic batching — and scores them in one frame-encoder
+//! pass (identical frames once), answering each job on its own channel. A job whose caller
+//! went away (deadline, cancel) is skipped before compute and left out between frame chunks.
 use std::path::PathBuf;
-use std::sync::mpsc;
+use std::sync::mpsc::{self, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use adapt2reward::config::Precision;
+use adapt2reward::model::batch::{BatchRequest, BatchStats};
 use adapt2reward::{load_model, Manifest, TrajectoryScore};
 use candle_core::{Device, Tensor};
 use tokio::sync::oneshot;
@@ -24,6 +28,8 @@ pub struct JobOutput {
     pub scores: Vec<TrajectoryScore>,
     pub queue_time: Duration,
     pub compute_time: Duration,
+    /// The batch this job was scored in.
+    pub batch: BatchStats,
 }
 
 /// What the loaded model says about itself.
@@ -31,6 +37,19 @@ pub struct JobOutput {
 pub struct LoadedInfo {
     pub manifest: Manifest,
     pub content_hash: String,
+    /// The frame encoder's arithmetic actually in use.
+    pub precision: Precision,
+}
+
+/// How the workers load the model and batch.
+#[derive(Debug, Clone)]
+pub struct PoolSettings {
+    pub threads: usize,
+    pub precision: Precision,
+    pub frame_chunk: Option<usize>,
+    pub batch_max_frames: usize,
+    pub batch_max_wait: Duration,
+    pub text_cache_entries: usize,
 }
 
 /// Handle to the worker threads.
@@ -40,28 +59,30 @@ pub struct InferencePool {
 }
 
 impl InferencePool {
-    /// Starts `threads` workers, each loading the model; returns once all are loaded and warm.
+    /// Starts the workers, each loading the model; returns once all are loaded and warm.
     pub fn start(
         model_dir: PathBuf,
         search: Vec<PathBuf>,
-        threads: usize,
+        settings: PoolSettings,
     ) -> Result<(Self, LoadedInfo), String> {
         let (tx, rx) = mpsc::channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
         let (ready_tx, ready_rx) = mpsc::channel::<Result<LoadedInfo, String>>();
-        for i in 0..threads.max(1) {
+        let threads = settings.threads.max(1);
+        for i in 0..threads {
             let rx = rx.clone();
             let ready = ready_tx.clone();
             let dir = model_dir.clone();
             let search = search.clone();
+            let settings = settings.clone();
             std::thread::Builder::new()
                 .name(format!("inference-{i}"))
-                .spawn(move || worker(i, dir, search, rx, ready))
+                .spawn(move || worker(i, dir, search, settings, rx, ready))
                 .map_err(|e| format!("cannot start inference thread: {e}"))?;
         }
         drop(ready_tx);
         let mut info = None;
-        for _ in 0..threads.max(1) {
+        for _ in 0..threads {
             match ready_rx.recv() {
                 Ok(Ok(i)) => info = Some(i),
                 Ok(Err(e)) => return Err(e),
@@ -80,29 +101,43 @@ impl InferencePool {
     }
 }
 
-fn worker(
+/// Loads the model at the requested precision (f32 where bf16 cannot run here) and warms it.
+fn load(
     index: usize,
-    dir: PathBuf,
-    search: Vec<PathBuf>,
-    rx: Arc<Mutex<mpsc::Receiver<Job>>>,
-    ready: mpsc::Sender<Result<LoadedInfo, String>>,
-) {
-    let device = Device::Cpu;
-    let t0 = Instant::now();
-    let mut loaded = match load_model(&dir, &search, &device) {
-        Ok(l) => l,
-        Err(e) => {
-            let _ = ready.send(Err(format!("cannot load model {}: {e}", dir.display())));
-            return;
+    dir: &std::path::Path,
+    search: &[PathBuf],
+    settings: &PoolSettings,
+    device: &Device,
+) -> Result<(adapt2reward::LoadedModel, Precision), String> {
+    let mut loaded = load_model(dir, search, device)
+        .map_err(|e| format!("cannot load model {}: {e}", dir.display()))?;
+    let mut precision = settings.precision;
+    if precision == Precision::Bf16 {
+        match adapt2reward::model::onednn::bf16_support() {
+            Ok(what) => tracing::info!(worker = index, "bf16 frame encoder on {what}"),
+            Err(why) => {
+                tracing::warn!(worker = index, "bf16 unavailable ({why}); using f32");
+                precision = Precision::F32;
+            }
         }
-    };
+    }
+    loaded
+        .model
+        .prepare_inference(precision)
+        .map_err(|e| format!("cannot prepare the frame encoder in {precision}: {e}"))?;
+    if let Some(c) = settings.frame_chunk {
+        loaded.model.config.max_batch_frames = c.max(1);
+    }
+    loaded
+        .model
+        .set_text_cache_entries(settings.text_cache_entries);
     let cfg = loaded.model.config.clone();
     // Warm-up: one trajectory through the whole model, and the pools' text features.
     let warm = (|| -> adapt2reward::Result<()> {
         let images = Tensor::zeros(
             (cfg.frames, 3, cfg.image_height, cfg.image_width),
             candle_core::DType::F32,
-            &device,
+            device,
         )?;
         let tasks = loaded.model.failure_tasks().to_vec();
         let first = tasks.first().cloned().unwrap_or_else(|| "warm up".into());
@@ -112,62 +147,161 @@ fn worker(
         }
         Ok(())
     })();
-    if let Err(e) = warm {
-        let _ = ready.send(Err(format!("model warm-up failed: {e}")));
-        return;
+    warm.map_err(|e| format!("model warm-up failed: {e}"))?;
+    Ok((loaded, precision))
+}
+
+/// Blocks for one job, then gathers queued jobs until `max_frames` frames or `max_wait`.
+fn next_batch(
+    rx: &Mutex<mpsc::Receiver<Job>>,
+    frame_len: usize,
+    max_frames: usize,
+    max_wait: Duration,
+) -> Option<Vec<Job>> {
+    let guard = rx.lock().ok()?;
+    let first = guard.recv().ok()?;
+    let mut frames = first.images.len() / frame_len.max(1);
+    let mut jobs = vec![first];
+    let until = Instant::now() + max_wait;
+    while frames < max_frames {
+        let next = match until.checked_duration_since(Instant::now()) {
+            Some(left) if !left.is_zero() => guard.recv_timeout(left),
+            _ => guard.try_recv().map_err(|_| RecvTimeoutError::Timeout),
+        };
+        match next {
+            Ok(j) => {
+                let n = j.images.len() / frame_len.max(1);
+                if frames + n > max_frames {
+                    // Too big to join: it starts the next batch (it cannot be put back, so it
+                    // runs right after this one in a batch of its own).
+                    jobs.push(j);
+                    break;
+                }
+                frames += n;
+                jobs.push(j);
+            }
+            Err(_) => break,
+        }
     }
+    Some(jobs)
+}
+
+fn worker(
+    index: usize,
+    dir: PathBuf,
+    search: Vec<PathBuf>,
+    settings: PoolSettings,
+    rx: Arc<Mutex<mpsc::Receiver<Job>>>,
+    ready: mpsc::Sender<Result<LoadedInfo, String>>,
+) {
+    let device = Device::Cpu;
+    let t0 = Instant::now();
+    let (mut loaded, precision) = match load(index, &dir, &search, &settings, &device) {
+        Ok(l) => l,
+        Err(e) => {
+            let _ = ready.send(Err(e));
+            return;
+        }
+    };
+    let cfg = loaded.model.config.clone();
+    let frame_len = 3 * cfg.image_height * cfg.image_width;
     tracing::info!(
         worker = index,
         model_id = %loaded.manifest.model_id,
+        %precision,
+        chunk = cfg.max_batch_frames,
         seconds = t0.elapsed().as_secs_f64(),
         "model loaded and warm"
     );
     let _ = ready.send(Ok(LoadedInfo {
         manifest: loaded.manifest.clone(),
         content_hash: loaded.content_hash.clone(),
+        precision,
     }));
-    loop {
-        let job = {
-            let Ok(guard) = rx.lock() else { return };
-            match guard.recv() {
-                Ok(j) => j,
-                Err(_) => return,
+    while let Some(jobs) = next_batch(
+        &rx,
+        frame_len,
+        settings.batch_max_frames.max(1),
+        settings.batch_max_wait,
+    ) {
+        // A job that did not fit the budget arrives last: run the others first, then it.
+        let mut groups = vec![jobs];
+        let total: usize = groups[0].iter().map(|j| j.images.len() / frame_len).sum();
+        if groups[0].len() > 1 && total > settings.batch_max_frames {
+            if let Some(last) = groups[0].pop() {
+                groups.push(vec![last]);
             }
-        };
-        if job.reply.is_closed() {
-            tracing::info!("skipping a job whose caller went away");
-            continue;
         }
-        let queue_time = job.enqueued.elapsed();
-        let n_frames = job.images.len() / (3 * cfg.image_height * cfg.image_width);
-        tracing::info!(frames = n_frames, "job started");
-        let start = Instant::now();
-        let result = Tensor::from_vec(
-            job.images,
-            (n_frames, 3, cfg.image_height, cfg.image_width),
-            &device,
-        )
-        .map_err(adapt2reward::Error::from)
-        .and_then(|images| {
-            let reply = &job.reply;
-            loaded
-                .model
-                .score_cancellable(&job.instruction, &images, &|| reply.is_closed())
-        });
-        let out = match result {
-            Ok(scores) => Ok(JobOutput {
-                scores,
-                queue_time,
-                compute_time: start.elapsed(),
-            }),
-            Err(e) => {
-                if job.reply.is_closed() {
-                    tracing::info!("abandoned a job whose caller went away");
-                    continue;
-                }
-                Err(e.to_string())
+        for jobs in groups {
+            run_batch(&mut loaded.model, jobs);
+        }
+    }
+}
+
+fn run_batch(model: &mut adapt2reward::RewardModel, jobs: Vec<Job>) {
+    let jobs: Vec<Job> = jobs
+        .into_iter()
+        .filter(|j| {
+            let gone = j.reply.is_closed();
+            if gone {
+                tracing::info!("skipping a job whose caller went away");
             }
-        };
-        let _ = job.reply.send(out);
+            !gone
+        })
+        .collect();
+    if jobs.is_empty() {
+        return;
+    }
+    let frame_values: usize = jobs.iter().map(|j| j.images.len()).sum();
+    tracing::info!(
+        requests = jobs.len(),
+        values = frame_values,
+        "batch started"
+    );
+    let start = Instant::now();
+    let requests: Vec<BatchRequest<'_>> = jobs
+        .iter()
+        .map(|j| BatchRequest {
+            instruction: &j.instruction,
+            images: &j.images,
+        })
+        .collect();
+    let cancelled = |i: usize| jobs[i].reply.is_closed();
+    let outcome = model.score_batch(&requests, &cancelled);
+    let compute_time = start.elapsed();
+    match outcome {
+        Ok((results, stats)) => {
+            tracing::info!(
+                requests = stats.requests,
+                frames = stats.frames,
+                unique_frames = stats.unique_frames,
+                ms = compute_time.as_millis() as u64,
+                "batch scored"
+            );
+            for (job, result) in jobs.into_iter().zip(results) {
+                let out = match result {
+                    None => {
+                        tracing::info!("abandoned a job whose caller went away");
+                        continue;
+                    }
+                    Some(Ok(scores)) => Ok(JobOutput {
+                        scores,
+                        queue_time: start.saturating_duration_since(job.enqueued),
+                        compute_time,
+                        batch: stats,
+                    }),
+                    Some(Err(e)) => Err(e.to_string()),
+                };
+                let _ = job.reply.send(out);
+            }
+        }
+        Err(e) => {
+            let msg = e.to_string();
+            for job in jobs {
+                if !job.reply.is_closed() {
+                    let _ = job.reply.send(Err(msg.clone()));
+                }
+            }
+        }
     }
 }

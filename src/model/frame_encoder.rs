@@ -1,11 +1,16 @@
 //! DINOv2 ViT frame encoder on the HF `Dinov2Model` names (`embeddings.*`, `encoder.layer.N.*`,
 //! `layernorm.*`), at a configurable (also non-square) image size: the position grid is
 //! bicubic-resized once at load, as HF/ONNX do (cubic a = -0.75, half-pixel centres).
+use std::sync::Arc;
+
 use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
-use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
+use super::attention::{fused_attention, LB};
+use super::layers::{gelu_erf, layer_norm, linear, softmax_last_dim, LayerNorm, SelfAttention};
+use super::onednn::{Bf16Linear, Output};
 use crate::config::FrameEncoderConfig;
+pub use crate::config::Precision;
 
 #[derive(Debug, Clone)]
 struct Layer {
@@ -47,9 +52,112 @@ impl Layer {
     }
 }
 
+/// A projection of an inference layer: candle's f32 matmul, or oneDNN's bf16 one.
+#[derive(Debug, Clone)]
+enum Proj {
+    F32(Linear),
+    Bf16(Arc<Bf16Linear>),
+}
+
+impl Proj {
+    fn new(w: Tensor, b: Tensor, precision: Precision, gelu: bool, out: Output) -> Result<Self> {
+        Ok(match precision {
+            Precision::F32 => Proj::F32(Linear::new(w, Some(b))),
+            Precision::Bf16 => Proj::Bf16(Arc::new(
+                Bf16Linear::new(&w, &b, gelu, out).map_err(candle_core::Error::Msg)?,
+            )),
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Proj::F32(l) => l.forward(x),
+            Proj::Bf16(l) => l.forward(x),
+        }
+    }
+}
+
+/// A layer rewritten for inference (no gradients), with the same output as [`Layer`]:
+/// one QKV matmul instead of three, the 1/√d score scale folded into the query weights, the
+/// layer scales folded into the output and fc2 weights, and in bf16 the GELU in fc1's epilogue.
+#[derive(Debug, Clone)]
+struct InferenceLayer {
+    norm1: LayerNorm,
+    qkv: Proj,
+    out: Proj,
+    norm2: LayerNorm,
+    fc1: Proj,
+    fc2: Proj,
+    heads: usize,
+    head_dim: usize,
+}
+
+impl InferenceLayer {
+    fn new(layer: &Layer, precision: Precision) -> Result<Self> {
+        let [q, k, v, o] = layer.attention.projections();
+        let (heads, head_dim) = layer.attention.heads();
+        let scale = 1.0 / (head_dim as f64).sqrt();
+        let bias = |l: &Linear| -> Result<Tensor> {
+            l.bias()
+                .cloned()
+                .ok_or_else(|| candle_core::Error::Msg("frame encoder linear without bias".into()))
+        };
+        let qkv_w = Tensor::cat(&[&(q.weight() * scale)?, k.weight(), v.weight()], 0)?;
+        let qkv_b = Tensor::cat(&[&(bias(q)? * scale)?, &bias(k)?, &bias(v)?], 0)?;
+        let scaled = |l: &Linear, s: &Tensor| -> Result<(Tensor, Tensor)> {
+            Ok((l.weight().broadcast_mul(&s.unsqueeze(1)?)?, (bias(l)? * s)?))
+        };
+        let (ow, ob) = scaled(o, &layer.layer_scale1)?;
+        let (f2w, f2b) = scaled(&layer.fc2, &layer.layer_scale2)?;
+        let gelu = precision == Precision::Bf16;
+        let fc1_out = if gelu { Output::Bf16 } else { Output::F32 };
+        Ok(Self {
+            norm1: layer.norm1.clone(),
+            qkv: Proj::new(qkv_w, qkv_b, precision, false, Output::F32)?,
+            out: Proj::new(ow, ob, precision, false, Output::F32)?,
+            norm2: layer.norm2.clone(),
+            fc1: Proj::new(
+                layer.fc1.weight().clone(),
+                bias(&layer.fc1)?,
+                precision,
+                gelu,
+                fc1_out,
+            )?,
+            fc2: Proj::new(f2w, f2b, precision, false, Output::F32)?,
+            heads,
+            head_dim,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, l, d) = x.dims3()?;
+        let qkv = self.qkv.forward(&self.norm1.forward(x)?)?;
+        let ctx = if x.device().is_cpu() && self.head_dim.is_multiple_of(LB) {
+            fused_attention(&qkv, self.heads)?
+        } else {
+            let qkv = qkv
+                .reshape((b, l, 3, self.heads, self.head_dim))?
+                .permute((2, 0, 3, 1, 4))?
+                .contiguous()?;
+            let (q, k, v) = (qkv.get(0)?, qkv.get(1)?, qkv.get(2)?);
+            let probs = softmax_last_dim(&q.matmul(&k.t()?)?)?;
+            probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?
+        };
+        let x = (x + self.out.forward(&ctx)?)?;
+        let h = self.fc1.forward(&self.norm2.forward(&x)?)?;
+        let h = match self.fc1 {
+            Proj::F32(_) => gelu_erf(&h)?,
+            Proj::Bf16(_) => h,
+        };
+        x + self.fc2.forward(&h)?
+    }
+}
+
 /// The frame encoder: images [B, 3, H, W] (normalised) → tokens [B, 1 + P, D] (CLS first).
 #[derive(Debug, Clone)]
 pub struct FrameEncoder {
+    /// Set by [`FrameEncoder::prepare_inference`]: the layers used by every forward from then on.
+    inference: Option<(Precision, Vec<InferenceLayer>)>,
     patch_weight: Tensor,
     patch_bias: Tensor,
     cls_token: Tensor,
@@ -87,6 +195,7 @@ impl FrameEncoder {
             .collect::<Result<Vec<_>>>()?;
         let layernorm = layer_norm(d, cfg.layer_norm_eps, vb.pp("layernorm"))?;
         Ok(Self {
+            inference: None,
             patch_weight,
             patch_bias,
             cls_token,
@@ -144,21 +253,50 @@ impl FrameEncoder {
         Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position)
     }
 
-    /// Runs the first `split` layers (or all of them) and returns the hidden state.
-    pub fn forward_until(&self, images: &Tensor, split: usize) -> Result<Tensor> {
-        let mut x = self.embed(images)?;
-        for layer in self.layers.iter().take(split) {
-            x = layer.forward(&x)?;
+    /// Switches every later forward to layers rewritten for inference at `precision` (no
+    /// gradients reach the weights from then on: never call it on a model being trained).
+    /// Fails if `precision` cannot run on this machine (see [`super::onednn::bf16_support`]).
+    pub fn prepare_inference(&mut self, precision: Precision) -> Result<()> {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| InferenceLayer::new(l, precision))
+            .collect::<Result<Vec<_>>>()?;
+        self.inference = Some((precision, layers));
+        Ok(())
+    }
+
+    /// The precision of the inference layers, if [`Self::prepare_inference`] ran.
+    pub fn precision(&self) -> Option<Precision> {
+        self.inference.as_ref().map(|(p, _)| *p)
+    }
+
+    fn run_layers(&self, mut x: Tensor, range: std::ops::Range<usize>) -> Result<Tensor> {
+        match &self.inference {
+            Some((_, layers)) => {
+                for layer in &layers[range] {
+                    x = layer.forward(&x)?;
+                }
+            }
+            None => {
+                for layer in &self.layers[range] {
+                    x = layer.forward(&x)?;
+                }
+            }
         }
         Ok(x)
     }
 
+    /// Runs the first `split` layers (or all of them) and returns the hidden state.
+    pub fn forward_until(&self, images: &Tensor, split: usize) -> Result<Tensor> {
+        let split = split.min(self.layers.len());
+        self.run_layers(self.embed(images)?, 0..split)
+    }
+
     /// Continues from `forward_until(.., split)` through the rest and the final LayerNorm.
     pub fn forward_from(&self, hidden: &Tensor, split: usize) -> Result<Tensor> {
-        let mut x = hidden.clone();
-        for layer in self.layers.iter().skip(split) {
-            x = layer.forward(&x)?;
-        }
+        let split = split.min(self.layers.len());
+        let x = self.run_layers(hidden.clone(), split..self.layers.len())?;
         self.layernorm.forward(&x)
     }
 

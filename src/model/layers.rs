@@ -71,6 +71,16 @@ impl SelfAttention {
         })
     }
 
+    /// The query, key, value and output projections.
+    pub fn projections(&self) -> [&Linear; 4] {
+        [&self.query, &self.key, &self.value, &self.out]
+    }
+
+    /// (heads, head size).
+    pub fn heads(&self) -> (usize, usize) {
+        (self.heads, self.head_dim)
+    }
+
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
         let (b, l, _) = x.dims3()?;
         x.reshape((b, l, self.heads, self.head_dim))?

@@ -1,6 +1,7 @@
 //! The Adapt2Reward model: frame encoder → temporal encoder → video projection, text encoder
 //! (+ failure prompts) → text projection, temperature; and the reward computed from them.
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use candle_core::{Device, Result, Tensor, D};
 use candle_nn::{Linear, Module, VarBuilder};
@@ -8,7 +9,8 @@ use candle_nn::{Linear, Module, VarBuilder};
 use super::frame_encoder::FrameEncoder;
 use super::layers::{l2_normalize, linear};
 use super::temporal::{TemporalEncoder, POSITIONS_PER_FRAME};
-use super::text_encoder::{splice_prompt, TextEncoder, TextTokenizer};
+use super::text_cache::TextCache;
+use super::text_encoder::{splice_prompt, splice_prompts, TextEncoder, TextTokenizer};
 use crate::config::{ModelConfig, RegionGrid};
 
 /// Canonical form of an instruction for matching failure-prompt pools: trimmed, lower-case,
@@ -84,7 +86,9 @@ pub struct RewardModel {
     /// Normalised task instruction → index into `adapter.prompts`.
     tasks: HashMap<String, usize>,
     task_names: Vec<String>,
-    cache: HashMap<String, InstructionFeatures>,
+    cache: TextCache,
+    /// Text-encoder forwards run so far (one per batch of sentences).
+    text_forwards: AtomicU64,
     device: Device,
     /// Frame-encoder layers run without gradient (all of them outside training).
     pub frozen_frame_layers: usize,
@@ -115,9 +119,16 @@ impl RewardModel {
             adapter,
             tasks,
             task_names,
-            cache: HashMap::new(),
+            cache: TextCache::default(),
+            text_forwards: AtomicU64::new(0),
             device,
         }
+    }
+
+    /// Rewrites the frame encoder for inference at `precision` (fused projections; see
+    /// [`FrameEncoder::prepare_inference`]). Never on a model being trained.
+    pub fn prepare_inference(&mut self, precision: crate::config::Precision) -> Result<()> {
+        self.frame_encoder.prepare_inference(precision)
     }
 
     pub fn device(&self) -> &Device {
@@ -143,19 +154,54 @@ impl RewardModel {
     /// Pooled sentence feature [1, D_text] (before projection), with an optional prompt
     /// [L_p, D_text] spliced in after [CLS].
     pub fn sentence_feature(&self, ids: &[u32], prompt: Option<&Tensor>) -> Result<Tensor> {
-        let (emb, mask) = splice_prompt(&self.text_encoder, ids, prompt, &self.device)?;
-        let hidden = self.text_encoder.forward_embeds(&emb, &mask)?;
-        TextEncoder::pool(&hidden, &mask, self.config.text_pooling)
+        let emb = splice_prompt(&self.text_encoder, ids, prompt, &self.device)?;
+        self.encode_text(&emb)
     }
 
-    /// Text features of an instruction, computed once and cached.
+    /// Pooled sentence features [K, D_text] (before projection) of one text with each of the
+    /// K prompts of `pool` ([K, L_p, D_text]) spliced in: one batched encoder forward.
+    pub fn prompted_sentence_features(&self, ids: &[u32], pool: &Tensor) -> Result<Tensor> {
+        let emb = splice_prompts(&self.text_encoder, ids, pool, &self.device)?;
+        self.encode_text(&emb)
+    }
+
+    /// One text-encoder forward over unpadded embeddings [B, L, D] → pooled [B, D].
+    fn encode_text(&self, emb: &Tensor) -> Result<Tensor> {
+        self.text_forwards.fetch_add(1, Ordering::Relaxed);
+        let hidden = self.text_encoder.forward_embeds(emb, None)?;
+        TextEncoder::pool(&hidden, None, self.config.text_pooling)
+    }
+
+    /// Text-encoder forwards run so far (each batch of sentences counts once).
+    pub fn text_forward_count(&self) -> u64 {
+        self.text_forwards.load(Ordering::Relaxed)
+    }
+
+    /// The instruction-feature cache (its size and hit counts).
+    pub fn text_cache(&self) -> &TextCache {
+        &self.cache
+    }
+
+    /// Bounds the instruction-feature cache to `entries` instructions (0 turns it off).
+    pub fn set_text_cache_entries(&mut self, entries: usize) {
+        self.cache = TextCache::new(entries);
+    }
+
+    /// Forgets cached instruction features: call after the text side (text encoder, prompts,
+    /// text projection) changed, as a training step does.
+    pub fn clear_text_cache(&mut self) {
+        self.cache.clear();
+    }
+
+    /// Text features of an instruction: computed with two text-encoder forwards (the
+    /// instruction, and its failure prompts as one batch), then served from the LRU cache.
     pub fn instruction_features(
         &mut self,
         instruction: &str,
     ) -> crate::Result<InstructionFeatures> {
         let key = normalize_instruction(instruction);
         if let Some(f) = self.cache.get(&key) {
-            return Ok(f.clone());
+            return Ok(f);
         }
         let ids = self.tokenizer.encode(instruction)?;
         let text = self.sentence_feature(&ids, None)?;
@@ -163,15 +209,13 @@ impl RewardModel {
         let failures = match self.tasks.get(&key) {
             None => None,
             Some(&ti) => {
-                let pool = &self.adapter.prompts[ti];
-                let feats = (0..pool.dim(0)?)
-                    .map(|k| self.sentence_feature(&ids, Some(&pool.get(k)?)))
-                    .collect::<Result<Vec<_>>>()?;
-                let feats = Tensor::cat(&feats, 0)?;
+                let feats = self.prompted_sentence_features(&ids, &self.adapter.prompts[ti])?;
                 Some(l2_normalize(&self.adapter.text_proj.forward(&feats)?)?)
             }
         };
-        Ok(InstructionFeatures { text, failures })
+        let features = InstructionFeatures { text, failures };
+        self.cache.insert(key, features.clone());
+        Ok(features)
     }
 
     /// Per-frame tokens for the temporal encoder: images [M, 3, H, W] → [M, P, D]

@@ -42,8 +42,8 @@ impl Layer {
         })
     }
 
-    fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let a = self.attention.forward(x, Some(mask))?;
+    fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        let a = self.attention.forward(x, mask)?;
         let x = self.attention_norm.forward(&(x + a)?)?;
         let h = gelu_erf(&self.intermediate.forward(&x)?)?;
         let o = self.output.forward(&h)?;
@@ -103,9 +103,10 @@ impl TextEncoder {
         self.word_embeddings.forward(ids)
     }
 
-    /// Forward from input (word) embeddings [B, L, D] and a 0/1 attention mask [B, L]:
-    /// adds position and token-type embeddings, LayerNorm, then the layers. → [B, L, D].
-    pub fn forward_embeds(&self, embeds: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    /// Forward from input (word) embeddings [B, L, D] and a 0/1 attention mask [B, L] (`None`:
+    /// every position is attended, and no mask work is done): adds position and token-type
+    /// embeddings, LayerNorm, then the layers. → [B, L, D].
+    pub fn forward_embeds(&self, embeds: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
         let (b, l, _) = embeds.dims3()?;
         if l > self.max_positions {
             candle_core::bail!("sequence of {l} tokens exceeds {}", self.max_positions);
@@ -117,20 +118,26 @@ impl TextEncoder {
         let typ = self.token_type_embeddings.forward(&types)?;
         let x = embeds.broadcast_add(&pos)?.add(&typ)?;
         let mut x = self.embeddings_norm.forward(&x)?;
-        let additive = ((mask.to_dtype(DType::F32)? - 1.0)? * 1e9)?
-            .unsqueeze(1)?
-            .unsqueeze(1)?;
+        let additive = match mask {
+            Some(m) => Some(
+                ((m.to_dtype(DType::F32)? - 1.0)? * 1e9)?
+                    .unsqueeze(1)?
+                    .unsqueeze(1)?,
+            ),
+            None => None,
+        };
         for layer in &self.layers {
-            x = layer.forward(&x, &additive)?;
+            x = layer.forward(&x, additive.as_ref())?;
         }
         Ok(x)
     }
 
-    /// Pools a hidden state [B, L, D] with its mask [B, L] → [B, D].
-    pub fn pool(hidden: &Tensor, mask: &Tensor, pooling: TextPooling) -> Result<Tensor> {
-        match pooling {
-            TextPooling::Cls => hidden.narrow(1, 0, 1)?.squeeze(1),
-            TextPooling::Mean => {
+    /// Pools a hidden state [B, L, D] with its mask [B, L] (`None`: all ones) → [B, D].
+    pub fn pool(hidden: &Tensor, mask: Option<&Tensor>, pooling: TextPooling) -> Result<Tensor> {
+        match (pooling, mask) {
+            (TextPooling::Cls, _) => hidden.narrow(1, 0, 1)?.squeeze(1),
+            (TextPooling::Mean, None) => hidden.mean(1),
+            (TextPooling::Mean, Some(mask)) => {
                 let m = mask.to_dtype(DType::F32)?.unsqueeze(D::Minus1)?;
                 let sum = hidden.broadcast_mul(&m)?.sum(1)?;
                 let count = m.sum(1)?.clamp(1e-9, f64::MAX)?;
@@ -172,26 +179,32 @@ impl TextTokenizer {
     }
 }
 
-/// Embeddings of one tokenised text with `prompt` ([L_p, D], optional) spliced in after [CLS],
-/// and the matching all-ones mask: ([1, L + L_p, D], [1, L + L_p]).
+/// Embeddings of one tokenised text [1, L, D] with `prompt` ([L_p, D], optional) spliced in
+/// after [CLS] → [1, L + L_p, D]. Every position is real (no padding): run it without a mask.
 pub fn splice_prompt(
     encoder: &TextEncoder,
     ids: &[u32],
     prompt: Option<&Tensor>,
     device: &Device,
-) -> Result<(Tensor, Tensor)> {
-    let ids_t = Tensor::new(ids, device)?.unsqueeze(0)?;
-    let emb = encoder.embed_ids(&ids_t)?;
-    let emb = match prompt {
-        None => emb,
-        Some(p) => {
-            let l = emb.dim(1)?;
-            let head = emb.narrow(1, 0, 1)?;
-            let tail = emb.narrow(1, 1, l - 1)?;
-            Tensor::cat(&[&head, &p.unsqueeze(0)?, &tail], 1)?
-        }
-    };
-    let len = emb.dim(1)?;
-    let mask = Tensor::ones((1, len), DType::F32, device)?;
-    Ok((emb, mask))
+) -> Result<Tensor> {
+    match prompt {
+        None => encoder.embed_ids(&Tensor::new(ids, device)?.unsqueeze(0)?),
+        Some(p) => splice_prompts(encoder, ids, &p.unsqueeze(0)?, device),
+    }
+}
+
+/// Embeddings of one tokenised text with each of K prompts ([K, L_p, D]) spliced in after
+/// [CLS] → [K, L + L_p, D]: one batch, so the K sentences take one encoder forward.
+pub fn splice_prompts(
+    encoder: &TextEncoder,
+    ids: &[u32],
+    prompts: &Tensor,
+    device: &Device,
+) -> Result<Tensor> {
+    let k = prompts.dim(0)?;
+    let emb = encoder.embed_ids(&Tensor::new(ids, device)?.unsqueeze(0)?)?;
+    let (_, l, d) = emb.dims3()?;
+    let head = emb.narrow(1, 0, 1)?.broadcast_as((k, 1, d))?;
+    let tail = emb.narrow(1, 1, l - 1)?.broadcast_as((k, l - 1, d))?;
+    Tensor::cat(&[&head, prompts, &tail], 1)
 }

@@ -28,6 +28,10 @@ pub struct EvalConfig {
     /// Cache of the sampled frames' tokens (keyed by frame-encoder hash, image size and T).
     #[serde(default)]
     pub cache_dir: Option<PathBuf>,
+    /// Frame-encoder arithmetic (`None`: the training layers, f32). A token cache is keyed by
+    /// the frame encoder, not the precision: give each precision its own cache directory.
+    #[serde(default)]
+    pub precision: Option<crate::config::Precision>,
 }
 
 /// One (task, variant) group.
@@ -91,6 +95,9 @@ fn mean(v: &[f32]) -> Option<f64> {
 pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     let device = Device::Cpu;
     let mut loaded = load_model(&cfg.model_dir, &cfg.backbones, &device)?;
+    if let Some(p) = cfg.precision {
+        loaded.model.prepare_inference(p)?;
+    }
     let data = EpisodeDataset::open(&cfg.data)?;
     let records: Vec<EpisodeRecord> = cfg
         .split

@@ -577,13 +577,12 @@ impl Run {
             return Ok(None);
         };
         let ids = self.model.tokenizer.encode(task)?;
-        let pool = &self.model.adapter.prompts[ti];
-        let feats = (0..pool.dim(0)?)
-            .map(|k| self.model.sentence_feature(&ids, Some(&pool.get(k)?)))
-            .collect::<candle_core::Result<Vec<_>>>()?;
+        let feats = self
+            .model
+            .prompted_sentence_features(&ids, &self.model.adapter.prompts[ti])?;
         Ok(Some(l2_normalize(&candle_nn::Module::forward(
             &self.model.adapter.text_proj,
-            &Tensor::cat(&feats, 0)?,
+            &feats,
         )?)?))
     }
 
@@ -814,6 +813,8 @@ impl Run {
         let global_step = epoch * self.steps_per_epoch() + step;
         let scale = cosine_with_warmup(global_step, warmup, total, 0.0);
         self.opt.step(&grads, scale)?;
+        // The prompts and the text projection moved: cached instruction features are stale.
+        self.model.clear_text_cache();
         // Keep τ in its range.
         let t = self.model.adapter.temperature.clamp(
             self.model.config.temperature_min,

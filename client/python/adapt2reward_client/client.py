@@ -106,6 +106,8 @@ class ModelInfo:
     limits: ServerLimits
     frame_encoder: str
     text_encoder: str
+    #: The frame encoder's arithmetic on this server: "f32" or "bf16" ("" from older servers).
+    precision: str = ""
 
     @classmethod
     def from_proto(cls, msg: reward_pb2.ModelInfo) -> ModelInfo:
@@ -126,6 +128,7 @@ class ModelInfo:
             limits=ServerLimits.from_proto(msg.limits),
             frame_encoder=msg.frame_encoder,
             text_encoder=msg.text_encoder,
+            precision=msg.precision,
         )
 
 

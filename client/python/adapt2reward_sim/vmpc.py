@@ -11,7 +11,7 @@ oracle from the simulator state (a floor and a ceiling for every table).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -65,6 +65,34 @@ def server_reward(client: RewardClient, field: str = "reward") -> RewardSource:
     return score
 
 
+class StreamingServerReward:
+    """The reward service over one ``StreamScores`` call per planning round: the planner hands
+    it the candidates' videos in chunks as they are rendered, and the server scores a chunk
+    while the next is being simulated. Called as a plain :data:`RewardSource` it sends one
+    request, as :func:`server_reward` does."""
+
+    def __init__(self, client: RewardClient, field: str = "reward") -> None:
+        self._unary = server_reward(client, field)
+        self._client = client
+        self._field = field
+
+    def __call__(
+        self, instruction: str, videos: Sequence[np.ndarray], oracle: Sequence[float]
+    ) -> np.ndarray:
+        return self._unary(instruction, videos, oracle)
+
+    def stream(self, instruction: str, chunks: Iterator[list[np.ndarray]]) -> np.ndarray:
+        """Rewards of every video of ``chunks`` (consumed lazily), in order."""
+        batches = ((instruction, chunk) for chunk in chunks)
+        out: list[float] = []
+        for result in self._client.stream_scores(batches, sample=False):
+            for s in result.scores:
+                p = s.success_probability
+                use_p = self._field == "success_probability" and p is not None
+                out.append(float(p) if use_p else float(s.reward))
+        return np.asarray(out, dtype=np.float64)
+
+
 def random_reward(seed: int) -> RewardSource:
     """A random choice among the candidates (the floor)."""
     rng = np.random.default_rng(seed)
@@ -105,6 +133,10 @@ class PlanConfig:
     render: bool = True
     """Render the candidates' frames (False for reward sources that never look at them:
     random and oracle; the candidates and outcomes are the same)."""
+    stream_chunk: int = 0
+    """With a :class:`StreamingServerReward`, send the candidates in chunks of this many over
+    ``StreamScores`` as they are rendered, so scoring overlaps simulation (0: one request once
+    all are rendered)."""
     cem_iterations: int = 0
     cem_elite_fraction: float = 0.1
     action_scale: float = 1.0
@@ -113,7 +145,9 @@ class PlanConfig:
 
 @dataclass
 class Timing:
-    """Seconds spent simulating, rendering and scoring."""
+    """Seconds spent simulating, rendering and scoring. With streaming, ``scoring`` is the wall
+    time of the round not spent simulating or rendering: the wait for the server's answers
+    beyond what overlapped the rendering."""
 
     simulation: float = 0.0
     rendering: float = 0.0
@@ -195,17 +229,36 @@ def plan_and_execute(
         else:
             cands = rng.normal(mean, std, (cfg.candidates, *shape))
         cands = np.clip(cands, -1.0, 1.0)
-        videos, oracles, wins = [], [], []
-        for a in cands:
-            v, o, ok = rollout(env, state, a, render_ids, cfg.steps_per_frame, timing)
-            videos.append(v)
-            oracles.append(o)
-            wins.append(ok)
+        oracles: list[float] = []
+        wins: list[bool] = []
+
+        def roll(
+            batch: np.ndarray, oracles: list[float] = oracles, wins: list[bool] = wins
+        ) -> list[np.ndarray]:
+            out = []
+            for a in batch:
+                v, o, ok = rollout(env, state, a, render_ids, cfg.steps_per_frame, timing)
+                out.append(v)
+                oracles.append(o)
+                wins.append(ok)
+            return out
+
+        if cfg.stream_chunk > 0 and isinstance(reward, StreamingServerReward) and cfg.render:
+            chunk = cfg.stream_chunk
+            before = timing.simulation + timing.rendering
+            t0 = time.perf_counter()
+            chunks = (roll(cands[s : s + chunk]) for s in range(0, len(cands), chunk))
+            r = reward.stream(instruction, chunks)
+            wall = time.perf_counter() - t0
+            produced = timing.simulation + timing.rendering - before
+            timing.scoring += max(0.0, wall - produced)
+        else:
+            videos = roll(cands)
+            t0 = time.perf_counter()
+            r = np.asarray(reward(instruction, videos, oracles), dtype=np.float64)
+            timing.scoring += time.perf_counter() - t0
         if it == 0:
             first_round_success = float(np.mean(wins))
-        t0 = time.perf_counter()
-        r = np.asarray(reward(instruction, videos, oracles), dtype=np.float64)
-        timing.scoring += time.perf_counter() - t0
         all_rewards = r.tolist()
         k = int(np.argmax(r))
         if r[k] > best_reward:

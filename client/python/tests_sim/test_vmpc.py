@@ -107,3 +107,34 @@ def test_server_reward_source_through_the_client(tmp_path: Path) -> None:
         assert isinstance(rec["success"], bool)
     finally:
         stop_server(server)
+
+
+def test_streamed_candidates_get_the_rewards_of_one_request(tmp_path: Path) -> None:
+    model = tmp_path / "tiny"
+    subprocess.run(
+        [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(model), "--seed", "4"],
+        check=True,
+        capture_output=True,
+    )
+    # f32: one rollout's reward must not depend on the batch it lands in (see the README).
+    server = start_server(model, tmp_path / "server", extra_args=["--precision", "f32"])
+    try:
+        from adapt2reward_client import RewardClient
+        from adapt2reward_sim.vmpc import StreamingServerReward
+
+        env = MetaWorldTaskEnv("close_drawer", "train", scene_seed=0)
+        with RewardClient(server.address) as client:
+            reward = StreamingServerReward(client)
+            results = []
+            for chunk in (0, 3):
+                env.reset(2)
+                cfg = PlanConfig(candidates=7, seed=3, stream_chunk=chunk)
+                results.append(plan_and_execute(env, "closing drawer", reward, cfg))
+        env.close()
+        one, streamed = results
+        assert len(streamed.rewards) == 7
+        assert streamed.rewards == pytest.approx(one.rewards, abs=1e-5)
+        assert streamed.success == one.success
+        assert streamed.timing.rendering > 0 and streamed.timing.scoring >= 0
+    finally:
+        stop_server(server)

@@ -108,6 +108,20 @@ enum Cmd {
         trajectories: usize,
         #[arg(long, default_value_t = 2)]
         repeats: usize,
+        /// Frame-encoder paths to compare, alternating in one run: `reference` (the training
+        /// layers, unfused), `f32` (fused inference layers), `bf16` (oneDNN on AMX/AVX512-BF16).
+        #[arg(long, value_delimiter = ',', default_value = "f32")]
+        precision: Vec<String>,
+        /// Frames per frame-encoder chunk [default: the model's max_batch_frames].
+        #[arg(long)]
+        chunk: Option<usize>,
+        /// Time the frame encoder alone (what scripts/bench_torch.py compares with PyTorch).
+        #[arg(long)]
+        frame_encoder_only: bool,
+        /// Write the frame encoder's tokens of the first 8 input frames here (f32 LE,
+        /// [8, 1 + P, D]) for each path, as FILE.<path> (the parity check of bench_torch.py).
+        #[arg(long)]
+        dump_tokens: Option<std::path::PathBuf>,
     },
 }
 
@@ -228,42 +242,137 @@ fn main() -> anyhow::Result<()> {
             model_dir,
             trajectories,
             repeats,
-        } => {
-            let dir = model_dir.unwrap_or_else(paths::default_model_dir);
-            let t0 = Instant::now();
-            let mut loaded =
-                adapt2reward::load_model(&dir, &[paths::backbones_dir()], &Device::Cpu)?;
-            eprintln!(
-                "loaded {} in {:.2?}",
-                loaded.manifest.model_id,
-                t0.elapsed()
-            );
-            let cfg = loaded.model.config.clone();
-            let n_frames = trajectories * cfg.frames;
-            let data: Vec<f32> = (0..n_frames * 3 * cfg.image_height * cfg.image_width)
-                .map(|i| ((i % 251) as f32 / 125.0) - 1.0)
-                .collect();
-            let images = Tensor::from_vec(
-                data,
-                (n_frames, 3, cfg.image_height, cfg.image_width),
-                &Device::Cpu,
-            )?;
-            for r in 0..repeats {
-                let t = Instant::now();
-                let scores = loaded.model.score("closing drawer", &images)?;
-                let dt = t.elapsed().as_secs_f64();
-                println!(
-                    "run {r}: {trajectories} trajectories x {} frames at {}x{}: {dt:.2} s \
-                     ({:.1} trajectories/s, {:.1} frames/s); first reward {:.4}",
-                    cfg.frames,
-                    cfg.image_width,
-                    cfg.image_height,
-                    trajectories as f64 / dt,
-                    n_frames as f64 / dt,
-                    scores.first().map(|s| s.reward).unwrap_or(f32::NAN)
-                );
-            }
+            precision,
+            chunk,
+            frame_encoder_only,
+            dump_tokens,
+        } => bench(
+            model_dir.unwrap_or_else(paths::default_model_dir),
+            BenchRun {
+                trajectories,
+                repeats,
+                frame_encoder_only,
+                chunk,
+                dump_tokens,
+            },
+            &precision,
+        )?,
+    }
+    Ok(())
+}
+
+/// `a2r bench`: local scoring of a VMPC-shaped request on each frame-encoder path, alternating
+/// paths every repeat, with the ratio to the first path and the largest reward difference.
+struct BenchRun {
+    trajectories: usize,
+    repeats: usize,
+    frame_encoder_only: bool,
+    chunk: Option<usize>,
+    dump_tokens: Option<std::path::PathBuf>,
+}
+
+fn bench(dir: std::path::PathBuf, run: BenchRun, paths_wanted: &[String]) -> anyhow::Result<()> {
+    use adapt2reward::config::Precision;
+    let BenchRun {
+        trajectories,
+        repeats,
+        frame_encoder_only,
+        chunk,
+        dump_tokens,
+    } = run;
+    let mut models = Vec::new();
+    for name in paths_wanted {
+        let t0 = Instant::now();
+        let mut loaded = adapt2reward::load_model(&dir, &[paths::backbones_dir()], &Device::Cpu)?;
+        if name != "reference" {
+            let p: Precision = name.parse().map_err(anyhow::Error::msg)?;
+            loaded
+                .model
+                .prepare_inference(p)
+                .with_context(|| format!("cannot run the frame encoder in {p}"))?;
         }
+        if let Some(c) = chunk {
+            loaded.model.config.max_batch_frames = c.max(1);
+        }
+        eprintln!(
+            "loaded {} ({name}) in {:.2?}",
+            loaded.manifest.model_id,
+            t0.elapsed()
+        );
+        models.push((name.clone(), loaded.model, Vec::<f64>::new(), Vec::new()));
+    }
+    let Some(cfg) = models.first().map(|m| m.1.config.clone()) else {
+        anyhow::bail!("no --precision given");
+    };
+    let n_frames = trajectories * cfg.frames;
+    let data: Vec<f32> = (0..n_frames * 3 * cfg.image_height * cfg.image_width)
+        .map(|i| ((i % 251) as f32 / 125.0) - 1.0)
+        .collect();
+    let images = Tensor::from_vec(
+        data,
+        (n_frames, 3, cfg.image_height, cfg.image_width),
+        &Device::Cpu,
+    )?;
+    if let Some(path) = &dump_tokens {
+        let first = images.narrow(0, 0, n_frames.min(8))?;
+        for (name, model, _, _) in &models {
+            let tokens: Vec<f32> = model
+                .frame_encoder
+                .forward(&first)?
+                .flatten_all()?
+                .to_vec1()?;
+            let bytes: Vec<u8> = tokens.iter().flat_map(|v| v.to_le_bytes()).collect();
+            let out = path.with_extension(name);
+            std::fs::write(&out, bytes)?;
+            eprintln!("wrote {}", out.display());
+        }
+    }
+    for r in 0..repeats {
+        for (name, model, times, rewards) in models.iter_mut() {
+            let t = Instant::now();
+            let scores = if frame_encoder_only {
+                let tokens = model.frame_tokens(&images)?;
+                vec![tokens.flatten_all()?.get(0)?.to_scalar::<f32>()?]
+            } else {
+                model
+                    .score("closing drawer", &images)?
+                    .iter()
+                    .map(|s| s.reward)
+                    .collect()
+            };
+            let dt = t.elapsed().as_secs_f64();
+            println!(
+                "run {r} {name:>9}: {trajectories} trajectories x {} frames at {}x{} (chunk {}): \
+                 {dt:.2} s ({:.1} frames/s)",
+                cfg.frames,
+                cfg.image_width,
+                cfg.image_height,
+                model.config.max_batch_frames,
+                n_frames as f64 / dt,
+            );
+            times.push(dt);
+            *rewards = scores;
+        }
+    }
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (base_name, _, base_times, base_rewards) = &models[0];
+    let base = median(base_times);
+    for (name, _, times, rewards) in &models {
+        let dmax = rewards
+            .iter()
+            .zip(base_rewards)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        println!(
+            "{name:>9}: median {:.2} s ({:.1} frames/s), {:.2}x {base_name}; max |reward - {base_name}| {dmax:.2e}",
+            median(times),
+            n_frames as f64 / median(times),
+            base / median(times),
+        );
     }
     Ok(())
 }

@@ -91,6 +91,9 @@ pub struct EvalArgs {
     /// Cache of the sampled frames' tokens, shared by models with the same frame encoder.
     #[arg(long)]
     cache_dir: Option<PathBuf>,
+    /// Frame-encoder arithmetic, as the server's --precision (default: the training layers).
+    #[arg(long)]
+    precision: Option<adapt2reward::config::Precision>,
 }
 
 fn split(tasks: Vec<String>, variants: Vec<String>) -> SplitSpec {
@@ -223,6 +226,7 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
         data: a.data,
         split: split(a.tasks, a.variants),
         cache_dir: a.cache_dir,
+        precision: a.precision,
     };
     let report = evaluate(&cfg)?;
     match a.out {

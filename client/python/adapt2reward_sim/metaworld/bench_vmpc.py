@@ -11,7 +11,7 @@ import time
 
 from adapt2reward_client import RewardClient
 
-from ..vmpc import PlanConfig, oracle_reward, plan_and_execute, server_reward
+from ..vmpc import PlanConfig, StreamingServerReward, oracle_reward, plan_and_execute
 from .env import MetaWorldTaskEnv
 from .tasks import get_task
 
@@ -23,6 +23,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--variant", default="train")
     ap.add_argument("--candidates", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument(
+        "--stream-chunk",
+        type=int,
+        default=0,
+        help="send candidates over StreamScores in chunks of this many as they are rendered",
+    )
     args = ap.parse_args(argv)
     spec = get_task(args.task)
     env = MetaWorldTaskEnv(spec.key, args.variant)
@@ -35,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         info = client.info()
         model_id, frames_per_video = info.model_id, info.frames_per_trajectory
         sampling = int(info.sampling)
-        reward = server_reward(client)
+        reward = StreamingServerReward(client)
     else:
         reward = oracle_reward()
     for r in range(args.repeats):
@@ -45,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
             frames_per_video=frames_per_video,
             sampling=sampling,
             seed=r,
+            stream_chunk=args.stream_chunk,
         )
         t0 = time.perf_counter()
         res = plan_and_execute(env, spec.instruction, reward, cfg)
@@ -55,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
                 {
                     "task": spec.key,
                     "candidates": args.candidates,
+                    "stream_chunk": args.stream_chunk,
                     "model_id": model_id,
                     "seconds": round(total, 2),
                     "simulation_s": round(t.simulation, 2),

@@ -77,16 +77,22 @@ class TrajectoryScore(_message.Message):
     def __init__(self, reward: _Optional[float] = ..., success_probability: _Optional[float] = ..., failure_similarities: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ResponseMetadata(_message.Message):
-    __slots__ = ("model_id", "queue_time_us", "compute_time_us", "frames_per_trajectory")
+    __slots__ = ("model_id", "queue_time_us", "compute_time_us", "frames_per_trajectory", "batch_requests", "batch_frames", "batch_unique_frames")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     QUEUE_TIME_US_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_TIME_US_FIELD_NUMBER: _ClassVar[int]
     FRAMES_PER_TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
+    BATCH_REQUESTS_FIELD_NUMBER: _ClassVar[int]
+    BATCH_FRAMES_FIELD_NUMBER: _ClassVar[int]
+    BATCH_UNIQUE_FRAMES_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     queue_time_us: int
     compute_time_us: int
     frames_per_trajectory: int
-    def __init__(self, model_id: _Optional[str] = ..., queue_time_us: _Optional[int] = ..., compute_time_us: _Optional[int] = ..., frames_per_trajectory: _Optional[int] = ...) -> None: ...
+    batch_requests: int
+    batch_frames: int
+    batch_unique_frames: int
+    def __init__(self, model_id: _Optional[str] = ..., queue_time_us: _Optional[int] = ..., compute_time_us: _Optional[int] = ..., frames_per_trajectory: _Optional[int] = ..., batch_requests: _Optional[int] = ..., batch_frames: _Optional[int] = ..., batch_unique_frames: _Optional[int] = ...) -> None: ...
 
 class ScoreResponse(_message.Message):
     __slots__ = ("scores", "metadata", "request_id")
@@ -119,7 +125,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_message_bytes: _Optional[int] = ..., max_trajectories_per_request: _Optional[int] = ..., max_frames_per_trajectory: _Optional[int] = ..., max_frames_per_request: _Optional[int] = ..., max_frame_pixels: _Optional[int] = ..., max_frame_side: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("model_id", "content_hash", "adapter_trained", "frames_per_trajectory", "sampling", "image_width", "image_height", "failure_prompt_instructions", "failure_prompts_per_instruction", "limits", "frame_encoder", "text_encoder")
+    __slots__ = ("model_id", "content_hash", "adapter_trained", "frames_per_trajectory", "sampling", "image_width", "image_height", "failure_prompt_instructions", "failure_prompts_per_instruction", "limits", "frame_encoder", "text_encoder", "precision")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     CONTENT_HASH_FIELD_NUMBER: _ClassVar[int]
     ADAPTER_TRAINED_FIELD_NUMBER: _ClassVar[int]
@@ -132,6 +138,7 @@ class ModelInfo(_message.Message):
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     FRAME_ENCODER_FIELD_NUMBER: _ClassVar[int]
     TEXT_ENCODER_FIELD_NUMBER: _ClassVar[int]
+    PRECISION_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     content_hash: str
     adapter_trained: bool
@@ -144,4 +151,5 @@ class ModelInfo(_message.Message):
     limits: ServerLimits
     frame_encoder: str
     text_encoder: str
-    def __init__(self, model_id: _Optional[str] = ..., content_hash: _Optional[str] = ..., adapter_trained: bool = ..., frames_per_trajectory: _Optional[int] = ..., sampling: _Optional[_Union[FrameSampling, str]] = ..., image_width: _Optional[int] = ..., image_height: _Optional[int] = ..., failure_prompt_instructions: _Optional[_Iterable[str]] = ..., failure_prompts_per_instruction: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., frame_encoder: _Optional[str] = ..., text_encoder: _Optional[str] = ...) -> None: ...
+    precision: str
+    def __init__(self, model_id: _Optional[str] = ..., content_hash: _Optional[str] = ..., adapter_trained: bool = ..., frames_per_trajectory: _Optional[int] = ..., sampling: _Optional[_Union[FrameSampling, str]] = ..., image_width: _Optional[int] = ..., image_height: _Optional[int] = ..., failure_prompt_instructions: _Optional[_Iterable[str]] = ..., failure_prompts_per_instruction: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., frame_encoder: _Optional[str] = ..., text_encoder: _Optional[str] = ..., precision: _Optional[str] = ...) -> None: ...

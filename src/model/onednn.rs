@@ -1,0 +1,730 @@
+//! Reduced-precision linear layers on this CPU's matrix units: bf16 × bf16 → f32 matrix
+//! multiplications through oneDNN (`libdnnl.so.2`, Debian's `libdnnl2`, loaded at run time, so
+//! the binary builds and runs without it), which uses AMX-BF16 tiles where the CPU has them
+//! and AVX512-BF16 otherwise. Bias and GELU run in the matmul's epilogue (post-op).
+//!
+//! Weights are converted to bf16 and reordered once, at load, into the layout the AMX kernel
+//! wants; rows run in fixed blocks of [`ROW_BLOCK`] through one primitive built for that M
+//! (runtime-M kernels are several times slower here). Activations are rounded to bf16 (round to nearest even) on the way in.
+use std::collections::HashMap;
+use std::ffi::{c_char, c_int, c_void, CStr};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
+use half::bf16;
+
+type Status = c_int;
+type Handle = *mut c_void;
+
+/// `dnnl_memory_desc_t` of oneDNN 2.x (696 bytes); opaque here, sized with headroom.
+#[repr(C, align(8))]
+struct MemDesc([u8; 1024]);
+/// `dnnl_matmul_desc_t` of oneDNN 2.x (2,800 bytes), with headroom.
+#[repr(C, align(8))]
+struct MatmulDesc([u8; 4096]);
+
+#[repr(C)]
+struct ExecArg {
+    arg: c_int,
+    memory: Handle,
+}
+
+#[repr(C)]
+struct Version {
+    major: c_int,
+    minor: c_int,
+    patch: c_int,
+    hash: *const c_char,
+    cpu_runtime: u32,
+    gpu_runtime: u32,
+}
+
+const DNNL_SUCCESS: Status = 0;
+const ENGINE_CPU: c_int = 1;
+const STREAM_DEFAULT: u32 = 1;
+const DT_BF16: c_int = 2;
+const DT_F32: c_int = 3;
+const TAG_ANY: c_int = 1;
+const TAG_AB: c_int = 3;
+const TAG_BA: c_int = 22;
+const QUERY_IMPL_INFO_STR: c_int = 8;
+const QUERY_WEIGHTS_MD: c_int = 131;
+const ARG_SRC: c_int = 1;
+const ARG_DST: c_int = 17;
+const ARG_WEIGHTS: c_int = 33;
+const ARG_BIAS: c_int = 41;
+const ALG_GELU_ERF: c_int = 48;
+/// `dnnl_cpu_isa_avx512_core_bf16`: the ISA bits that native bf16 needs.
+const ISA_AVX512_CORE_BF16: c_int = 0xe7;
+/// `dnnl_cpu_isa_avx512_core_amx`.
+const ISA_AVX512_CORE_AMX: c_int = 0x3e7;
+
+macro_rules! api {
+    ($($name:ident : $sym:literal => fn($($arg:ty),*) -> $ret:ty;)*) => {
+        struct Api {
+            _lib: libloading::Library,
+            $($name: unsafe extern "C" fn($($arg),*) -> $ret,)*
+        }
+        impl Api {
+            fn load(path: &str) -> Result<Self, String> {
+                // SAFETY: loading oneDNN runs its (well-behaved) library constructors only.
+                let lib = unsafe { libloading::Library::new(path) }
+                    .map_err(|e| format!("cannot load {path}: {e}"))?;
+                $(
+                    // SAFETY: the signature is oneDNN 2.x's, checked against its version below.
+                    let $name = unsafe {
+                        *lib.get::<unsafe extern "C" fn($($arg),*) -> $ret>($sym)
+                            .map_err(|e| format!("{path} has no {}: {e}",
+                                String::from_utf8_lossy(&$sym[..$sym.len() - 1])))?
+                    };
+                )*
+                Ok(Self { _lib: lib, $($name,)* })
+            }
+        }
+    };
+}
+
+api! {
+    version: b"dnnl_version\0" => fn() -> *const Version;
+    effective_isa: b"dnnl_get_effective_cpu_isa\0" => fn() -> c_int;
+    engine_create: b"dnnl_engine_create\0" => fn(*mut Handle, c_int, usize) -> Status;
+    stream_create: b"dnnl_stream_create\0" => fn(*mut Handle, Handle, u32) -> Status;
+    stream_wait: b"dnnl_stream_wait\0" => fn(Handle) -> Status;
+    stream_destroy: b"dnnl_stream_destroy\0" => fn(Handle) -> Status;
+    md_init_by_tag: b"dnnl_memory_desc_init_by_tag\0" =>
+        fn(*mut MemDesc, c_int, *const i64, c_int, c_int) -> Status;
+    md_get_size: b"dnnl_memory_desc_get_size\0" => fn(*const MemDesc) -> usize;
+    matmul_desc_init: b"dnnl_matmul_desc_init\0" =>
+        fn(*mut MatmulDesc, *const MemDesc, *const MemDesc, *const MemDesc, *const MemDesc)
+            -> Status;
+    attr_create: b"dnnl_primitive_attr_create\0" => fn(*mut Handle) -> Status;
+    attr_destroy: b"dnnl_primitive_attr_destroy\0" => fn(Handle) -> Status;
+    attr_set_post_ops: b"dnnl_primitive_attr_set_post_ops\0" => fn(Handle, Handle) -> Status;
+    post_ops_create: b"dnnl_post_ops_create\0" => fn(*mut Handle) -> Status;
+    post_ops_destroy: b"dnnl_post_ops_destroy\0" => fn(Handle) -> Status;
+    post_ops_append_eltwise: b"dnnl_post_ops_append_eltwise\0" =>
+        fn(Handle, f32, c_int, f32, f32) -> Status;
+    pd_create: b"dnnl_primitive_desc_create\0" =>
+        fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
+    pd_query_md: b"dnnl_primitive_desc_query_md\0" => fn(Handle, c_int, c_int) -> *const MemDesc;
+    pd_query: b"dnnl_primitive_desc_query\0" => fn(Handle, c_int, c_int, *mut c_void) -> Status;
+    pd_destroy: b"dnnl_primitive_desc_destroy\0" => fn(Handle) -> Status;
+    reorder_pd_create: b"dnnl_reorder_primitive_desc_create\0" =>
+        fn(*mut Handle, *const MemDesc, Handle, *const MemDesc, Handle, Handle) -> Status;
+    primitive_create: b"dnnl_primitive_create\0" => fn(*mut Handle, Handle) -> Status;
+    primitive_execute: b"dnnl_primitive_execute\0" =>
+        fn(Handle, Handle, c_int, *const ExecArg) -> Status;
+    primitive_destroy: b"dnnl_primitive_destroy\0" => fn(Handle) -> Status;
+    memory_create: b"dnnl_memory_create\0" =>
+        fn(*mut Handle, *const MemDesc, Handle, *mut c_void) -> Status;
+    memory_destroy: b"dnnl_memory_destroy\0" => fn(Handle) -> Status;
+}
+
+/// The loaded library and its CPU engine.
+struct Dnnl {
+    api: Api,
+    engine: Handle,
+    description: String,
+}
+
+// SAFETY: oneDNN engines and primitives may be used from any thread; every stream here is
+// created, used and destroyed by one call on one thread.
+unsafe impl Send for Dnnl {}
+unsafe impl Sync for Dnnl {}
+
+fn check(what: &str, s: Status) -> Result<(), String> {
+    if s == DNNL_SUCCESS {
+        Ok(())
+    } else {
+        Err(format!("oneDNN {what} failed (status {s})"))
+    }
+}
+
+impl Dnnl {
+    fn open() -> Result<Self, String> {
+        let path = std::env::var("A2R_DNNL_LIBRARY").unwrap_or_else(|_| "libdnnl.so.2".into());
+        // oneDNN's OpenMP threads otherwise spin after each matmul and take the cores from the
+        // rayon threads that run everything between matmuls. Read when libgomp loads (now).
+        if std::env::var_os("OMP_WAIT_POLICY").is_none() {
+            std::env::set_var("OMP_WAIT_POLICY", "passive");
+        }
+        let api = Api::load(&path)?;
+        // SAFETY: plain calls into the loaded library with valid out-pointers.
+        unsafe {
+            let v = &*(api.version)();
+            if v.major != 2 || v.minor < 5 {
+                return Err(format!(
+                    "{path} is oneDNN {}.{}.{}; the bf16 path needs 2.5–2.x",
+                    v.major, v.minor, v.patch
+                ));
+            }
+            let isa = (api.effective_isa)();
+            if isa & ISA_AVX512_CORE_BF16 != ISA_AVX512_CORE_BF16 {
+                return Err(format!(
+                    "this CPU has no AVX512-BF16 or AMX-BF16 (oneDNN ISA {isa:#x})"
+                ));
+            }
+            let units = if isa & ISA_AVX512_CORE_AMX == ISA_AVX512_CORE_AMX {
+                "AMX-BF16"
+            } else {
+                "AVX512-BF16"
+            };
+            let mut engine: Handle = std::ptr::null_mut();
+            check(
+                "engine_create",
+                (api.engine_create)(&mut engine, ENGINE_CPU, 0),
+            )?;
+            Ok(Self {
+                description: format!("oneDNN {}.{}.{} ({units})", v.major, v.minor, v.patch),
+                api,
+                engine,
+            })
+        }
+    }
+
+    fn md(&self, dims: &[i64], dt: c_int, tag: c_int) -> Result<Box<MemDesc>, String> {
+        let mut md = Box::new(MemDesc([0; 1024]));
+        // SAFETY: `md` is larger than oneDNN 2.x's descriptor; `dims` outlives the call.
+        check("memory_desc_init", unsafe {
+            (self.api.md_init_by_tag)(&mut *md, dims.len() as c_int, dims.as_ptr(), dt, tag)
+        })?;
+        Ok(md)
+    }
+
+    /// A matmul primitive descriptor (with an optional GELU post-op).
+    fn matmul_pd(
+        &self,
+        src: &MemDesc,
+        weights: &MemDesc,
+        bias: &MemDesc,
+        dst: &MemDesc,
+        gelu: bool,
+    ) -> Result<PrimitiveDesc<'_>, String> {
+        let api = &self.api;
+        let mut desc = Box::new(MatmulDesc([0; 4096]));
+        // SAFETY: descriptors are valid and outlive the calls; handles are destroyed below.
+        unsafe {
+            check(
+                "matmul_desc_init",
+                (api.matmul_desc_init)(&mut *desc, src, weights, bias, dst),
+            )?;
+            let mut attr: Handle = std::ptr::null_mut();
+            check("attr_create", (api.attr_create)(&mut attr))?;
+            let mut post: Handle = std::ptr::null_mut();
+            let made = (|| {
+                if gelu {
+                    check("post_ops_create", (api.post_ops_create)(&mut post))?;
+                    check(
+                        "append_eltwise",
+                        (api.post_ops_append_eltwise)(post, 1.0, ALG_GELU_ERF, 0.0, 0.0),
+                    )?;
+                    check("set_post_ops", (api.attr_set_post_ops)(attr, post))?;
+                }
+                let mut pd: Handle = std::ptr::null_mut();
+                check(
+                    "primitive_desc_create",
+                    (api.pd_create)(
+                        &mut pd,
+                        &*desc as *const MatmulDesc as *const c_void,
+                        attr,
+                        self.engine,
+                        std::ptr::null_mut(),
+                    ),
+                )?;
+                Ok(PrimitiveDesc { dnnl: self, pd })
+            })();
+            if !post.is_null() {
+                (api.post_ops_destroy)(post);
+            }
+            (api.attr_destroy)(attr);
+            made
+        }
+    }
+
+    fn memory(&self, md: &MemDesc, data: *mut c_void) -> Result<Memory<'_>, String> {
+        let mut mem: Handle = std::ptr::null_mut();
+        // SAFETY: `md` is valid; `data` is a buffer of at least the descriptor's size (or the
+        // library's own allocation when it is DNNL_MEMORY_ALLOCATE).
+        check("memory_create", unsafe {
+            (self.api.memory_create)(&mut mem, md, self.engine, data)
+        })?;
+        Ok(Memory { dnnl: self, mem })
+    }
+
+    /// Runs `prim` with `args` on a fresh stream and waits for it.
+    fn execute(&self, prim: Handle, args: &[ExecArg]) -> Result<(), String> {
+        let api = &self.api;
+        // SAFETY: the primitive and memories are alive for the duration of the call.
+        unsafe {
+            let mut stream: Handle = std::ptr::null_mut();
+            check(
+                "stream_create",
+                (api.stream_create)(&mut stream, self.engine, STREAM_DEFAULT),
+            )?;
+            let r = check(
+                "execute",
+                (api.primitive_execute)(prim, stream, args.len() as c_int, args.as_ptr()),
+            )
+            .and_then(|_| check("stream_wait", (api.stream_wait)(stream)));
+            (api.stream_destroy)(stream);
+            r
+        }
+    }
+}
+
+struct PrimitiveDesc<'a> {
+    dnnl: &'a Dnnl,
+    pd: Handle,
+}
+
+impl PrimitiveDesc<'_> {
+    fn weights_md(&self) -> *const MemDesc {
+        // SAFETY: valid pd; the pointer lives as long as it.
+        unsafe { (self.dnnl.api.pd_query_md)(self.pd, QUERY_WEIGHTS_MD, 0) }
+    }
+
+    fn implementation(&self) -> String {
+        let mut s: *const c_char = std::ptr::null();
+        // SAFETY: the query writes a pointer to a string owned by the pd.
+        unsafe {
+            if (self.dnnl.api.pd_query)(
+                self.pd,
+                QUERY_IMPL_INFO_STR,
+                0,
+                &mut s as *mut *const c_char as *mut c_void,
+            ) != DNNL_SUCCESS
+                || s.is_null()
+            {
+                return "unknown".into();
+            }
+            CStr::from_ptr(s).to_string_lossy().into_owned()
+        }
+    }
+
+    fn primitive(&self) -> Result<Handle, String> {
+        let mut p: Handle = std::ptr::null_mut();
+        // SAFETY: valid pd.
+        check("primitive_create", unsafe {
+            (self.dnnl.api.primitive_create)(&mut p, self.pd)
+        })?;
+        Ok(p)
+    }
+}
+
+impl Drop for PrimitiveDesc<'_> {
+    fn drop(&mut self) {
+        // SAFETY: created by pd_create, destroyed once.
+        unsafe {
+            (self.dnnl.api.pd_destroy)(self.pd);
+        }
+    }
+}
+
+struct Memory<'a> {
+    dnnl: &'a Dnnl,
+    mem: Handle,
+}
+
+impl Drop for Memory<'_> {
+    fn drop(&mut self) {
+        // SAFETY: created by memory_create, destroyed once.
+        unsafe {
+            (self.dnnl.api.memory_destroy)(self.mem);
+        }
+    }
+}
+
+static DNNL: OnceLock<Result<Dnnl, String>> = OnceLock::new();
+
+fn dnnl() -> Result<&'static Dnnl, String> {
+    DNNL.get_or_init(Dnnl::open).as_ref().map_err(Clone::clone)
+}
+
+/// Whether the bf16 path can run here; `Err` says why not (no library, old version, no bf16
+/// units). `Ok` names the library and the matrix units used.
+pub fn bf16_support() -> Result<String, String> {
+    dnnl().map(|d| d.description.clone())
+}
+
+/// Round to nearest even, as the hardware conversions do (NaN stays NaN).
+#[inline(always)]
+fn to_bf16(x: f32) -> bf16 {
+    let b = x.to_bits();
+    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    let nan = ((b >> 16) as u16) | 0x40;
+    bf16::from_bits(if x.is_nan() { nan } else { rounded })
+}
+
+/// f32 → bf16 over a slice, in parallel.
+pub fn round_to_bf16(src: &[f32]) -> Vec<bf16> {
+    use rayon::prelude::*;
+    let mut out = vec![bf16::ZERO; src.len()];
+    out.par_chunks_mut(1 << 15)
+        .zip(src.par_chunks(1 << 15))
+        .for_each(|(o, i)| {
+            for (o, &x) in o.iter_mut().zip(i) {
+                *o = to_bf16(x);
+            }
+        });
+    out
+}
+
+/// The output type of a [`Bf16Linear`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    F32,
+    /// bf16, for a matmul whose only consumer is another bf16 matmul (no rounding on the way).
+    Bf16,
+}
+
+/// Rows per matmul call: the kernels are built for this M (fast: the block's activations stay
+/// in cache), and a fixed M makes each row's result independent of the batch around it.
+pub const ROW_BLOCK: usize = 256;
+
+/// One primitive for ROW_BLOCK rows.
+struct Primitive {
+    prim: Handle,
+    src: Box<MemDesc>,
+    dst: Box<MemDesc>,
+}
+
+/// `y = act(x Wᵀ + b)` with W in bf16 in the AMX layout; x [.., K] f32 or bf16.
+pub struct Bf16Linear {
+    k: usize,
+    n: usize,
+    gelu: bool,
+    output: Output,
+    weights: Memory<'static>,
+    weights_pd: PrimitiveDesc<'static>,
+    bias_md: Box<MemDesc>,
+    bias: Vec<f32>,
+    prims: Mutex<HashMap<usize, Primitive>>,
+    implementation: String,
+}
+
+// SAFETY: the handles are oneDNN objects usable from any thread; the per-M table is locked.
+unsafe impl Send for Bf16Linear {}
+unsafe impl Sync for Bf16Linear {}
+
+impl std::fmt::Debug for Bf16Linear {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bf16Linear")
+            .field("k", &self.k)
+            .field("n", &self.n)
+            .field("gelu", &self.gelu)
+            .field("output", &self.output)
+            .field("implementation", &self.implementation)
+            .finish()
+    }
+}
+
+impl Bf16Linear {
+    /// From an f32 weight [N, K] (candle's `Linear` layout) and bias [N], with GELU (erf) in
+    /// the epilogue when `gelu`.
+    pub fn new(weight: &Tensor, bias: &Tensor, gelu: bool, output: Output) -> Result<Self, String> {
+        let d = dnnl()?;
+        let e = |e: candle_core::Error| e.to_string();
+        let (n, k) = weight.dims2().map_err(e)?;
+        let w: Vec<f32> = weight.flatten_all().and_then(|t| t.to_vec1()).map_err(e)?;
+        let bias: Vec<f32> = bias.to_vec1().map_err(e)?;
+        if bias.len() != n {
+            return Err(format!("bias of {} for {n} outputs", bias.len()));
+        }
+        let mut w16 = round_to_bf16(&w);
+        let (kk, nn) = (k as i64, n as i64);
+        // The weights as oneDNN's B [K, N]: candle's [N, K] row-major is B column-major (`ba`).
+        let plain = d.md(&[kk, nn], DT_BF16, TAG_BA)?;
+        let any = d.md(&[kk, nn], DT_BF16, TAG_ANY)?;
+        let bias_md = d.md(&[1, nn], DT_F32, TAG_AB)?;
+        let m0 = 512i64;
+        let src = d.md(&[m0, kk], DT_BF16, TAG_AB)?;
+        let dst = d.md(&[m0, nn], out_dt(output), TAG_AB)?;
+        let weights_pd = d.matmul_pd(&src, &any, &bias_md, &dst, gelu)?;
+        let implementation = weights_pd.implementation();
+        let wmd = weights_pd.weights_md();
+        // Reorder the plain bf16 weights into the kernel's layout, once.
+        let weights = d.memory(
+            // SAFETY: the pd outlives this use of its descriptor.
+            unsafe { &*wmd },
+            usize::MAX as *mut c_void, // DNNL_MEMORY_ALLOCATE
+        )?;
+        {
+            let src_mem = d.memory(&plain, w16.as_mut_ptr() as *mut c_void)?;
+            let mut rpd: Handle = std::ptr::null_mut();
+            // SAFETY: valid descriptors and engine.
+            check("reorder_pd_create", unsafe {
+                (d.api.reorder_pd_create)(
+                    &mut rpd,
+                    &*plain,
+                    d.engine,
+                    wmd,
+                    d.engine,
+                    std::ptr::null_mut(),
+                )
+            })?;
+            let rpd = PrimitiveDesc { dnnl: d, pd: rpd };
+            let prim = rpd.primitive()?;
+            let r = d.execute(
+                prim,
+                &[
+                    ExecArg {
+                        arg: ARG_SRC,
+                        memory: src_mem.mem,
+                    },
+                    ExecArg {
+                        arg: ARG_DST,
+                        memory: weights.mem,
+                    },
+                ],
+            );
+            // SAFETY: created above, destroyed once.
+            unsafe {
+                (d.api.primitive_destroy)(prim);
+            }
+            r?;
+        }
+        Ok(Self {
+            k,
+            n,
+            gelu,
+            output,
+            weights,
+            weights_pd,
+            bias_md,
+            bias,
+            prims: Mutex::new(HashMap::new()),
+            implementation,
+        })
+    }
+
+    /// The oneDNN kernel chosen (e.g. `brg:avx512_core_amx_bf16`).
+    pub fn implementation(&self) -> &str {
+        &self.implementation
+    }
+
+    /// Primitives built so far (one: for blocks of [`ROW_BLOCK`] rows).
+    pub fn primitives(&self) -> usize {
+        self.prims.lock().map(|p| p.len()).unwrap_or(0)
+    }
+
+    /// The primitive for blocks of [`ROW_BLOCK`] rows, built on first use.
+    fn block_primitive(
+        &self,
+    ) -> Result<std::sync::MutexGuard<'_, HashMap<usize, Primitive>>, String> {
+        let d = dnnl()?;
+        let mut prims = self
+            .prims
+            .lock()
+            .map_err(|_| "a bf16 matmul panicked earlier".to_string())?;
+        if let std::collections::hash_map::Entry::Vacant(e) = prims.entry(ROW_BLOCK) {
+            let m = ROW_BLOCK as i64;
+            let s = d.md(&[m, self.k as i64], DT_BF16, TAG_AB)?;
+            let t = d.md(&[m, self.n as i64], out_dt(self.output), TAG_AB)?;
+            // SAFETY: the weights pd lives as long as self.
+            let wmd = unsafe { &*self.weights_pd.weights_md() };
+            let pd = d.matmul_pd(&s, wmd, &self.bias_md, &t, self.gelu)?;
+            // SAFETY: the descriptor is valid.
+            let size = unsafe { (d.api.md_get_size)(&*t) };
+            if size != ROW_BLOCK * self.n * out_size(self.output) {
+                return Err(format!(
+                    "oneDNN destination of {size} bytes for a dense block"
+                ));
+            }
+            e.insert(Primitive {
+                prim: pd.primitive()?,
+                src: s,
+                dst: t,
+            });
+        }
+        Ok(prims)
+    }
+
+    /// One block: `src` ROW_BLOCK·K bf16 values, `dst` ROW_BLOCK·N outputs.
+    fn run_block(&self, p: &Primitive, src: *const bf16, dst: *mut c_void) -> Result<(), String> {
+        let d = dnnl()?;
+        let src_mem = d.memory(&p.src, src as *mut c_void)?;
+        let bias_mem = d.memory(&self.bias_md, self.bias.as_ptr() as *mut c_void)?;
+        let dst_mem = d.memory(&p.dst, dst)?;
+        d.execute(
+            p.prim,
+            &[
+                ExecArg {
+                    arg: ARG_SRC,
+                    memory: src_mem.mem,
+                },
+                ExecArg {
+                    arg: ARG_WEIGHTS,
+                    memory: self.weights.mem,
+                },
+                ExecArg {
+                    arg: ARG_BIAS,
+                    memory: bias_mem.mem,
+                },
+                ExecArg {
+                    arg: ARG_DST,
+                    memory: dst_mem.mem,
+                },
+            ],
+        )
+    }
+
+    /// `m` rows in blocks of ROW_BLOCK (the last one zero-padded): every row goes through
+    /// the same kernel whatever else is in the batch, so its result does not depend on it.
+    fn run_rows<T: Copy + Default>(&self, src: &[bf16], m: usize) -> Result<Vec<T>, String> {
+        let prims = self.block_primitive()?;
+        let p = &prims[&ROW_BLOCK];
+        let (k, n) = (self.k, self.n);
+        let mut out = vec![T::default(); m * n];
+        let full = m / ROW_BLOCK;
+        for b in 0..full {
+            let s = src[b * ROW_BLOCK * k..(b + 1) * ROW_BLOCK * k].as_ptr();
+            let o = out[b * ROW_BLOCK * n..(b + 1) * ROW_BLOCK * n].as_mut_ptr();
+            self.run_block(p, s, o as *mut c_void)?;
+        }
+        let rest = m - full * ROW_BLOCK;
+        if rest > 0 {
+            let mut s = vec![bf16::ZERO; ROW_BLOCK * k];
+            s[..rest * k].copy_from_slice(&src[full * ROW_BLOCK * k..]);
+            let mut o = vec![T::default(); ROW_BLOCK * n];
+            self.run_block(p, s.as_ptr(), o.as_mut_ptr() as *mut c_void)?;
+            out[full * ROW_BLOCK * n..].copy_from_slice(&o[..rest * n]);
+        }
+        Ok(out)
+    }
+
+    fn run(&self, src: &[bf16], m: usize) -> Result<CpuStorage, String> {
+        Ok(match self.output {
+            Output::F32 => CpuStorage::F32(self.run_rows::<f32>(src, m)?),
+            Output::Bf16 => CpuStorage::BF16(self.run_rows::<bf16>(src, m)?),
+        })
+    }
+
+    /// Applies the layer to `x` [.., K] (f32 or bf16, on the CPU).
+    pub fn forward(self: &Arc<Self>, x: &Tensor) -> candle_core::Result<Tensor> {
+        x.apply_op1_no_bwd(&Bf16MatmulOp(self.clone()))
+    }
+}
+
+impl Drop for Bf16Linear {
+    fn drop(&mut self) {
+        if let (Ok(d), Ok(prims)) = (dnnl(), self.prims.get_mut()) {
+            for p in prims.values() {
+                // SAFETY: created by primitive_create, destroyed once.
+                unsafe {
+                    (d.api.primitive_destroy)(p.prim);
+                }
+            }
+        }
+    }
+}
+
+fn out_dt(o: Output) -> c_int {
+    match o {
+        Output::F32 => DT_F32,
+        Output::Bf16 => DT_BF16,
+    }
+}
+
+fn out_size(o: Output) -> usize {
+    match o {
+        Output::F32 => 4,
+        Output::Bf16 => 2,
+    }
+}
+
+struct Bf16MatmulOp(Arc<Bf16Linear>);
+
+impl CustomOp1 for Bf16MatmulOp {
+    fn name(&self) -> &'static str {
+        "a2r-onednn-bf16-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &CpuStorage,
+        layout: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let lin = &self.0;
+        let dims = layout.shape().dims();
+        let Some(&k) = dims.last() else {
+            candle_core::bail!("bf16 linear: scalar input");
+        };
+        if k != lin.k {
+            candle_core::bail!("bf16 linear: input has {k} features, the layer {}", lin.k);
+        }
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("bf16 linear: contiguous input only");
+        };
+        let m = (end - start) / k;
+        let out = match storage {
+            CpuStorage::F32(v) => lin.run(&round_to_bf16(&v[start..end]), m),
+            CpuStorage::BF16(v) => lin.run(&v[start..end], m),
+            _ => candle_core::bail!("bf16 linear: f32 or bf16 input only"),
+        }
+        .map_err(candle_core::Error::Msg)?;
+        let mut out_dims = dims.to_vec();
+        if let Some(last) = out_dims.last_mut() {
+            *last = lin.n;
+        }
+        Ok((out, Shape::from(out_dims)))
+    }
+}
+// The 'static lifetimes above borrow the process-wide library handle in `DNNL`, which is
+// never dropped.
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn rounding_to_bf16_is_to_nearest_even() {
+        let cases = [
+            1.0f32,
+            -2.5,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            3.0e38,
+            1e-40,
+        ];
+        for x in cases {
+            assert_eq!(to_bf16(x), bf16::from_f32(x), "{x}");
+        }
+        assert!(to_bf16(f32::NAN).is_nan());
+    }
+
+    /// A row's output must not depend on the rows around it (the batch it arrives in).
+    #[test]
+    fn a_rows_result_does_not_depend_on_the_batch() {
+        if bf16_support().is_err() {
+            return; // covered by tests/inference_paths.rs, which checks the CPU's flags
+        }
+        let dev = Device::Cpu;
+        let (n, k) = (96usize, 48usize);
+        let w = Tensor::randn(0f32, 0.2, (n, k), &dev).expect("w");
+        let b = Tensor::randn(0f32, 0.2, n, &dev).expect("b");
+        for (gelu, out) in [(false, Output::F32), (true, Output::Bf16)] {
+            let lin = Arc::new(Bf16Linear::new(&w, &b, gelu, out).expect("linear"));
+            let x = Tensor::randn(0f32, 1.0, (700, k), &dev).expect("x");
+            let all = lin
+                .forward(&x)
+                .and_then(|t| t.to_dtype(candle_core::DType::F32))
+                .expect("all");
+            for (start, len) in [(0usize, 4usize), (300, 9), (5, 256), (650, 50)] {
+                let part = lin
+                    .forward(&x.narrow(0, start, len).expect("narrow"))
+                    .and_then(|t| t.to_dtype(candle_core::DType::F32))
+                    .expect("part");
+                let want = all.narrow(0, start, len).expect("rows");
+                let d = (part - want)
+                    .and_then(|t| t.abs())
+                    .and_then(|t| t.flatten_all())
+                    .and_then(|t| t.max(0))
+                    .and_then(|t| t.to_scalar::<f32>())
+                    .expect("diff");
+                assert_eq!(d, 0.0, "rows {start}..+{len} (gelu {gelu}) differ by {d}");
+            }
+            assert_eq!(lin.primitives(), 1);
+        }
+    }
+}

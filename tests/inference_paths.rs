@@ -1,0 +1,192 @@
+//! The inference paths of the frame encoder and the batch scorer, on a tiny random-weight
+//! model (mechanics): the fused f32 layers give the training layers' scores; bf16 (oneDNN)
+//! runs wherever the CPU has bf16 units and stays close to f32, and says why where it cannot;
+//! one batch over several requests gives each request's own scores, encoding identical frames
+//! once.
+use adapt2reward::config::Precision;
+use adapt2reward::init::{init_model, BackboneSource};
+use adapt2reward::model::batch::BatchRequest;
+use adapt2reward::{load_model, RewardModel};
+use candle_core::{Device, Tensor};
+
+fn tiny(dir: &std::path::Path) -> RewardModel {
+    let out = dir.join("tiny");
+    if !out.join("model.json").is_file() {
+        let tasks = vec!["closing drawer".to_string()];
+        init_model(&out, BackboneSource::Tiny, &tasks, 5, None).expect("tiny model");
+    }
+    load_model(&out, &[], &Device::Cpu).expect("load").model
+}
+
+/// Deterministic pseudo-random frames in [-1, 1]: [n, 3, H, W] values.
+fn frames(model: &RewardModel, n: usize, seed: u32) -> Vec<f32> {
+    let c = &model.config;
+    let len = n * 3 * c.image_height * c.image_width;
+    let mut x = seed.wrapping_mul(2654435761).wrapping_add(1);
+    (0..len)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x % 2001) as f32 / 1000.0 - 1.0
+        })
+        .collect()
+}
+
+fn images(model: &RewardModel, data: Vec<f32>) -> Tensor {
+    let c = &model.config;
+    let n = data.len() / (3 * c.image_height * c.image_width);
+    Tensor::from_vec(data, (n, 3, c.image_height, c.image_width), &Device::Cpu).expect("t")
+}
+
+fn rewards(model: &mut RewardModel, data: Vec<f32>) -> Vec<f32> {
+    let imgs = images(model, data);
+    model
+        .score("closing drawer", &imgs)
+        .expect("score")
+        .iter()
+        .map(|s| s.reward)
+        .collect()
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
+fn cpu_has_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .map(|s| s.contains(" avx512_bf16") || s.contains(" amx_bf16"))
+        .unwrap_or(false)
+}
+
+#[test]
+fn fused_f32_layers_give_the_training_layers_scores() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut reference = tiny(tmp.path());
+    let mut fused = tiny(tmp.path());
+    fused.prepare_inference(Precision::F32).expect("f32");
+    assert_eq!(fused.frame_encoder.precision(), Some(Precision::F32));
+    assert_eq!(reference.frame_encoder.precision(), None);
+    let t = reference.config.frames;
+    let data = frames(&reference, 6 * t, 1);
+    let a = rewards(&mut reference, data.clone());
+    let b = rewards(&mut fused, data);
+    let d = max_abs_diff(&a, &b);
+    assert!(d < 1e-5, "fused f32 differs by {d}");
+    // The rewards depend on the frames (the comparison is not between constants).
+    assert!(a.iter().any(|r| (r - a[0]).abs() > 1e-4), "{a:?}");
+}
+
+#[test]
+fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut f32_model = tiny(tmp.path());
+    f32_model.prepare_inference(Precision::F32).expect("f32");
+    let mut bf16_model = tiny(tmp.path());
+    let support = adapt2reward::model::onednn::bf16_support();
+    if !cpu_has_bf16() {
+        let why = support.expect_err("no bf16 units, yet bf16 is reported as supported");
+        let err = bf16_model
+            .prepare_inference(Precision::Bf16)
+            .expect_err("bf16 must fail without bf16 units");
+        assert!(err.to_string().contains(&why), "{err} / {why}");
+        return;
+    }
+    let what = support.expect("this CPU has bf16 units: libdnnl2 must be installed");
+    assert!(what.contains("oneDNN 2."), "{what}");
+    bf16_model.prepare_inference(Precision::Bf16).expect("bf16");
+    assert_eq!(bf16_model.frame_encoder.precision(), Some(Precision::Bf16));
+    let t = f32_model.config.frames;
+    let data = frames(&f32_model, 8 * t, 2);
+    let a = rewards(&mut f32_model, data.clone());
+    let b = rewards(&mut bf16_model, data);
+    let d = max_abs_diff(&a, &b);
+    assert!(
+        d > 0.0,
+        "bf16 gave bit-identical rewards: the bf16 path did not run"
+    );
+    assert!(d < 2e-2, "bf16 differs from f32 by {d}");
+}
+
+#[test]
+fn a_batch_scores_each_request_as_alone_and_encodes_shared_frames_once() {
+    batch_matches_alone(Precision::F32);
+    if cpu_has_bf16() {
+        batch_matches_alone(Precision::Bf16);
+    }
+}
+
+fn batch_matches_alone(precision: Precision) {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut model = tiny(tmp.path());
+    model.prepare_inference(precision).expect("precision");
+    let t = model.config.frames;
+    let per = 3 * model.config.image_height * model.config.image_width;
+    let a = frames(&model, 3 * t, 3);
+    // The second request repeats the first request's first trajectory, and holds one frame
+    // twice.
+    let mut b = frames(&model, 2 * t, 4);
+    b[..t * per].copy_from_slice(&a[..t * per]);
+    let (f0, f1) = b.split_at_mut((t + 1) * per);
+    f1[..per].copy_from_slice(&f0[t * per..(t + 1) * per]);
+    let alone_a = model
+        .score("closing drawer", &images(&model, a.clone()))
+        .expect("a");
+    let alone_b = model
+        .score("waving at the camera", &images(&model, b.clone()))
+        .expect("b");
+    let requests = [
+        BatchRequest {
+            instruction: "closing drawer",
+            images: &a,
+        },
+        BatchRequest {
+            instruction: "waving at the camera",
+            images: &b,
+        },
+    ];
+    let (results, stats) = model.score_batch(&requests, &|_| false).expect("batch");
+    assert_eq!(stats.requests, 2);
+    assert_eq!(stats.frames, 5 * t);
+    assert_eq!(stats.unique_frames, 5 * t - t - 1);
+    let got_a = results[0].as_ref().expect("a scored").as_ref().expect("ok");
+    let got_b = results[1].as_ref().expect("b scored").as_ref().expect("ok");
+    for (x, y) in got_a.iter().zip(&alone_a).chain(got_b.iter().zip(&alone_b)) {
+        assert!(
+            (x.reward - y.reward).abs() < 1e-5,
+            "{precision}: {} batched vs {} alone",
+            x.reward,
+            y.reward
+        );
+        assert_eq!(
+            x.success_probability.is_some(),
+            y.success_probability.is_some()
+        );
+    }
+    assert_eq!((got_a.len(), got_b.len()), (3, 2));
+    // A cancelled request is left out; a malformed one fails alone.
+    let bad = vec![0f32; per + 1];
+    let requests = [
+        BatchRequest {
+            instruction: "closing drawer",
+            images: &a,
+        },
+        BatchRequest {
+            instruction: "closing drawer",
+            images: &bad,
+        },
+        BatchRequest {
+            instruction: "closing drawer",
+            images: &b,
+        },
+    ];
+    let (results, stats) = model.score_batch(&requests, &|i| i == 2).expect("batch");
+    assert_eq!((stats.requests, stats.frames), (1, 3 * t));
+    assert!(results[0].as_ref().is_some_and(|r| r.is_ok()));
+    assert!(results[1].as_ref().is_some_and(|r| r.is_err()));
+    assert!(results[2].is_none());
+}
