@@ -5,6 +5,10 @@
 # arguments go to a2r-server.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# oneDNN for the bf16 frame encoder (the server serves f32, with a warning, without it).
+if ! ldconfig -p | grep -q 'libdnnl.so.2' && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+  apt-get update -qq && apt-get install -y -qq libdnnl2 >/dev/null || true
+fi
 cargo build --release -p adapt2reward -p a2r-server -p a2r-client --bins
 ./target/release/a2r fetch-backbones ${A2R_PIP:+--pip "$A2R_PIP"}
 exec ./target/release/a2r-server --model-dir "${A2R_MODEL_DIR:-models/adapt2reward-metaworld}" "$@"

@@ -10,6 +10,8 @@ oracle from the simulator state (a floor and a ceiling for every table).
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -82,14 +84,38 @@ class StreamingServerReward:
         return self._unary(instruction, videos, oracle)
 
     def stream(self, instruction: str, chunks: Iterator[list[np.ndarray]]) -> np.ndarray:
-        """Rewards of every video of ``chunks`` (consumed lazily), in order."""
-        batches = ((instruction, chunk) for chunk in chunks)
+        """Rewards of every video of ``chunks``, in order. ``chunks`` is advanced on the calling
+        thread (rendering contexts belong to the thread that made them); the answers are read
+        on a helper thread while the next chunk is being produced."""
+        pending: queue.Queue[list[np.ndarray] | None] = queue.Queue()
+
+        def batches() -> Iterator[tuple[str, list[np.ndarray]]]:
+            while (chunk := pending.get()) is not None:
+                yield instruction, chunk
+
         out: list[float] = []
-        for result in self._client.stream_scores(batches, sample=False):
-            for s in result.scores:
-                p = s.success_probability
-                use_p = self._field == "success_probability" and p is not None
-                out.append(float(p) if use_p else float(s.reward))
+        failure: list[BaseException] = []
+
+        def read() -> None:
+            try:
+                for result in self._client.stream_scores(batches(), sample=False):
+                    for s in result.scores:
+                        p = s.success_probability
+                        use_p = self._field == "success_probability" and p is not None
+                        out.append(float(p) if use_p else float(s.reward))
+            except BaseException as err:  # re-raised on the calling thread
+                failure.append(err)
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        try:
+            for chunk in chunks:
+                pending.put(chunk)
+        finally:
+            pending.put(None)
+            reader.join()
+        if failure:
+            raise failure[0]
         return np.asarray(out, dtype=np.float64)
 
 

@@ -36,8 +36,10 @@ def model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def server_address(model_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """Address ``127.0.0.1:PORT`` of a server with default limits."""
-    server = start_server(model_dir, tmp_path_factory.mktemp("server"))
+    """Address ``127.0.0.1:PORT`` of a server with default limits, in f32: the mechanics tests
+    compare one video scored in different batches exactly, and bf16 rounds with the batch
+    (docs/serving.md)."""
+    server = start_server(model_dir, tmp_path_factory.mktemp("server"), ["--precision", "f32"])
     yield server.address
     stop_server(server)
 

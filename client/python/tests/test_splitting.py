@@ -16,7 +16,9 @@ def small_server_address(
     model_dir: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[str]:
     server = start_server(
-        model_dir, tmp_path_factory.mktemp("server-max2"), ["--max-trajectories", "2"]
+        model_dir,
+        tmp_path_factory.mktemp("server-max2"),
+        ["--max-trajectories", "2", "--precision", "f32"],  # compared with the f32 server
     )
     yield server.address
     stop_server(server)
