@@ -599,3 +599,26 @@ fn concurrent_requests_share_a_frame_encoder_batch_and_shared_frames_are_encoded
         }
     });
 }
+
+#[test]
+fn without_onednn_the_server_serves_in_f32_and_says_why() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 12);
+    let missing = tmp.path().join("no-such-libdnnl.so.2");
+    let missing = missing.to_str().expect("utf8");
+    let server = ServerProc::start_with_env(&model, &[], &[("A2R_DNNL_LIBRARY", missing)]);
+    rt().block_on(async {
+        let mut c = serving_client(&server.addr).await;
+        assert_eq!(c.info().await.expect("info").precision, "f32");
+        let scores = c
+            .score("closing drawer", &[moving_square(8, 1)])
+            .await
+            .expect("score");
+        assert!(scores[0].reward.is_finite());
+    });
+    let log = server.log_text();
+    assert!(
+        log.contains("bf16 unavailable") && log.contains(missing),
+        "no reason logged:\n{log}"
+    );
+}

@@ -190,3 +190,33 @@ fn batch_matches_alone(precision: Precision) {
     assert!(results[1].as_ref().is_some_and(|r| r.is_err()));
     assert!(results[2].is_none());
 }
+
+#[test]
+fn a_batch_stops_between_chunks_once_every_caller_is_gone() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut model = tiny(tmp.path());
+    model.config.max_batch_frames = 1;
+    let t = model.config.frames;
+    let a = frames(&model, 10 * t, 7);
+    let requests = [BatchRequest {
+        instruction: "closing drawer",
+        images: &a,
+    }];
+    // The caller goes away after the third check: the pass must stop there, not after all
+    // 10·T one-frame chunks.
+    let checks = std::cell::Cell::new(0usize);
+    let cancelled = |_: usize| {
+        checks.set(checks.get() + 1);
+        checks.get() > 3
+    };
+    let outcome = model.score_batch(&requests, &cancelled);
+    assert!(
+        outcome.is_err(),
+        "a pass whose callers are gone must not finish"
+    );
+    assert!(
+        checks.get() <= 5,
+        "{} checks: the pass ran on",
+        checks.get()
+    );
+}

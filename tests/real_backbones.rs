@@ -179,8 +179,8 @@ fn text_encoder_matches_numpy_reference() {
         let emb = adapt2reward::model::text_encoder::splice_prompt(&enc, &ids, None, &Device::Cpu)
             .expect("embed");
         let h = enc.forward_embeds(&emb, None).expect("forward");
-        let e = l2_normalize(&TextEncoder::pool(&h, None, TextPooling::Mean).expect("pool"))
-            .expect("norm");
+        let e =
+            l2_normalize(&TextEncoder::pool(&h, TextPooling::Mean).expect("pool")).expect("norm");
         ours.extend(
             e.flatten_all()
                 .expect("flat")

@@ -151,39 +151,46 @@ fn load(
     Ok((loaded, precision))
 }
 
+/// A batch to score, and the job that arrived while gathering it but would have passed the
+/// frame budget (it runs next, alone: a channel cannot take it back).
+struct Gathered {
+    batch: Vec<Job>,
+    overflow: Option<Job>,
+}
+
 /// Blocks for one job, then gathers queued jobs until `max_frames` frames or `max_wait`.
 fn next_batch(
     rx: &Mutex<mpsc::Receiver<Job>>,
     frame_len: usize,
     max_frames: usize,
     max_wait: Duration,
-) -> Option<Vec<Job>> {
+) -> Option<Gathered> {
+    let frames_of = |j: &Job| j.images.len() / frame_len.max(1);
     let guard = rx.lock().ok()?;
     let first = guard.recv().ok()?;
-    let mut frames = first.images.len() / frame_len.max(1);
-    let mut jobs = vec![first];
+    let mut frames = frames_of(&first);
+    let mut batch = vec![first];
     let until = Instant::now() + max_wait;
     while frames < max_frames {
         let next = match until.checked_duration_since(Instant::now()) {
             Some(left) if !left.is_zero() => guard.recv_timeout(left),
             _ => guard.try_recv().map_err(|_| RecvTimeoutError::Timeout),
         };
-        match next {
-            Ok(j) => {
-                let n = j.images.len() / frame_len.max(1);
-                if frames + n > max_frames {
-                    // Too big to join: it starts the next batch (it cannot be put back, so it
-                    // runs right after this one in a batch of its own).
-                    jobs.push(j);
-                    break;
-                }
-                frames += n;
-                jobs.push(j);
-            }
-            Err(_) => break,
+        let Ok(job) = next else { break };
+        let n = frames_of(&job);
+        if frames + n > max_frames {
+            return Some(Gathered {
+                batch,
+                overflow: Some(job),
+            });
         }
+        frames += n;
+        batch.push(job);
     }
-    Some(jobs)
+    Some(Gathered {
+        batch,
+        overflow: None,
+    })
 }
 
 fn worker(
@@ -218,22 +225,15 @@ fn worker(
         content_hash: loaded.content_hash.clone(),
         precision,
     }));
-    while let Some(jobs) = next_batch(
+    while let Some(Gathered { batch, overflow }) = next_batch(
         &rx,
         frame_len,
         settings.batch_max_frames.max(1),
         settings.batch_max_wait,
     ) {
-        // A job that did not fit the budget arrives last: run the others first, then it.
-        let mut groups = vec![jobs];
-        let total: usize = groups[0].iter().map(|j| j.images.len() / frame_len).sum();
-        if groups[0].len() > 1 && total > settings.batch_max_frames {
-            if let Some(last) = groups[0].pop() {
-                groups.push(vec![last]);
-            }
-        }
-        for jobs in groups {
-            run_batch(&mut loaded.model, jobs);
+        run_batch(&mut loaded.model, batch);
+        if let Some(job) = overflow {
+            run_batch(&mut loaded.model, vec![job]);
         }
     }
 }

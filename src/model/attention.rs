@@ -1,7 +1,7 @@
 //! Fused multi-head attention for inference on the CPU: from the QKV projection's output
-//! [B, L, 3, H, d] straight to the context [B, L, H·d], one (frame, head) per task, with the
-//! scores, their softmax and the weighted sum of values kept in a row buffer: no per-head
-//! copies, no score tensor, no separate scale or softmax pass. The query must already be
+//! [B, L, 3, H, d] straight to the context [B, L, H·d], one frame per task and its heads in
+//! turn, with each head's queries, keys, values and scores in a scratch buffer that stays in
+//! cache: no per-head tensors, no score tensor, no separate scale or softmax pass. The query must already be
 //! scaled by 1/√d (the inference layers fold it into the weights). AVX-512 or AVX2+FMA code is
 //! chosen at run time.
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
@@ -167,28 +167,32 @@ fn head_body(
     }
 }
 
+/// One frame: its heads in turn, through `scratch` (at least `padded(l, d).2` values).
 #[inline(always)]
-fn frame_body(src: &[f32], dst: &mut [f32], l: usize, heads: usize, d: usize) {
-    let mut scratch = vec![0f32; padded(l, d).2];
+fn frame_body(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
+    let (l, heads, d) = shape;
     for h in 0..heads {
-        head_body(src, dst, &mut scratch, l, heads, d, h);
+        head_body(src, dst, scratch, l, heads, d, h);
     }
 }
 
+/// (tokens L, heads H, head size d).
+type Shape3 = (usize, usize, usize);
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn frame_avx512(src: &[f32], dst: &mut [f32], l: usize, heads: usize, d: usize) {
-    frame_body(src, dst, l, heads, d)
+unsafe fn frame_avx512(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
+    frame_body(src, dst, scratch, shape)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn frame_avx2(src: &[f32], dst: &mut [f32], l: usize, heads: usize, d: usize) {
-    frame_body(src, dst, l, heads, d)
+unsafe fn frame_avx2(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
+    frame_body(src, dst, scratch, shape)
 }
 
-fn frame_plain(src: &[f32], dst: &mut [f32], l: usize, heads: usize, d: usize) {
-    frame_body(src, dst, l, heads, d)
+fn frame_plain(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
+    frame_body(src, dst, scratch, shape)
 }
 
 #[derive(Clone, Copy)]
@@ -235,17 +239,21 @@ impl CustomOp1 for FusedAttention {
         }
         let src = &all[start..end];
         let mut out = vec![0f32; b * l * heads * d];
-        let isa = isa();
+        let (isa, shape) = (isa(), (l, heads, d));
+        let scratch_len = padded(l, d).2;
         out.par_chunks_mut(l * heads * d)
             .zip(src.par_chunks(l * three_hd))
-            .for_each(|(dst, src)| match isa {
-                // SAFETY: the features were detected at run time.
-                #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => unsafe { frame_avx512(src, dst, l, heads, d) },
-                #[cfg(target_arch = "x86_64")]
-                Isa::Avx2 => unsafe { frame_avx2(src, dst, l, heads, d) },
-                _ => frame_plain(src, dst, l, heads, d),
-            });
+            .for_each_init(
+                || vec![0f32; scratch_len],
+                |scratch, (dst, src)| match isa {
+                    // SAFETY: the features were detected at run time.
+                    #[cfg(target_arch = "x86_64")]
+                    Isa::Avx512 => unsafe { frame_avx512(src, dst, scratch, shape) },
+                    #[cfg(target_arch = "x86_64")]
+                    Isa::Avx2 => unsafe { frame_avx2(src, dst, scratch, shape) },
+                    _ => frame_plain(src, dst, scratch, shape),
+                },
+            );
         Ok((CpuStorage::F32(out), Shape::from((b, l, heads * d))))
     }
 }

@@ -7,10 +7,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
 use super::attention::{fused_attention, LB};
-use super::layers::{gelu_erf, layer_norm, linear, softmax_last_dim, LayerNorm, SelfAttention};
+use super::layers::{attend, gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
 use super::onednn::{Bf16Linear, Output};
-use crate::config::FrameEncoderConfig;
-pub use crate::config::Precision;
+use crate::config::{FrameEncoderConfig, Precision};
 
 #[derive(Debug, Clone)]
 struct Layer {
@@ -130,7 +129,7 @@ impl InferenceLayer {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, l, d) = x.dims3()?;
+        let (b, l, _) = x.dims3()?;
         let qkv = self.qkv.forward(&self.norm1.forward(x)?)?;
         let ctx = if x.device().is_cpu() && self.head_dim.is_multiple_of(LB) {
             fused_attention(&qkv, self.heads)?
@@ -139,9 +138,7 @@ impl InferenceLayer {
                 .reshape((b, l, 3, self.heads, self.head_dim))?
                 .permute((2, 0, 3, 1, 4))?
                 .contiguous()?;
-            let (q, k, v) = (qkv.get(0)?, qkv.get(1)?, qkv.get(2)?);
-            let probs = softmax_last_dim(&q.matmul(&k.t()?)?)?;
-            probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?
+            attend(&qkv.get(0)?, &qkv.get(1)?, &qkv.get(2)?, None, None)?
         };
         let x = (x + self.out.forward(&ctx)?)?;
         let h = self.fc1.forward(&self.norm2.forward(&x)?)?;

@@ -90,19 +90,35 @@ impl SelfAttention {
 
     /// `x`: [B, L, D]; `additive_mask`: optional [B, 1, 1, L] added to the scores.
     pub fn forward(&self, x: &Tensor, additive_mask: Option<&Tensor>) -> Result<Tensor> {
-        let (b, l, d) = x.dims3()?;
         let q = self.split_heads(&self.query.forward(x)?)?;
         let k = self.split_heads(&self.key.forward(x)?)?;
         let v = self.split_heads(&self.value.forward(x)?)?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let mut scores = (q.matmul(&k.t()?)? * scale)?;
-        if let Some(m) = additive_mask {
-            scores = scores.broadcast_add(m)?;
-        }
-        let probs = softmax_last_dim(&scores)?;
-        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?;
-        self.out.forward(&ctx)
+        self.out
+            .forward(&attend(&q, &k, &v, Some(scale), additive_mask)?)
     }
+}
+
+/// Scaled dot-product attention over heads: q, k, v [B, H, L, d] → context [B, L, H·d].
+/// `scale` multiplies the scores (`None`: already folded into q); `additive_mask` [B, 1, 1, L]
+/// is added to them.
+pub fn attend(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    scale: Option<f64>,
+    additive_mask: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (b, h, l, d) = q.dims4()?;
+    let mut scores = q.matmul(&k.t()?)?;
+    if let Some(s) = scale {
+        scores = (scores * s)?;
+    }
+    if let Some(m) = additive_mask {
+        scores = scores.broadcast_add(m)?;
+    }
+    let probs = softmax_last_dim(&scores)?;
+    probs.matmul(v)?.transpose(1, 2)?.reshape((b, l, h * d))
 }
 
 /// L2-normalises the last dimension.

@@ -5,10 +5,10 @@
 //!
 //! Weights are converted to bf16 and reordered once, at load, into the layout the AMX kernel
 //! wants; rows run in fixed blocks of [`ROW_BLOCK`] through one primitive built for that M
-//! (runtime-M kernels are several times slower here). Activations are rounded to bf16 (round to nearest even) on the way in.
-use std::collections::HashMap;
+//! (runtime-M kernels are several times slower here). Activations are rounded to bf16 (round
+//! to nearest even) on the way in.
 use std::ffi::{c_char, c_int, c_void, CStr};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, OnceLock};
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 use half::bf16;
@@ -93,7 +93,6 @@ api! {
     stream_destroy: b"dnnl_stream_destroy\0" => fn(Handle) -> Status;
     md_init_by_tag: b"dnnl_memory_desc_init_by_tag\0" =>
         fn(*mut MemDesc, c_int, *const i64, c_int, c_int) -> Status;
-    md_get_size: b"dnnl_memory_desc_get_size\0" => fn(*const MemDesc) -> usize;
     matmul_desc_init: b"dnnl_matmul_desc_init\0" =>
         fn(*mut MatmulDesc, *const MemDesc, *const MemDesc, *const MemDesc, *const MemDesc)
             -> Status;
@@ -251,25 +250,54 @@ impl Dnnl {
         Ok(Memory { dnnl: self, mem })
     }
 
-    /// Runs `prim` with `args` on a fresh stream and waits for it.
+    /// Runs `prim` with `args` on this thread's stream and waits for it.
     fn execute(&self, prim: Handle, args: &[ExecArg]) -> Result<(), String> {
         let api = &self.api;
-        // SAFETY: the primitive and memories are alive for the duration of the call.
+        let stream = STREAM.with(|s| s.get(self))?;
+        // SAFETY: the primitive and memories are alive for the duration of the call; the
+        // stream is this thread's own.
         unsafe {
-            let mut stream: Handle = std::ptr::null_mut();
             check(
-                "stream_create",
-                (api.stream_create)(&mut stream, self.engine, STREAM_DEFAULT),
-            )?;
-            let r = check(
                 "execute",
                 (api.primitive_execute)(prim, stream, args.len() as c_int, args.as_ptr()),
-            )
-            .and_then(|_| check("stream_wait", (api.stream_wait)(stream)));
-            (api.stream_destroy)(stream);
-            r
+            )?;
+            check("stream_wait", (api.stream_wait)(stream))
         }
     }
+}
+
+/// A oneDNN stream for the thread that owns it, created on first use (a stream must not be
+/// used by two threads at once; creating one per call cost work on every matmul).
+struct ThreadStream(std::cell::Cell<Handle>);
+
+impl ThreadStream {
+    fn get(&self, d: &Dnnl) -> Result<Handle, String> {
+        if self.0.get().is_null() {
+            let mut stream: Handle = std::ptr::null_mut();
+            // SAFETY: valid engine and out-pointer.
+            check("stream_create", unsafe {
+                (d.api.stream_create)(&mut stream, d.engine, STREAM_DEFAULT)
+            })?;
+            self.0.set(stream);
+        }
+        Ok(self.0.get())
+    }
+}
+
+impl Drop for ThreadStream {
+    fn drop(&mut self) {
+        let stream = self.0.get();
+        if let (false, Ok(d)) = (stream.is_null(), dnnl()) {
+            // SAFETY: created by stream_create on this thread, destroyed once.
+            unsafe {
+                (d.api.stream_destroy)(stream);
+            }
+        }
+    }
+}
+
+thread_local! {
+    static STREAM: ThreadStream = const { ThreadStream(std::cell::Cell::new(std::ptr::null_mut())) };
 }
 
 struct PrimitiveDesc<'a> {
@@ -377,32 +405,33 @@ pub enum Output {
     Bf16,
 }
 
-/// Rows per matmul call: the kernels are built for this M (fast: the block's activations stay
-/// in cache), and a fixed M makes each row's result independent of the batch around it.
-pub const ROW_BLOCK: usize = 256;
-
-/// One primitive for ROW_BLOCK rows.
-struct Primitive {
-    prim: Handle,
-    src: Box<MemDesc>,
-    dst: Box<MemDesc>,
-}
+/// Rows per matmul call: the kernels are built for this M, and a fixed M makes each row's
+/// result independent of the batch around it. Chosen by measurement (`a2r bench --precision
+/// reference,bf16 --trajectories 40 --chunk 32`, the default model, one session): 256 rows
+/// 2.07× the reference path, 512 rows 2.78×, 1024 rows 2.61×.
+pub const ROW_BLOCK: usize = 512;
 
 /// `y = act(x Wᵀ + b)` with W in bf16 in the AMX layout; x [.., K] f32 or bf16.
+/// The `'static` lifetimes borrow the process-wide library in `DNNL`, which is never dropped.
 pub struct Bf16Linear {
     k: usize,
     n: usize,
     gelu: bool,
     output: Output,
+    /// The matmul for blocks of [`ROW_BLOCK`] rows, and its source and destination layouts.
+    pd: PrimitiveDesc<'static>,
+    src_md: Box<MemDesc>,
+    dst_md: Box<MemDesc>,
+    /// Its primitive, built on first use.
+    prim: OnceLock<Handle>,
     weights: Memory<'static>,
-    weights_pd: PrimitiveDesc<'static>,
-    bias_md: Box<MemDesc>,
-    bias: Vec<f32>,
-    prims: Mutex<HashMap<usize, Primitive>>,
+    bias: Memory<'static>,
+    /// The f32 bias `bias` points into (kept alive for it).
+    _bias_values: Vec<f32>,
     implementation: String,
 }
 
-// SAFETY: the handles are oneDNN objects usable from any thread; the per-M table is locked.
+// SAFETY: the handles are oneDNN objects usable from any thread; streams are per thread.
 unsafe impl Send for Bf16Linear {}
 unsafe impl Sync for Bf16Linear {}
 
@@ -436,12 +465,12 @@ impl Bf16Linear {
         let plain = d.md(&[kk, nn], DT_BF16, TAG_BA)?;
         let any = d.md(&[kk, nn], DT_BF16, TAG_ANY)?;
         let bias_md = d.md(&[1, nn], DT_F32, TAG_AB)?;
-        let m0 = 512i64;
-        let src = d.md(&[m0, kk], DT_BF16, TAG_AB)?;
-        let dst = d.md(&[m0, nn], out_dt(output), TAG_AB)?;
-        let weights_pd = d.matmul_pd(&src, &any, &bias_md, &dst, gelu)?;
-        let implementation = weights_pd.implementation();
-        let wmd = weights_pd.weights_md();
+        let m = ROW_BLOCK as i64;
+        let src_md = d.md(&[m, kk], DT_BF16, TAG_AB)?;
+        let dst_md = d.md(&[m, nn], out_dt(output), TAG_AB)?;
+        let pd = d.matmul_pd(&src_md, &any, &bias_md, &dst_md, gelu)?;
+        let implementation = pd.implementation();
+        let wmd = pd.weights_md();
         // Reorder the plain bf16 weights into the kernel's layout, once.
         let weights = d.memory(
             // SAFETY: the pd outlives this use of its descriptor.
@@ -483,16 +512,19 @@ impl Bf16Linear {
             }
             r?;
         }
+        let bias_mem = d.memory(&bias_md, bias.as_ptr() as *mut c_void)?;
         Ok(Self {
             k,
             n,
             gelu,
             output,
+            pd,
+            src_md,
+            dst_md,
+            prim: OnceLock::new(),
             weights,
-            weights_pd,
-            bias_md,
-            bias,
-            prims: Mutex::new(HashMap::new()),
+            bias: bias_mem,
+            _bias_values: bias,
             implementation,
         })
     }
@@ -502,51 +534,37 @@ impl Bf16Linear {
         &self.implementation
     }
 
-    /// Primitives built so far (one: for blocks of [`ROW_BLOCK`] rows).
+    /// Primitives built so far: one, for blocks of [`ROW_BLOCK`] rows, whatever the row counts.
     pub fn primitives(&self) -> usize {
-        self.prims.lock().map(|p| p.len()).unwrap_or(0)
+        usize::from(self.prim.get().is_some())
     }
 
     /// The primitive for blocks of [`ROW_BLOCK`] rows, built on first use.
-    fn block_primitive(
-        &self,
-    ) -> Result<std::sync::MutexGuard<'_, HashMap<usize, Primitive>>, String> {
-        let d = dnnl()?;
-        let mut prims = self
-            .prims
-            .lock()
-            .map_err(|_| "a bf16 matmul panicked earlier".to_string())?;
-        if let std::collections::hash_map::Entry::Vacant(e) = prims.entry(ROW_BLOCK) {
-            let m = ROW_BLOCK as i64;
-            let s = d.md(&[m, self.k as i64], DT_BF16, TAG_AB)?;
-            let t = d.md(&[m, self.n as i64], out_dt(self.output), TAG_AB)?;
-            // SAFETY: the weights pd lives as long as self.
-            let wmd = unsafe { &*self.weights_pd.weights_md() };
-            let pd = d.matmul_pd(&s, wmd, &self.bias_md, &t, self.gelu)?;
-            // SAFETY: the descriptor is valid.
-            let size = unsafe { (d.api.md_get_size)(&*t) };
-            if size != ROW_BLOCK * self.n * out_size(self.output) {
-                return Err(format!(
-                    "oneDNN destination of {size} bytes for a dense block"
-                ));
-            }
-            e.insert(Primitive {
-                prim: pd.primitive()?,
-                src: s,
-                dst: t,
-            });
+    fn block_primitive(&self) -> Result<Handle, String> {
+        if let Some(&p) = self.prim.get() {
+            return Ok(p);
         }
-        Ok(prims)
+        let made = self.pd.primitive()?;
+        if let Err(lost) = self.prim.set(made) {
+            // Another thread built it first: keep theirs.
+            // SAFETY: created just above, destroyed once.
+            unsafe {
+                (self.pd.dnnl.api.primitive_destroy)(lost);
+            }
+        }
+        self.prim
+            .get()
+            .copied()
+            .ok_or_else(|| "bf16 matmul primitive missing".to_string())
     }
 
     /// One block: `src` ROW_BLOCK·K bf16 values, `dst` ROW_BLOCK·N outputs.
-    fn run_block(&self, p: &Primitive, src: *const bf16, dst: *mut c_void) -> Result<(), String> {
-        let d = dnnl()?;
-        let src_mem = d.memory(&p.src, src as *mut c_void)?;
-        let bias_mem = d.memory(&self.bias_md, self.bias.as_ptr() as *mut c_void)?;
-        let dst_mem = d.memory(&p.dst, dst)?;
+    fn run_block(&self, prim: Handle, src: *const bf16, dst: *mut c_void) -> Result<(), String> {
+        let d = self.pd.dnnl;
+        let src_mem = d.memory(&self.src_md, src as *mut c_void)?;
+        let dst_mem = d.memory(&self.dst_md, dst)?;
         d.execute(
-            p.prim,
+            prim,
             &[
                 ExecArg {
                     arg: ARG_SRC,
@@ -558,7 +576,7 @@ impl Bf16Linear {
                 },
                 ExecArg {
                     arg: ARG_BIAS,
-                    memory: bias_mem.mem,
+                    memory: self.bias.mem,
                 },
                 ExecArg {
                     arg: ARG_DST,
@@ -571,8 +589,7 @@ impl Bf16Linear {
     /// `m` rows in blocks of ROW_BLOCK (the last one zero-padded): every row goes through
     /// the same kernel whatever else is in the batch, so its result does not depend on it.
     fn run_rows<T: Copy + Default>(&self, src: &[bf16], m: usize) -> Result<Vec<T>, String> {
-        let prims = self.block_primitive()?;
-        let p = &prims[&ROW_BLOCK];
+        let p = self.block_primitive()?;
         let (k, n) = (self.k, self.n);
         let mut out = vec![T::default(); m * n];
         let full = m / ROW_BLOCK;
@@ -607,12 +624,10 @@ impl Bf16Linear {
 
 impl Drop for Bf16Linear {
     fn drop(&mut self) {
-        if let (Ok(d), Ok(prims)) = (dnnl(), self.prims.get_mut()) {
-            for p in prims.values() {
-                // SAFETY: created by primitive_create, destroyed once.
-                unsafe {
-                    (d.api.primitive_destroy)(p.prim);
-                }
+        if let Some(&p) = self.prim.get() {
+            // SAFETY: created by primitive_create, destroyed once.
+            unsafe {
+                (self.pd.dnnl.api.primitive_destroy)(p);
             }
         }
     }
@@ -622,13 +637,6 @@ fn out_dt(o: Output) -> c_int {
     match o {
         Output::F32 => DT_F32,
         Output::Bf16 => DT_BF16,
-    }
-}
-
-fn out_size(o: Output) -> usize {
-    match o {
-        Output::F32 => 4,
-        Output::Bf16 => 2,
     }
 }
 
@@ -669,8 +677,6 @@ impl CustomOp1 for Bf16MatmulOp {
         Ok((out, Shape::from(out_dims)))
     }
 }
-// The 'static lifetimes above borrow the process-wide library handle in `DNNL`, which is
-// never dropped.
 
 #[cfg(test)]
 mod tests {

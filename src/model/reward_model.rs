@@ -169,7 +169,7 @@ impl RewardModel {
     fn encode_text(&self, emb: &Tensor) -> Result<Tensor> {
         self.text_forwards.fetch_add(1, Ordering::Relaxed);
         let hidden = self.text_encoder.forward_embeds(emb, None)?;
-        TextEncoder::pool(&hidden, None, self.config.text_pooling)
+        TextEncoder::pool(&hidden, self.config.text_pooling)
     }
 
     /// Text-encoder forwards run so far (each batch of sentences counts once).

@@ -2,7 +2,7 @@
 //! so that failure-prompt tokens can be spliced in after [CLS], and a WordPiece tokenizer.
 use std::path::Path;
 
-use candle_core::{DType, Device, Result, Tensor, D};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{Embedding, Linear, Module, VarBuilder};
 
 use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
@@ -132,17 +132,12 @@ impl TextEncoder {
         Ok(x)
     }
 
-    /// Pools a hidden state [B, L, D] with its mask [B, L] (`None`: all ones) → [B, D].
-    pub fn pool(hidden: &Tensor, mask: Option<&Tensor>, pooling: TextPooling) -> Result<Tensor> {
-        match (pooling, mask) {
-            (TextPooling::Cls, _) => hidden.narrow(1, 0, 1)?.squeeze(1),
-            (TextPooling::Mean, None) => hidden.mean(1),
-            (TextPooling::Mean, Some(mask)) => {
-                let m = mask.to_dtype(DType::F32)?.unsqueeze(D::Minus1)?;
-                let sum = hidden.broadcast_mul(&m)?.sum(1)?;
-                let count = m.sum(1)?.clamp(1e-9, f64::MAX)?;
-                sum.broadcast_div(&count)
-            }
+    /// Pools an unpadded hidden state [B, L, D] → [B, D] (sentences are never padded here,
+    /// so mean pooling is over every position).
+    pub fn pool(hidden: &Tensor, pooling: TextPooling) -> Result<Tensor> {
+        match pooling {
+            TextPooling::Cls => hidden.narrow(1, 0, 1)?.squeeze(1),
+            TextPooling::Mean => hidden.mean(1),
         }
     }
 }

@@ -1087,12 +1087,12 @@ mod tests {
     use crate::data::episodes::{write_synthetic, SynthOptions};
     use crate::init::{init_model, BackboneSource};
 
-    #[test]
-    fn gradients_reach_what_trains_and_never_the_frozen_parts() {
-        let tmp = tempfile::tempdir().expect("tmp");
-        let base = tmp.path().join("base");
+    /// A run on a tiny random model and 12 synthetic episodes (batches of 4 + 4), its
+    /// failure clusters made; `tweak` adjusts the configuration first.
+    fn tiny_run(dir: &std::path::Path, tweak: impl FnOnce(&mut TrainConfig)) -> Run {
+        let base = dir.join("base");
         init_model(&base, BackboneSource::Tiny, &[], 1, None).expect("tiny");
-        let data = tmp.path().join("data");
+        let data = dir.join("data");
         write_synthetic(
             &data,
             &SynthOptions {
@@ -1104,25 +1104,56 @@ mod tests {
             },
         )
         .expect("synthetic data");
-        let cfg = TrainConfig {
+        let mut cfg = TrainConfig {
             base_model: base,
             backbones: vec![],
             robot_data: data,
-            out: tmp.path().join("run"),
+            out: dir.join("run"),
             batch_human: 0,
             batch_success: 4,
             batch_failure: 4,
-            train_frame_blocks: 1,
-            losses: LossWeights {
+            ..TrainConfig::default()
+        };
+        tweak(&mut cfg);
+        let mut run = Run::new(cfg).expect("run");
+        run.recluster(0).expect("clusters");
+        run
+    }
+
+    /// A training step moves the text projection (and the prompts): instruction features
+    /// asked for after it must be recomputed, not served from the model's text cache.
+    #[test]
+    fn a_training_step_invalidates_cached_instruction_features() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let mut run = tiny_run(tmp.path(), |c| c.warmup_ratio = 0.0);
+        let text = |run: &mut Run| -> Vec<f32> {
+            run.model
+                .instruction_features("closing drawer")
+                .and_then(|f| Ok(f.text.to_vec1::<f32>()?))
+                .expect("features")
+        };
+        let before = text(&mut run);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        run.step(0, 0, 10, &mut rng).expect("step");
+        let after = text(&mut run);
+        assert_ne!(
+            before, after,
+            "features after a step came from the stale cache"
+        );
+    }
+
+    #[test]
+    fn gradients_reach_what_trains_and_never_the_frozen_parts() {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let run = tiny_run(tmp.path(), |c| {
+            c.train_frame_blocks = 1;
+            c.losses = LossWeights {
                 cdc: 1.0,
                 vlc: 1.0,
                 fvlc: 1.0,
                 bce: 1.0,
-            },
-            ..TrainConfig::default()
-        };
-        let mut run = Run::new(cfg).expect("run");
-        run.recluster(0).expect("clusters");
+            };
+        });
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let (loss, parts, _) = run.batch_loss(&mut rng).expect("loss");
         for p in &parts {

@@ -72,11 +72,25 @@ pub struct ServerProc {
 impl ServerProc {
     /// Starts `a2r-server` on 127.0.0.1:0 and waits until it has bound its port.
     pub fn start(model_dir: &Path, args: &[&str]) -> ServerProc {
-        Self::spawn(model_dir, args, true)
+        Self::spawn_with_env(model_dir, args, &[], true)
+    }
+
+    /// As `start`, with extra environment variables.
+    pub fn start_with_env(model_dir: &Path, args: &[&str], env: &[(&str, &str)]) -> ServerProc {
+        Self::spawn_with_env(model_dir, args, env, true)
     }
 
     /// Starts it without waiting for the port (for start-up failures).
     pub fn spawn(model_dir: &Path, args: &[&str], wait_bound: bool) -> ServerProc {
+        Self::spawn_with_env(model_dir, args, &[], wait_bound)
+    }
+
+    fn spawn_with_env(
+        model_dir: &Path,
+        args: &[&str],
+        env: &[(&str, &str)],
+        wait_bound: bool,
+    ) -> ServerProc {
         let dir = tempfile::tempdir().expect("tempdir");
         let addr_file = dir.path().join("addr");
         let log = dir.path().join("server.log");
@@ -88,6 +102,7 @@ impl ServerProc {
             .arg(model_dir)
             .args(args)
             .env("RUST_LOG", "info,a2r_server=debug")
+            .envs(env.iter().copied())
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&log).expect("log file"))
             .spawn()

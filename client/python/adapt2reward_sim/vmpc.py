@@ -19,7 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from adapt2reward_client import RewardClient
+from adapt2reward_client import RewardClient, TrajectoryScore
 from adapt2reward_client.sampling import FrameSampling, sample_indices
 
 
@@ -58,13 +58,15 @@ def server_reward(client: RewardClient, field: str = "reward") -> RewardSource:
     ) -> np.ndarray:
         # The videos already hold only the sampled frames: send them as they are.
         out = client.score(instruction, list(videos), sample=False)
-        if field == "success_probability":
-            return np.array(
-                [s.reward if s.success_probability is None else s.success_probability for s in out]
-            )
-        return np.array([s.reward for s in out])
+        return np.array([_reward_field(s, field) for s in out])
 
     return score
+
+
+def _reward_field(score: TrajectoryScore, field: str) -> float:
+    """``score``'s ``field``: the reward, or the success probability where there is one."""
+    p = score.success_probability
+    return float(p) if field == "success_probability" and p is not None else float(score.reward)
 
 
 class StreamingServerReward:
@@ -99,10 +101,7 @@ class StreamingServerReward:
         def read() -> None:
             try:
                 for result in self._client.stream_scores(batches(), sample=False):
-                    for s in result.scores:
-                        p = s.success_probability
-                        use_p = self._field == "success_probability" and p is not None
-                        out.append(float(p) if use_p else float(s.reward))
+                    out.extend(_reward_field(s, self._field) for s in result.scores)
             except BaseException as err:  # re-raised on the calling thread
                 failure.append(err)
 
@@ -249,25 +248,27 @@ def plan_and_execute(
     all_rewards: list[float] = []
     timing = Timing()
     first_round_success = 0.0
+    # The current round's candidates' oracle scores and outcomes, filled as they are rolled out.
+    oracles: list[float] = []
+    wins: list[bool] = []
+
+    def roll(batch: np.ndarray) -> list[np.ndarray]:
+        out = []
+        for a in batch:
+            v, o, ok = rollout(env, state, a, render_ids, cfg.steps_per_frame, timing)
+            out.append(v)
+            oracles.append(o)
+            wins.append(ok)
+        return out
+
     for it in range(cfg.cem_iterations + 1):
         if it == 0:
             cands = proposals(rng, cfg, shape)
         else:
             cands = rng.normal(mean, std, (cfg.candidates, *shape))
         cands = np.clip(cands, -1.0, 1.0)
-        oracles: list[float] = []
-        wins: list[bool] = []
-
-        def roll(
-            batch: np.ndarray, oracles: list[float] = oracles, wins: list[bool] = wins
-        ) -> list[np.ndarray]:
-            out = []
-            for a in batch:
-                v, o, ok = rollout(env, state, a, render_ids, cfg.steps_per_frame, timing)
-                out.append(v)
-                oracles.append(o)
-                wins.append(ok)
-            return out
+        oracles.clear()
+        wins.clear()
 
         if cfg.stream_chunk > 0 and isinstance(reward, StreamingServerReward) and cfg.render:
             chunk = cfg.stream_chunk

@@ -6,13 +6,12 @@ missing the fixtures fail (build them with ``cargo build --release --workspace``
 
 from __future__ import annotations
 
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import VideoFactory, find_binary, start_server, stop_server
+from helpers import VideoFactory, init_tiny_model, start_server, stop_server
 
 from adapt2reward_client import RewardClient
 
@@ -20,18 +19,7 @@ from adapt2reward_client import RewardClient
 @pytest.fixture(scope="session")
 def model_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny random model (seed 7): T=4, failure pools for closing/opening drawer (K=3)."""
-    a2r = find_binary("a2r")
-    out = tmp_path_factory.mktemp("model") / "tiny"
-    cmd = [str(a2r), "init-model", "--tiny", "--out", str(out), "--seed", "7"]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    if result.returncode != 0:
-        pytest.fail(
-            f"{' '.join(cmd)} failed with {result.returncode}:\n{result.stdout}\n{result.stderr}",
-            pytrace=False,
-        )
-    if not out.is_dir():
-        pytest.fail(f"{' '.join(cmd)} exited 0 but wrote no model to {out}", pytrace=False)
-    return out
+    return init_tiny_model(tmp_path_factory.mktemp("model") / "tiny", seed=7)
 
 
 @pytest.fixture(scope="session")

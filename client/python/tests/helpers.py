@@ -24,6 +24,24 @@ SHUTDOWN_TIMEOUT_S = 30.0
 _ADDR_RE = re.compile(r"^[0-9.]+:[0-9]+$|^\[[0-9a-fA-F:]+\]:[0-9]+$")
 
 
+def init_tiny_model(out: Path, seed: int | None = None, extra: Sequence[str] = ()) -> Path:
+    """Write a tiny random-weight model (mechanics only) to ``out`` with ``a2r init-model
+    --tiny``, failing the test with the command's output if it does not."""
+    cmd = [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(out)]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
+    cmd += list(extra)
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    if result.returncode != 0:
+        pytest.fail(
+            f"{' '.join(cmd)} failed with {result.returncode}:\n{result.stdout}\n{result.stderr}",
+            pytrace=False,
+        )
+    if not out.is_dir():
+        pytest.fail(f"{' '.join(cmd)} exited 0 but wrote no model to {out}", pytrace=False)
+    return out
+
+
 def bin_dir() -> Path:
     env = os.environ.get("A2R_BIN_DIR")
     return Path(env) if env else REPO_ROOT / "target" / "release"

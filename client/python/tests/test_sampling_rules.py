@@ -11,7 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import assert_scores_close, blank_except, find_binary, start_server, stop_server
+from helpers import (
+    assert_scores_close,
+    blank_except,
+    find_binary,
+    init_tiny_model,
+    start_server,
+    stop_server,
+)
 
 from adapt2reward_client import FrameSampling, RewardClient, sample_indices
 
@@ -29,11 +36,7 @@ def rule_client(
 ) -> Iterator[tuple[RewardClient, FrameSampling, int]]:
     name, rule, t = request.param
     out = tmp_path_factory.mktemp(f"model-{name}") / "tiny"
-    cmd = [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(out), "--seed", "7"]
-    cmd += ["--frames", str(t), "--sampling", name]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    if result.returncode != 0:
-        pytest.fail(f"{' '.join(cmd)} failed:\n{result.stdout}\n{result.stderr}", pytrace=False)
+    init_tiny_model(out, seed=7, extra=["--frames", str(t), "--sampling", name])
     server = start_server(out, tmp_path_factory.mktemp(f"server-{name}"))
     try:
         with RewardClient(server.address) as client:

@@ -5,7 +5,6 @@ cup failures, the sweep's cells and AUC."""
 from __future__ import annotations
 
 import math
-import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -29,7 +28,7 @@ from adapt2reward_sim.metaworld.tasks import CupMoved, get_task
 from adapt2reward_sim.metaworld.variants import TRAIN_CAMERA, SceneVariant, make_variant
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from helpers import find_binary, start_server, stop_server
+from helpers import init_tiny_model, start_server, stop_server
 
 
 def test_oriented_task_follows_the_camera_axes() -> None:
@@ -176,12 +175,7 @@ def test_sweep_score_caches_scores_and_writes_its_tables(tmp_path: Path) -> None
     data = tmp_path / "sweep"
     argv = ["collect", "--out", str(data), "--tasks", "close_drawer", "--per-class", "2"]
     assert sweep.main([*argv, "--workers", "1", "--cells", "light_dim"]) == 0
-    model = tmp_path / "tiny"
-    subprocess.run(
-        [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(model)],
-        check=True,
-        capture_output=True,
-    )
+    model = init_tiny_model(tmp_path / "tiny")
     server = start_server(model, tmp_path / "server")
     try:
         out = tmp_path / "scored"

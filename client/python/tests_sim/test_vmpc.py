@@ -17,7 +17,7 @@ from adapt2reward_sim.vmpc import PlanConfig, oracle_reward, plan_and_execute, p
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
-from helpers import find_binary, start_server, stop_server  # noqa: E402
+from helpers import init_tiny_model, start_server, stop_server  # noqa: E402
 
 
 def _evaluate(out: Path, *args: str) -> None:
@@ -89,12 +89,7 @@ def test_evaluate_command_writes_tables_and_resumes(tmp_path: Path) -> None:
 
 
 def test_server_reward_source_through_the_client(tmp_path: Path) -> None:
-    model = tmp_path / "tiny"
-    subprocess.run(
-        [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(model), "--seed", "2"],
-        check=True,
-        capture_output=True,
-    )
+    model = init_tiny_model(tmp_path / "tiny", seed=2)
     server = start_server(model, tmp_path / "server")
     try:
         out = tmp_path / "eval"
@@ -110,12 +105,7 @@ def test_server_reward_source_through_the_client(tmp_path: Path) -> None:
 
 
 def test_streamed_candidates_get_the_rewards_of_one_request(tmp_path: Path) -> None:
-    model = tmp_path / "tiny"
-    subprocess.run(
-        [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(model), "--seed", "4"],
-        check=True,
-        capture_output=True,
-    )
+    model = init_tiny_model(tmp_path / "tiny", seed=4)
     # f32: one rollout's reward must not depend on the batch it lands in (see the README).
     server = start_server(model, tmp_path / "server", extra_args=["--precision", "f32"])
     try:

@@ -271,6 +271,15 @@ struct BenchRun {
     dump_tokens: Option<std::path::PathBuf>,
 }
 
+/// One frame-encoder path of `a2r bench`, with its timings and its last outputs (rewards, or
+/// the frame tokens with `--frame-encoder-only`).
+struct BenchPath {
+    name: String,
+    model: adapt2reward::RewardModel,
+    seconds: Vec<f64>,
+    outputs: Vec<f32>,
+}
+
 fn bench(dir: std::path::PathBuf, run: BenchRun, paths_wanted: &[String]) -> anyhow::Result<()> {
     use adapt2reward::config::Precision;
     let BenchRun {
@@ -280,7 +289,7 @@ fn bench(dir: std::path::PathBuf, run: BenchRun, paths_wanted: &[String]) -> any
         chunk,
         dump_tokens,
     } = run;
-    let mut models = Vec::new();
+    let mut paths_run = Vec::new();
     for name in paths_wanted {
         let t0 = Instant::now();
         let mut loaded = adapt2reward::load_model(&dir, &[paths::backbones_dir()], &Device::Cpu)?;
@@ -299,9 +308,14 @@ fn bench(dir: std::path::PathBuf, run: BenchRun, paths_wanted: &[String]) -> any
             loaded.manifest.model_id,
             t0.elapsed()
         );
-        models.push((name.clone(), loaded.model, Vec::<f64>::new(), Vec::new()));
+        paths_run.push(BenchPath {
+            name: name.clone(),
+            model: loaded.model,
+            seconds: Vec::new(),
+            outputs: Vec::new(),
+        });
     }
-    let Some(cfg) = models.first().map(|m| m.1.config.clone()) else {
+    let Some(cfg) = paths_run.first().map(|p| p.model.config.clone()) else {
         anyhow::bail!("no --precision given");
     };
     let n_frames = trajectories * cfg.frames;
@@ -315,26 +329,31 @@ fn bench(dir: std::path::PathBuf, run: BenchRun, paths_wanted: &[String]) -> any
     )?;
     if let Some(path) = &dump_tokens {
         let first = images.narrow(0, 0, n_frames.min(8))?;
-        for (name, model, _, _) in &models {
-            let tokens: Vec<f32> = model
+        for p in &paths_run {
+            let tokens: Vec<f32> = p
+                .model
                 .frame_encoder
                 .forward(&first)?
                 .flatten_all()?
                 .to_vec1()?;
             let bytes: Vec<u8> = tokens.iter().flat_map(|v| v.to_le_bytes()).collect();
-            let out = path.with_extension(name);
+            let out = path.with_extension(&p.name);
             std::fs::write(&out, bytes)?;
             eprintln!("wrote {}", out.display());
         }
     }
+    let what = if frame_encoder_only {
+        "token"
+    } else {
+        "reward"
+    };
     for r in 0..repeats {
-        for (name, model, times, rewards) in models.iter_mut() {
+        for p in paths_run.iter_mut() {
             let t = Instant::now();
-            let scores = if frame_encoder_only {
-                let tokens = model.frame_tokens(&images)?;
-                vec![tokens.flatten_all()?.get(0)?.to_scalar::<f32>()?]
+            p.outputs = if frame_encoder_only {
+                p.model.frame_tokens(&images)?.flatten_all()?.to_vec1()?
             } else {
-                model
+                p.model
                     .score("closing drawer", &images)?
                     .iter()
                     .map(|s| s.reward)
@@ -342,16 +361,16 @@ fn bench(dir: std::path::PathBuf, run: BenchRun, paths_wanted: &[String]) -> any
             };
             let dt = t.elapsed().as_secs_f64();
             println!(
-                "run {r} {name:>9}: {trajectories} trajectories x {} frames at {}x{} (chunk {}): \
+                "run {r} {:>9}: {trajectories} trajectories x {} frames at {}x{} (chunk {}): \
                  {dt:.2} s ({:.1} frames/s)",
+                p.name,
                 cfg.frames,
                 cfg.image_width,
                 cfg.image_height,
-                model.config.max_batch_frames,
+                p.model.config.max_batch_frames,
                 n_frames as f64 / dt,
             );
-            times.push(dt);
-            *rewards = scores;
+            p.seconds.push(dt);
         }
     }
     let median = |v: &[f64]| {
@@ -359,19 +378,23 @@ fn bench(dir: std::path::PathBuf, run: BenchRun, paths_wanted: &[String]) -> any
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let (base_name, _, base_times, base_rewards) = &models[0];
-    let base = median(base_times);
-    for (name, _, times, rewards) in &models {
-        let dmax = rewards
+    let base = &paths_run[0];
+    let base_s = median(&base.seconds);
+    for p in &paths_run {
+        let dmax = p
+            .outputs
             .iter()
-            .zip(base_rewards)
+            .zip(&base.outputs)
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
+        let s = median(&p.seconds);
         println!(
-            "{name:>9}: median {:.2} s ({:.1} frames/s), {:.2}x {base_name}; max |reward - {base_name}| {dmax:.2e}",
-            median(times),
-            n_frames as f64 / median(times),
-            base / median(times),
+            "{:>9}: median {s:.2} s ({:.1} frames/s), {:.2}x {}; max |{what} - {}| {dmax:.2e}",
+            p.name,
+            n_frames as f64 / s,
+            base_s / s,
+            base.name,
+            base.name,
         );
     }
     Ok(())
