@@ -6,6 +6,7 @@ pub mod config;
 pub mod data;
 pub mod error;
 pub mod init;
+pub mod input;
 pub mod manifest;
 pub mod model;
 pub mod paths;

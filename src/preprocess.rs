@@ -79,7 +79,38 @@ pub fn probe_encoded(bytes: &[u8]) -> Result<(ImageFormat, u32, u32)> {
     Ok((format, w, h))
 }
 
-/// Checks a frame without decoding pixels: raw sizes match, encoded headers parse, size limits.
+/// Checks that encoded bytes hold a whole image, not one cut off (decoders may fill the missing
+/// rows silently): a JPEG needs its end-of-image marker after the scan data (inside scan data
+/// 0xFF is always followed by 0x00 or a restart marker, so FF D9 can only be the marker), a PNG
+/// its IEND chunk.
+fn check_complete(format: ImageFormat, bytes: &[u8]) -> Result<()> {
+    let find = |hay: &[u8], needle: &[u8]| hay.windows(needle.len()).rposition(|w| w == needle);
+    match format {
+        ImageFormat::Jpeg => {
+            let sos = bytes.windows(2).position(|w| w == [0xFF, 0xDA]);
+            let eoi = find(bytes, &[0xFF, 0xD9]);
+            match (sos, eoi) {
+                (Some(s), Some(e)) if e > s => Ok(()),
+                (None, _) => Err(Error::InvalidInput(
+                    "truncated JPEG: no scan data (start-of-scan marker missing)".into(),
+                )),
+                _ => Err(Error::InvalidInput(
+                    "truncated JPEG: the image data ends without its end-of-image marker".into(),
+                )),
+            }
+        }
+        ImageFormat::Png => match find(bytes, b"IEND") {
+            Some(i) if bytes.len() >= i + 8 => Ok(()),
+            _ => Err(Error::InvalidInput(
+                "truncated PNG: the image data ends without its IEND chunk".into(),
+            )),
+        },
+        _ => Ok(()),
+    }
+}
+
+/// Checks a frame without decoding pixels: raw sizes match, encoded headers parse and the
+/// encoded image is whole, size limits.
 pub fn check_frame(frame: FrameRef<'_>, limits: &FrameLimits) -> Result<()> {
     match frame {
         FrameRef::Raw { width, height, rgb } => {
@@ -97,14 +128,17 @@ pub fn check_frame(frame: FrameRef<'_>, limits: &FrameLimits) -> Result<()> {
             if bytes.is_empty() {
                 return Err(Error::InvalidInput("encoded frame is empty".into()));
             }
-            let (_, w, h) = probe_encoded(bytes)?;
-            limits.check(w, h)
+            let (format, w, h) = probe_encoded(bytes)?;
+            limits.check(w, h)?;
+            check_complete(format, bytes)
         }
     }
 }
 
 /// Decodes PNG/JPEG bytes to RGB8 (the caller has checked the size with `check_frame`).
 pub fn decode(bytes: &[u8]) -> Result<RgbImage> {
+    let (format, _, _) = probe_encoded(bytes)?;
+    check_complete(format, bytes)?;
     let img = image::load_from_memory(bytes)
         .map_err(|e| Error::InvalidInput(format!("undecodable image: {e}")))?;
     Ok(img.to_rgb8())
@@ -233,6 +267,34 @@ mod tests {
         .expect("frame");
         let expect = (1.0 - IMAGENET_MEAN[2]) / IMAGENET_STD[2];
         assert!((out[2 * 196 + 5] - expect).abs() < 1e-6);
+    }
+
+    fn jpeg(w: u32, h: u32) -> Vec<u8> {
+        let img = RgbImage::from_fn(w, h, |x, y| Rgb([(x * 7) as u8, (y * 5) as u8, 99]));
+        let mut buf = Vec::new();
+        img.write_to(&mut Cursor::new(&mut buf), ImageFormat::Jpeg)
+            .expect("encode jpeg");
+        buf
+    }
+
+    #[test]
+    fn images_cut_off_are_rejected_though_the_decoder_would_take_them() {
+        let whole = jpeg(64, 48);
+        let cut = &whole[..whole.len() * 2 / 3];
+        // The defect: the decoder alone fills in the missing rows and says nothing.
+        assert!(image::load_from_memory(cut).is_ok());
+        let e = check_frame(FrameRef::Encoded(cut), &LIMITS).unwrap_err();
+        assert!(e.to_string().contains("truncated JPEG"), "{e}");
+        let e = decode(cut).unwrap_err();
+        assert!(e.to_string().contains("truncated JPEG"), "{e}");
+        check_frame(FrameRef::Encoded(&whole), &LIMITS).expect("whole jpeg");
+        decode(&whole).expect("whole jpeg decodes");
+
+        let whole = png(64, 48);
+        let cut = &whole[..whole.len() - 10];
+        let e = check_frame(FrameRef::Encoded(cut), &LIMITS).unwrap_err();
+        assert!(e.to_string().contains("truncated PNG"), "{e}");
+        check_frame(FrameRef::Encoded(&whole), &LIMITS).expect("whole png");
     }
 
     #[test]

@@ -140,3 +140,17 @@ fn init_model_rejects_an_unknown_rule() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("frames"));
 }
+
+#[test]
+fn init_model_tiny_refuses_an_image_size_it_cannot_apply() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tmp.path().join("tiny");
+    let out = init_tiny(&model, &["--image-width", "112", "--image-height", "84"]);
+    assert!(!out.status.success(), "the size was silently ignored");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--image-width, --image-height cannot apply with --tiny"),
+        "{err}"
+    );
+    assert!(!model.exists());
+}

@@ -6,11 +6,15 @@
 # each episode's camera. Seeded and resumable (rerun to continue). 12 frames per episode: env
 # frames 3, 8, 15 of each of the 4 segments, so both sampling rules (segment middles 8, 23, 38,
 # 53; segment ends 15, 30, 45, 60) find their exact frames. Output: $DATA/randomized.
+# TRAIN_CAMERA=M also writes M successes + M failures per task from the training scene (the
+# training camera, MetaWorld's colours; variant `train`, attempt seed 0) into the same directory,
+# so that one run can train on both (`--variant randomized --variant train`).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/metaworld}
 PY=${PY:-.venv/bin/python}
 N=${N:-200}
+TRAIN_CAMERA=${TRAIN_CAMERA:-0}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 TASKS=(close_drawer move_faucet_handle push_cup_away push_cup_left_to_right)
 for t in "${TASKS[@]}"; do
@@ -19,3 +23,11 @@ for t in "${TASKS[@]}"; do
     --successes "$N" --failures "$N" --seed 0 --out "$DATA/randomized" 2>&1 | tail -n 1
   echo "randomized $t: $((SECONDS - s)) s"
 done
+if [ "$TRAIN_CAMERA" -gt 0 ]; then
+  for t in "${TASKS[@]}"; do
+    s=$SECONDS
+    "$PY" -m adapt2reward_sim.metaworld.collect --task "$t" --variant train --segment-frames 3,8,15 \
+      --successes "$TRAIN_CAMERA" --failures "$TRAIN_CAMERA" --seed 0 --out "$DATA/randomized" 2>&1 | tail -n 1
+    echo "training camera $t: $((SECONDS - s)) s"
+  done
+fi

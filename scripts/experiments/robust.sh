@@ -9,6 +9,8 @@
 #      committed paper-protocol model (models/adapt2reward-metaworld-paper) included.
 # Output: runs/<name>/ (model, eval), runs/sweep/<name>/ (auc.csv, auc.md, auc.png).
 # SKIP_HELDOUT=1 skips step 1 (collected elsewhere); TRAIN_ONLY=1 stops after step 2.
+# MODELS="name …" trains and measures only those models (default: all); the committed models
+# (paper protocol, and the default) are measured too.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/metaworld}
@@ -20,7 +22,8 @@ STEPS=${STEPS:-100}
 AUG=${AUG:-2}
 SIZE=${SIZE:-112x84}
 PORT=${PORT:-50191}
-A2R=./target/release/a2r
+BIN=${BIN:-./target/release}
+A2R=$BIN/a2r
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 TASKS=(close_drawer move_faucet_handle push_cup_away push_cup_left_to_right)
 INSTR=("closing drawer" "moving the handle of the faucet" "moving cup away from the camera" "pushing cup from left to right")
@@ -41,11 +44,16 @@ fi
 w=${SIZE%x*}; h=${SIZE#*x}
 targs=(); for t in "${INSTR[@]}"; do targs+=(--task "$t"); done
 models=("paper=models/adapt2reward-metaworld-paper")
-# train NAME RULE AUG EPOCHS [GRID]: a model on the randomised scenes, AUG cached augmented
-# copies, EPOCHS x STEPS steps; GRID (e.g. 4x3) adds region tokens (temporal.region_grid).
+models+=("default=models/adapt2reward-metaworld")
+# train NAME RULE AUG EPOCHS [GRID] [VARIANTS]: a model on the randomised scenes, AUG cached
+# augmented copies, EPOCHS x STEPS steps; GRID (e.g. 4x3) adds region tokens
+# (temporal.region_grid); VARIANTS (default "randomized") are the variants of $DATA/randomized
+# it trains on ("randomized train" adds the training-camera episodes of TRAIN_CAMERA=M).
 # Region models keep their frame tokens in their own caches (more positions per frame).
 train() {
-  local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-}
+  local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-} variants=${6:-randomized}
+  case " ${MODELS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
+  local vargs=(); for v in $variants; do vargs+=(--variant "$v"); done
   local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}" cache="$RUNS/cache-rand${grid:+-regions}"
   [ -f "$base/model.json" ] || "$A2R" init-model --out "$base" --image-width "$w" --image-height "$h" \
     --sampling "$rule" ${grid:+--region-grid "$grid"} --model-id "dinov2-s-minilm-$SIZE-untrained"
@@ -53,7 +61,7 @@ train() {
   if [ ! -f "$run/model/model.json" ]; then
     s=$SECONDS
     "$A2R" train --base-model "$base" --robot-data "$DATA/randomized" "${targs[@]}" \
-      --variant randomized --out "$run" --cache-dir "$cache" --no-temporal-jitter \
+      "${vargs[@]}" --out "$run" --cache-dir "$cache" --no-temporal-jitter \
       --epochs "$epochs" --steps-per-epoch "$STEPS" --seed 0 --cached-augmentations "$aug" \
       --model-id "a2r-metaworld-$name" --resume > "$run.train.log" 2>&1
     echo "trained $run in $((SECONDS - s)) s"
@@ -62,6 +70,7 @@ train() {
 }
 train rand-a2r-112x84-aug2-segment-middle segment-middle 2 8
 train rand-a2r-112x84-aug0-regions segment-middle 0 4 4x3
+train mix-a2r-112x84-aug2-regions segment-middle 2 8 4x3 "randomized train"
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do
@@ -74,7 +83,7 @@ for m in "${models[@]}"; do
     echo "evaluated $name"
   fi
   if [ ! -f "$RUNS/sweep/$name/run.json" ] || [ -n "${RESCORE:-}" ]; then
-    ./target/release/a2r-server --addr "127.0.0.1:$PORT" --model-dir "$dir" \
+    "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$dir" \
       > "$RUNS/sweep-$name.server.log" 2>&1 &
     pid=$!
     "$PY" -m adapt2reward_sim.metaworld.sweep score --data "$SWEEP" --addr "127.0.0.1:$PORT" \

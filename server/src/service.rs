@@ -4,8 +4,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
-use adapt2reward::preprocess::Preprocessor;
-use adapt2reward::sampling::SamplingRule;
+use adapt2reward::input::InputBuilder;
 use adapt2reward_proto::v1::reward_service_server::RewardService;
 use adapt2reward_proto::v1::{
     GetModelInfoRequest, ModelInfo, ResponseMetadata, ScoreRequest, ScoreResponse, TrajectoryScore,
@@ -15,17 +14,16 @@ use tokio::sync::{oneshot, OnceCell, Semaphore};
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
-use crate::validate::{sampled_index, trajectory_len, validate, RequestLimits};
+use crate::status::CallError;
+use crate::validate::{frame_at, trajectory_len, validate, RequestLimits};
 use crate::worker::{InferencePool, Job};
 
 /// Everything a call needs once the model is loaded.
 pub struct Ready {
     pub pool: InferencePool,
     pub info: ModelInfo,
-    pub preprocessor: Preprocessor,
-    /// The model's T and the rule that picks those frames from a trajectory.
-    pub frames: usize,
-    pub sampling: SamplingRule,
+    /// The model's T, sampling rule and preprocessing: the engine's one path to model input.
+    pub input: InputBuilder,
 }
 
 /// Shared state of the service.
@@ -42,42 +40,32 @@ pub struct RewardSvc {
     pub state: Arc<State>,
 }
 
-fn ready(state: &State) -> Result<&Ready, Status> {
-    state
-        .ready
-        .get()
-        .ok_or_else(|| Status::unavailable("the model is still loading; watch grpc.health.v1"))
+fn ready(state: &State) -> Result<&Ready, CallError> {
+    state.ready.get().ok_or(CallError::Loading)
 }
 
-/// Validates and preprocesses a request into the model's input (runs on the blocking pool).
+/// Validates and preprocesses a request into the model's input (runs on the blocking pool):
+/// the sampled frames of each trajectory, decoded, resized and normalised, in parallel.
 fn prepare(
     req: &ScoreRequest,
-    pre: &Preprocessor,
-    rule: SamplingRule,
-    frames: usize,
+    input: &InputBuilder,
     limits: &RequestLimits,
 ) -> Result<Vec<f32>, Status> {
     use rayon::prelude::*;
-    let sampled = validate(req, rule, frames, limits)?;
-    let per = pre.frame_len();
-    let mut images = vec![0f32; sampled.len() * frames * per];
+    validate(req, limits)?;
+    let mut images = input.buffer(req.trajectories.len() * input.frames());
     images
-        .par_chunks_mut(frames * per)
-        .zip(sampled.par_iter())
+        .par_chunks_mut(input.trajectory_len())
+        .zip(req.trajectories.par_iter())
         .enumerate()
         .try_for_each(|(ti, (slots, t))| {
-            for (k, (f, slot)) in t.frames.iter().zip(slots.chunks_mut(per)).enumerate() {
-                pre.frame_into(*f, slot).map_err(|e| {
-                    let n = trajectory_len(&req.trajectories[ti]);
-                    let s = e.to_string();
-                    let s = s.strip_prefix("invalid input: ").unwrap_or(&s).to_string();
-                    Status::invalid_argument(format!(
-                        "trajectory {ti}, frame {}: {s}",
-                        sampled_index(rule, n, frames, k)
-                    ))
-                })?;
-            }
-            Ok::<(), Status>(())
+            input
+                .fill_trajectory(
+                    trajectory_len(t),
+                    |i| frame_at(t, i).map_err(adapt2reward::Error::InvalidInput),
+                    slots,
+                )
+                .map_err(|e| Status::from(CallError::frame(ti, &e)))
         })?;
     Ok(images)
 }
@@ -128,29 +116,21 @@ impl RewardSvc {
         let start = Instant::now();
         let state = self.state.clone();
         let (req, images) = tokio::task::spawn_blocking(move || {
-            let r = state
-                .ready
-                .get()
-                .ok_or_else(|| Status::unavailable("model not loaded"))?;
-            let images = prepare(&req, &r.preprocessor, r.sampling, r.frames, &state.limits)?;
+            let r = ready(&state)?;
+            let images = prepare(&req, &r.input, &state.limits)?;
             Ok::<_, Status>((req, images))
         })
         .await
-        .map_err(|e| Status::internal(format!("preprocessing task failed: {e}")))??;
+        .map_err(|e| CallError::Task("preprocessing", e.to_string()))??;
         let prep_time = start.elapsed();
         let (tx, rx) = oneshot::channel();
-        r.pool
-            .submit(Job {
-                instruction: req.instruction.clone(),
-                images,
-                enqueued: Instant::now(),
-                reply: tx,
-            })
-            .map_err(Status::unavailable)?;
-        let out = rx
-            .await
-            .map_err(|_| Status::internal("inference worker dropped the request"))?
-            .map_err(|e| Status::internal(format!("inference failed: {e}")))?;
+        r.pool.submit(Job {
+            instruction: req.instruction.clone(),
+            images,
+            enqueued: Instant::now(),
+            reply: tx,
+        })?;
+        let out = rx.await.map_err(|_| CallError::Dropped)??;
         let scores = out
             .scores
             .into_iter()
@@ -166,7 +146,7 @@ impl RewardSvc {
                 model_id: r.info.model_id.clone(),
                 queue_time_us: out.queue_time.as_micros() as u64,
                 compute_time_us: (prep_time + out.compute_time).as_micros() as u64,
-                frames_per_trajectory: r.frames as u32,
+                frames_per_trajectory: r.input.frames() as u32,
                 batch_requests: out.batch.requests as u32,
                 batch_frames: out.batch.frames as u32,
                 batch_unique_frames: out.batch.unique_frames as u32,
@@ -213,7 +193,7 @@ impl RewardService for RewardSvc {
             while let Some(msg) = inbound.next().await {
                 let res = match msg {
                     Ok(req) => svc.score(req).await,
-                    Err(status) => Err(status),
+                    Err(status) => Err(crate::decode_errors::as_invalid_argument(status)),
                 };
                 let stop = res.is_err();
                 if tx.send(res).await.is_err() || stop {

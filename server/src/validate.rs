@@ -1,8 +1,7 @@
 //! Request validation: every bad input becomes INVALID_ARGUMENT with a message naming the
-//! problem (and the trajectory and frame it is in). Only the frames the model samples are
-//! decoded; every frame's size and header are checked.
+//! problem (and the trajectory and frame it is in). Every frame's size and header are checked
+//! here; only the frames the model samples are decoded later (`adapt2reward::input`).
 use adapt2reward::preprocess::{check_frame, FrameLimits, FrameRef};
-use adapt2reward::sampling::{sample_indices, SamplingRule};
 use adapt2reward_proto::v1::{frame, ScoreRequest, Trajectory};
 use tonic::Status;
 
@@ -15,11 +14,6 @@ pub struct RequestLimits {
     pub frame: FrameLimits,
 }
 
-/// A checked trajectory: the frames the model will look at.
-pub struct SampledTrajectory<'a> {
-    pub frames: Vec<FrameRef<'a>>,
-}
-
 /// Frames in a trajectory (packed or listed).
 pub fn trajectory_len(t: &Trajectory) -> usize {
     match &t.packed {
@@ -28,17 +22,27 @@ pub fn trajectory_len(t: &Trajectory) -> usize {
     }
 }
 
-fn frame_at(t: &Trajectory, i: usize) -> Result<FrameRef<'_>, String> {
+/// Frame `i` of a trajectory (packed or listed); an error for an index past its end or a
+/// frame without an image.
+pub fn frame_at(t: &Trajectory, i: usize) -> Result<FrameRef<'_>, String> {
     if let Some(p) = &t.packed {
         let size = p.height as usize * p.width as usize * 3;
         let start = i * size;
+        let rgb = p
+            .rgb8
+            .get(start..start + size)
+            .ok_or_else(|| format!("packed buffer has no frame {i}"))?;
         return Ok(FrameRef::Raw {
             width: p.width,
             height: p.height,
-            rgb: &p.rgb8[start..start + size],
+            rgb,
         });
     }
-    match &t.frames[i].image {
+    let f = t
+        .frames
+        .get(i)
+        .ok_or_else(|| format!("trajectory has no frame {i}"))?;
+    match &f.image {
         Some(frame::Image::Encoded(b)) => Ok(FrameRef::Encoded(b)),
         Some(frame::Image::Raw(r)) => Ok(FrameRef::Raw {
             width: r.width,
@@ -87,14 +91,8 @@ fn strip(e: &adapt2reward::Error) -> String {
     s.strip_prefix("invalid input: ").unwrap_or(&s).to_string()
 }
 
-/// Validates a request and returns, per trajectory, the frames to preprocess: the
-/// `frames_per_trajectory` frames the model's `rule` picks.
-pub fn validate<'a>(
-    req: &'a ScoreRequest,
-    rule: SamplingRule,
-    frames_per_trajectory: usize,
-    limits: &RequestLimits,
-) -> Result<Vec<SampledTrajectory<'a>>, Status> {
+/// Validates a request: its instruction, its limits and every frame's size and header.
+pub fn validate(req: &ScoreRequest, limits: &RequestLimits) -> Result<(), Status> {
     if req.instruction.trim().is_empty() {
         return Err(Status::invalid_argument("instruction is empty"));
     }
@@ -109,7 +107,6 @@ pub fn validate<'a>(
         )));
     }
     let mut total = 0usize;
-    let mut out = Vec::with_capacity(req.trajectories.len());
     for (ti, t) in req.trajectories.iter().enumerate() {
         let n = check_trajectory(t, limits)
             .map_err(|m| Status::invalid_argument(format!("trajectory {ti}: {m}")))?;
@@ -130,17 +127,6 @@ pub fn validate<'a>(
                 })?;
             }
         }
-        let frames = sample_indices(rule, n, frames_per_trajectory)
-            .into_iter()
-            .map(|i| frame_at(t, i))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|m| Status::invalid_argument(format!("trajectory {ti}: {m}")))?;
-        out.push(SampledTrajectory { frames });
     }
-    Ok(out)
-}
-
-/// Sampled frame index `k` of each trajectory, for error messages.
-pub fn sampled_index(rule: SamplingRule, n: usize, t: usize, k: usize) -> usize {
-    sample_indices(rule, n, t).get(k).copied().unwrap_or(0)
+    Ok(())
 }

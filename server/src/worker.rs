@@ -14,13 +14,15 @@ use adapt2reward::{load_model, Manifest, TrajectoryScore};
 use candle_core::{Device, Tensor};
 use tokio::sync::oneshot;
 
+use crate::status::CallError;
+
 /// Work for the model: N trajectories of T preprocessed frames.
 pub struct Job {
     pub instruction: String,
     /// [N·T, 3, H, W] values.
     pub images: Vec<f32>,
     pub enqueued: Instant,
-    pub reply: oneshot::Sender<Result<JobOutput, String>>,
+    pub reply: oneshot::Sender<Result<JobOutput, CallError>>,
 }
 
 /// What a job gives back.
@@ -94,10 +96,8 @@ impl InferencePool {
     }
 
     /// Queues a job; fails only when the workers are gone.
-    pub fn submit(&self, job: Job) -> Result<(), String> {
-        self.tx
-            .send(job)
-            .map_err(|_| "inference workers have stopped".to_string())
+    pub fn submit(&self, job: Job) -> Result<(), CallError> {
+        self.tx.send(job).map_err(|_| CallError::WorkersGone)
     }
 }
 
@@ -290,16 +290,17 @@ fn run_batch(model: &mut adapt2reward::RewardModel, jobs: Vec<Job>) {
                         compute_time,
                         batch: stats,
                     }),
-                    Some(Err(e)) => Err(e.to_string()),
+                    Some(Err(e)) => Err(CallError::from(e)),
                 };
                 let _ = job.reply.send(out);
             }
         }
         Err(e) => {
-            let msg = e.to_string();
+            tracing::warn!("batch failed: {e}");
+            let e = CallError::from(e);
             for job in jobs {
                 if !job.reply.is_closed() {
-                    let _ = job.reply.send(Err(msg.clone()));
+                    let _ = job.reply.send(Err(e.clone()));
                 }
             }
         }

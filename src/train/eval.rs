@@ -12,11 +12,12 @@ use super::token_cache;
 use crate::data::episodes::{EpisodeDataset, EpisodeRecord};
 use crate::data::splits::SplitSpec;
 use crate::error::{Error, Result};
+use crate::input::InputBuilder;
 use crate::manifest::load_model;
 use crate::model::normalize_instruction;
 use crate::model::reward_model::{scores_from_features, TrajectoryScore};
-use crate::preprocess::{FrameRef, Preprocessor};
-use crate::sampling::{sample_indices, SamplingRule};
+use crate::preprocess::FrameRef;
+use crate::sampling::SamplingRule;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -114,7 +115,8 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     let model = &mut loaded.model;
     let t = model.config.frames;
     let rule = model.config.sampling;
-    let pre = Preprocessor::new(model.config.image_width, model.config.image_height);
+    let input = InputBuilder::new(&model.config);
+    let pre = *input.preprocessor();
     let cache = cfg.cache_dir.as_ref().map(|d| {
         // The segment-middle name predates the rule setting (existing caches stay valid).
         let rule_tag = match rule {
@@ -144,26 +146,24 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             tokens.push(cached);
         }
         if !todo.is_empty() {
-            let mut data_f = vec![0f32; todo.len() * t * pre.frame_len()];
-            for (j, &i) in todo.iter().enumerate() {
+            let mut data_f = input.buffer(todo.len() * t);
+            for (&i, slots) in todo
+                .iter()
+                .zip(data_f.chunks_exact_mut(input.trajectory_len()))
+            {
                 let frames = data.load_frames(&chunk[i])?;
-                for (k, idx) in sample_indices(rule, frames.t, t).into_iter().enumerate() {
-                    let off = (j * t + k) * pre.frame_len();
-                    pre.frame_into(
-                        FrameRef::Raw {
-                            width: frames.w as u32,
-                            height: frames.h as u32,
-                            rgb: frames.frame(idx),
-                        },
-                        &mut data_f[off..off + pre.frame_len()],
-                    )?;
-                }
+                let raw = |k: usize| {
+                    Ok(FrameRef::Raw {
+                        width: frames.w as u32,
+                        height: frames.h as u32,
+                        rgb: frames.frame(k),
+                    })
+                };
+                input
+                    .fill_trajectory(frames.t, raw, slots)
+                    .map_err(|e| Error::InvalidInput(format!("episode {}: {e}", chunk[i].id)))?;
             }
-            let images = Tensor::from_vec(
-                data_f,
-                (todo.len() * t, 3, pre.height as usize, pre.width as usize),
-                &device,
-            )?;
+            let images = input.tensor(data_f, &device)?;
             let computed = model.frame_tokens(&images)?;
             for (j, &i) in todo.iter().enumerate() {
                 let tk = computed.narrow(0, j * t, t)?;

@@ -24,13 +24,13 @@ use crate::data::episodes::{EpisodeDataset, Frames};
 use crate::data::splits::SplitSpec;
 use crate::data::ssv2::{Ssv2Dataset, TaskText};
 use crate::error::{Error, Result};
+use crate::input::InputBuilder;
 use crate::manifest::{resolve, FileRef, Manifest, ModelFiles, FORMAT};
 use crate::model::frame_encoder::FrameEncoder;
 use crate::model::layers::l2_normalize;
 use crate::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
 use crate::model::{normalize_instruction, Adapter, RewardModel};
-use crate::preprocess::Preprocessor;
-use crate::sampling::{sample_indices, segment_random_indices};
+use crate::sampling::segment_random_indices;
 use crate::weights::{load_tensors, save_tensors, verify_sha256, CheckedWeights};
 
 /// Human videos in the SSv2 layout.
@@ -214,7 +214,8 @@ struct Run {
     clusters: BTreeMap<String, Clustering>,
     failure_keys: BTreeMap<String, Vec<String>>,
     cache_dir: Option<PathBuf>,
-    pre: Preprocessor,
+    /// The model's one path from frames to input (sampling rule, T, preprocessing).
+    input: InputBuilder,
     device: Device,
 }
 
@@ -429,7 +430,7 @@ impl Run {
                 }
             ))
         });
-        let pre = Preprocessor::new(mcfg.image_width, mcfg.image_height);
+        let input = InputBuilder::new(&mcfg);
         Ok(Self {
             cfg,
             model,
@@ -446,7 +447,7 @@ impl Run {
             clusters: BTreeMap::new(),
             failure_keys: BTreeMap::new(),
             cache_dir,
-            pre,
+            input,
             device,
         })
     }
@@ -486,8 +487,7 @@ impl Run {
         let idx = if self.cfg.temporal_jitter {
             (0..frames.t).collect::<Vec<_>>()
         } else {
-            let c = &self.model.config;
-            sample_indices(c.sampling, frames.t, c.frames)
+            self.input.indices(frames.t)
         };
         let images = self.preprocess(&frames, &idx, aug)?;
         let tokens = self.model.frame_tokens(&images)?.detach();
@@ -496,33 +496,20 @@ impl Run {
     }
 
     fn preprocess(&self, f: &Frames, idx: &[usize], aug: Option<AugmentDraw>) -> Result<Tensor> {
-        let per = self.pre.frame_len();
-        let mut data = vec![0f32; idx.len() * per];
+        let mut data = self.input.buffer(idx.len());
         let draw = aug.unwrap_or_else(AugmentDraw::identity);
-        for (k, &i) in idx.iter().enumerate() {
-            draw.apply(
-                f.frame(i),
-                f.w as u32,
-                f.h as u32,
-                &self.pre,
-                &mut data[k * per..(k + 1) * per],
-            )?;
-        }
-        Ok(Tensor::from_vec(
-            data,
-            (
-                idx.len(),
-                3,
-                self.pre.height as usize,
-                self.pre.width as usize,
-            ),
-            &self.device,
-        )?)
+        let pre = self.input.preprocessor();
+        self.input
+            .fill_with(idx, &mut data, |i, slot| {
+                draw.apply(f.frame(i), f.w as u32, f.h as u32, pre, slot)
+            })
+            .map_err(|e| Error::InvalidInput(format!("{e}")))?;
+        self.input.tensor(data, &self.device)
     }
 
     /// Frame tokens [T, P, D] of the sampled frames of a video.
     fn video_tokens<R: Rng>(&self, v: &Video, rng: Option<&mut R>) -> Result<Tensor> {
-        let (t, rule) = (self.model.config.frames, self.model.config.sampling);
+        let t = self.model.config.frames;
         if let Some(dir) = &self.cache_dir {
             let mut rng = rng;
             let copy = match (&mut rng, self.cfg.cached_augmentations) {
@@ -536,7 +523,7 @@ impl Run {
             let n = all.dim(0)?;
             let idx = match rng {
                 Some(r) => segment_random_indices(n, t, r),
-                None => sample_indices(rule, n, t),
+                None => self.input.indices(n),
             };
             let idx: Vec<u32> = idx.into_iter().map(|i| i as u32).collect();
             return Ok(all.index_select(&Tensor::new(idx.as_slice(), &self.device)?, 0)?);
@@ -547,11 +534,11 @@ impl Run {
                 let idx = if self.cfg.temporal_jitter {
                     segment_random_indices(frames.t, t, r)
                 } else {
-                    sample_indices(rule, frames.t, t)
+                    self.input.indices(frames.t)
                 };
                 (idx, Some(AugmentDraw::sample(&self.cfg.augment, r)))
             }
-            None => (sample_indices(rule, frames.t, t), None),
+            None => (self.input.indices(frames.t), None),
         };
         let images = self.preprocess(&frames, &idx, aug)?;
         Ok(self.model.frame_tokens(&images)?)

@@ -215,6 +215,24 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             let source = if tiny {
+                // The tiny backbones have one fixed configuration: a flag that cannot apply
+                // is an error, not silently ignored.
+                let ignored = [
+                    ("--image-width", image_width.is_some()),
+                    ("--image-height", image_height.is_some()),
+                ];
+                let ignored: Vec<&str> = ignored
+                    .iter()
+                    .filter(|(_, given)| *given)
+                    .map(|(flag, _)| *flag)
+                    .collect();
+                anyhow::ensure!(
+                    ignored.is_empty(),
+                    "{} cannot apply with --tiny (its random backbones have one fixed \
+                     configuration, 56x42 frames); leave {} out",
+                    ignored.join(", "),
+                    if ignored.len() == 1 { "it" } else { "them" }
+                );
                 BackboneSource::Tiny
             } else {
                 let dir = backbones.unwrap_or_else(paths::backbones_dir);

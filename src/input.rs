@@ -1,0 +1,211 @@
+//! The one path from a trajectory's frames to the model's input, shared by the server, the
+//! trainer and the evaluator: the model's sampling rule picks T frame indices out of n, each
+//! picked frame is preprocessed (decoded, resized, normalised; optionally augmented) into its
+//! slot of a `[N·T, 3, H, W]` buffer, and the buffer becomes the frame encoder's tensor.
+//! Errors name the trajectory frame they are about, so callers can report it.
+use candle_core::{Device, Tensor};
+
+use crate::config::ModelConfig;
+use crate::error::{Error, Result};
+use crate::preprocess::{FrameRef, Preprocessor};
+use crate::sampling::{sample_indices, SamplingRule};
+
+/// A frame that could not become model input: `frame` is its index in the trajectory.
+#[derive(Debug, thiserror::Error)]
+#[error("frame {frame}: {source}")]
+pub struct FrameError {
+    pub frame: usize,
+    #[source]
+    pub source: Error,
+}
+
+impl FrameError {
+    /// The cause without the engine's "invalid input: " prefix, for messages that add context.
+    pub fn reason(&self) -> String {
+        let s = self.source.to_string();
+        s.strip_prefix("invalid input: ").unwrap_or(&s).to_string()
+    }
+}
+
+/// Builds the frame encoder's input for one model (its T, sampling rule and image size).
+#[derive(Debug, Clone, Copy)]
+pub struct InputBuilder {
+    pre: Preprocessor,
+    rule: SamplingRule,
+    frames: usize,
+}
+
+impl InputBuilder {
+    /// The builder of `cfg`'s model.
+    pub fn new(cfg: &ModelConfig) -> Self {
+        Self::with(
+            Preprocessor::new(cfg.image_width, cfg.image_height),
+            cfg.sampling,
+            cfg.frames,
+        )
+    }
+
+    /// A builder for T = `frames` frames picked by `rule`, preprocessed by `pre`.
+    pub fn with(pre: Preprocessor, rule: SamplingRule, frames: usize) -> Self {
+        Self { pre, rule, frames }
+    }
+
+    pub fn preprocessor(&self) -> &Preprocessor {
+        &self.pre
+    }
+
+    /// The model's frames per trajectory (T).
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    pub fn rule(&self) -> SamplingRule {
+        self.rule
+    }
+
+    /// Values of one preprocessed frame (3 · H · W).
+    pub fn frame_len(&self) -> usize {
+        self.pre.frame_len()
+    }
+
+    /// Values of one trajectory's input (T · 3 · H · W).
+    pub fn trajectory_len(&self) -> usize {
+        self.frames * self.pre.frame_len()
+    }
+
+    /// The indices of the frames the model looks at in a trajectory of `n` frames.
+    pub fn indices(&self, n: usize) -> Vec<usize> {
+        sample_indices(self.rule, n, self.frames)
+    }
+
+    /// Preprocesses frames `idx` of a trajectory into `out` (`idx.len()` frame slots), reading
+    /// frame i with `frame(i)`.
+    pub fn fill<'a>(
+        &self,
+        idx: &[usize],
+        mut frame: impl FnMut(usize) -> Result<FrameRef<'a>>,
+        out: &mut [f32],
+    ) -> std::result::Result<(), FrameError> {
+        self.fill_with(idx, out, |i, slot| self.pre.frame_into(frame(i)?, slot))
+    }
+
+    /// Writes frames `idx` into `out` with `write(i, slot)` (e.g. an augmentation), checking the
+    /// layout and naming the frame an error is about.
+    pub fn fill_with(
+        &self,
+        idx: &[usize],
+        out: &mut [f32],
+        mut write: impl FnMut(usize, &mut [f32]) -> Result<()>,
+    ) -> std::result::Result<(), FrameError> {
+        let per = self.pre.frame_len();
+        if out.len() != idx.len() * per {
+            return Err(FrameError {
+                frame: idx.first().copied().unwrap_or(0),
+                source: Error::InvalidInput(format!(
+                    "input buffer of {} values for {} frames of {per}",
+                    out.len(),
+                    idx.len()
+                )),
+            });
+        }
+        for (&i, slot) in idx.iter().zip(out.chunks_exact_mut(per)) {
+            write(i, slot).map_err(|source| FrameError { frame: i, source })?;
+        }
+        Ok(())
+    }
+
+    /// Preprocesses the model's frames of a trajectory of `n` frames into `out` (T slots).
+    pub fn fill_trajectory<'a>(
+        &self,
+        n: usize,
+        frame: impl FnMut(usize) -> Result<FrameRef<'a>>,
+        out: &mut [f32],
+    ) -> std::result::Result<(), FrameError> {
+        self.fill(&self.indices(n), frame, out)
+    }
+
+    /// A zeroed buffer for `frames` preprocessed frames.
+    pub fn buffer(&self, frames: usize) -> Vec<f32> {
+        vec![0f32; frames * self.pre.frame_len()]
+    }
+
+    /// The frame encoder's tensor `[F, 3, H, W]` of a filled buffer.
+    pub fn tensor(&self, values: Vec<f32>, device: &Device) -> Result<Tensor> {
+        let per = self.pre.frame_len();
+        if values.is_empty() || !values.len().is_multiple_of(per) {
+            return Err(Error::InvalidInput(format!(
+                "{} values are not whole frames of {per}",
+                values.len()
+            )));
+        }
+        let n = values.len() / per;
+        let (h, w) = (self.pre.height as usize, self.pre.width as usize);
+        Ok(Tensor::from_vec(values, (n, 3, h, w), device)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn builder() -> InputBuilder {
+        InputBuilder::with(Preprocessor::new(4, 2), SamplingRule::SegmentMiddle, 2)
+    }
+
+    #[test]
+    fn a_trajectory_fills_the_sampled_frames_in_order() {
+        let b = builder();
+        let frames: Vec<Vec<u8>> = (0..8u8).map(|v| vec![v * 30; 4 * 2 * 3]).collect();
+        let mut out = b.buffer(2);
+        let mut asked = Vec::new();
+        b.fill_trajectory(
+            8,
+            |i| {
+                asked.push(i);
+                Ok(FrameRef::Raw {
+                    width: 4,
+                    height: 2,
+                    rgb: &frames[i],
+                })
+            },
+            &mut out,
+        )
+        .expect("fills");
+        assert_eq!(asked, b.indices(8));
+        assert_eq!(asked, vec![2, 6]);
+        let mut want = vec![0f32; b.frame_len()];
+        b.preprocessor()
+            .frame_into(
+                FrameRef::Raw {
+                    width: 4,
+                    height: 2,
+                    rgb: &frames[6],
+                },
+                &mut want,
+            )
+            .expect("preprocess");
+        assert_eq!(&out[b.frame_len()..], &want[..]);
+        let t = b.tensor(out, &Device::Cpu).expect("tensor");
+        assert_eq!(t.dims(), &[2, 3, 2, 4]);
+    }
+
+    #[test]
+    fn an_error_names_the_trajectory_frame() {
+        let b = builder();
+        let mut out = b.buffer(2);
+        let err = b
+            .fill_trajectory(8, |_| Ok(FrameRef::Encoded(b"not an image")), &mut out)
+            .expect_err("undecodable");
+        assert_eq!(err.frame, 2);
+        assert!(
+            err.reason().starts_with("undecodable image"),
+            "{}",
+            err.reason()
+        );
+        let err = b
+            .fill(&[0, 1, 2], |_| Ok(FrameRef::Encoded(b"")), &mut out)
+            .expect_err("wrong buffer");
+        assert!(err.reason().contains("input buffer"), "{}", err.reason());
+        assert!(b.tensor(vec![0.0; 5], &Device::Cpu).is_err());
+    }
+}
