@@ -83,7 +83,7 @@ for m in "${models[@]}"; do
     echo "evaluated $name"
   fi
   if [ ! -f "$RUNS/sweep/$name/run.json" ] || [ -n "${RESCORE:-}" ]; then
-    "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$dir" \
+    A2R_METRICS_ADDR=off "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$dir" \
       > "$RUNS/sweep-$name.server.log" 2>&1 &
     pid=$!
     "$PY" -m adapt2reward_sim.metaworld.sweep score --data "$SWEEP" --addr "127.0.0.1:$PORT" \

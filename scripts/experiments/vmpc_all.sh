@@ -40,7 +40,7 @@ for ((n = ROUND; n <= MAX_TRIALS; n += ROUND)); do
     past && exit 0
     name=$(basename "$run")
     case $name in task-*) variants=(train) ;; *) variants=(test1 test2 test3) ;; esac
-    ./target/release/a2r-server --addr "127.0.0.1:$PORT" --model-dir "$run/model" \
+    A2R_METRICS_ADDR=off ./target/release/a2r-server --addr "127.0.0.1:$PORT" --model-dir "$run/model" \
       > "$RUNS/vmpc-$name.server.log" 2>&1 &
     pid=$!
     "$PY" -m adapt2reward_sim.metaworld.evaluate --source server --addr "127.0.0.1:$PORT" \

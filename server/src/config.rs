@@ -11,6 +11,19 @@ pub enum LogFormat {
     Json,
 }
 
+/// Where the metrics endpoint listens: an address, or nowhere (`off`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MetricsAddr(pub Option<SocketAddr>);
+
+fn parse_metrics_addr(s: &str) -> Result<MetricsAddr, String> {
+    if s.eq_ignore_ascii_case("off") {
+        return Ok(MetricsAddr(None));
+    }
+    s.parse()
+        .map(|a| MetricsAddr(Some(a)))
+        .map_err(|e| format!("{s:?} is not host:port or `off`: {e}"))
+}
+
 /// adapt2reward gRPC server.
 #[derive(Debug, Clone, Parser)]
 #[command(name = "a2r-server", version, about)]
@@ -72,6 +85,9 @@ pub struct ServerArgs {
     /// Longest a drain on SIGTERM/SIGINT waits for in-flight calls, in seconds.
     #[arg(long, env = "A2R_SHUTDOWN_GRACE_SECONDS", default_value_t = 30)]
     pub shutdown_grace_seconds: u64,
+    /// Address of the Prometheus `/metrics` endpoint (HTTP), or `off`.
+    #[arg(long, env = "A2R_METRICS_ADDR", default_value = "0.0.0.0:9464", value_parser = parse_metrics_addr)]
+    pub metrics_addr: MetricsAddr,
     /// Log format.
     #[arg(long, env = "A2R_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,

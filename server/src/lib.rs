@@ -6,6 +6,7 @@
 pub mod config;
 mod decode_errors;
 mod info;
+pub mod metrics;
 mod service;
 mod status;
 mod validate;
@@ -52,11 +53,40 @@ async fn set_health(reporter: &tonic_health::server::HealthReporter, status: Ser
 
 /// Serves on `listener` with `args` until `shutdown` completes, then drains in-flight calls
 /// (at most `args.shutdown_grace_seconds`). A shutdown while the model is still loading
-/// returns at once.
+/// returns at once. The metrics endpoint listens at `args.metrics_addr` (unless `off`).
 pub async fn run<F>(listener: TcpListener, shutdown: F, args: ServerArgs) -> Result<(), ServeError>
 where
     F: Future<Output = ()> + Send,
 {
+    let metrics = match args.metrics_addr.0 {
+        Some(addr) => Some(
+            TcpListener::bind(addr)
+                .await
+                .map_err(|e| ServeError::Transport(format!("metrics address {addr}: {e}")))?,
+        ),
+        None => None,
+    };
+    run_with_metrics(listener, metrics, shutdown, args).await
+}
+
+/// As [`run`], with the metrics endpoint on `metrics` (already bound; `None`: no endpoint).
+pub async fn run_with_metrics<F>(
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
+    shutdown: F,
+    args: ServerArgs,
+) -> Result<(), ServeError>
+where
+    F: Future<Output = ()> + Send,
+{
+    let metrics = metrics::Metrics::new();
+    if let Some(l) = metrics_listener {
+        let addr = l
+            .local_addr()
+            .map_err(|e| ServeError::Transport(e.to_string()))?;
+        tracing::info!(%addr, "metrics at http://{addr}/metrics");
+        tokio::spawn(metrics::serve(l, metrics.clone()));
+    }
     let model_dir = args
         .model_dir
         .clone()
@@ -86,6 +116,7 @@ where
         },
         admission: Arc::new(Semaphore::new(args.max_concurrent_requests.max(1))),
         max_concurrent: args.max_concurrent_requests.max(1),
+        metrics: metrics.clone(),
     });
     let svc = RewardServiceServer::new(RewardSvc {
         state: state.clone(),
@@ -124,7 +155,10 @@ where
         text_cache_entries: args.text_cache_entries,
     };
     let dir = model_dir.clone();
-    let load = tokio::task::spawn_blocking(move || InferencePool::start(dir, search, settings));
+    let pool_metrics = metrics.clone();
+    let load = tokio::task::spawn_blocking(move || {
+        InferencePool::start(dir, search, settings, pool_metrics)
+    });
     tokio::pin!(shutdown);
     tokio::select! {
         loaded = load => match loaded {
@@ -136,6 +170,11 @@ where
                          rewards are not meaningful until a trained adapter is loaded"
                     );
                 }
+                metrics.model(
+                    &loaded.manifest.model_id,
+                    &loaded.content_hash,
+                    &loaded.precision.to_string(),
+                );
                 let ready = Ready {
                     input: InputBuilder::new(&loaded.manifest.config),
                     info: info::model_info(&loaded, &args),

@@ -14,6 +14,7 @@ use tokio::sync::{oneshot, OnceCell, Semaphore};
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::metrics::Metrics;
 use crate::status::CallError;
 use crate::validate::{frame_at, trajectory_len, validate, RequestLimits};
 use crate::worker::{InferencePool, Job};
@@ -32,6 +33,7 @@ pub struct State {
     pub limits: RequestLimits,
     pub admission: Arc<Semaphore>,
     pub max_concurrent: usize,
+    pub metrics: Metrics,
 }
 
 /// The service.
@@ -70,6 +72,28 @@ fn prepare(
     Ok(images)
 }
 
+/// An admitted call, counted in `a2r_in_flight_requests` until it ends.
+struct InFlight<'a> {
+    metrics: &'a Metrics,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl<'a> InFlight<'a> {
+    fn new(metrics: &'a Metrics, permit: tokio::sync::OwnedSemaphorePermit) -> Self {
+        metrics.in_flight.inc();
+        Self {
+            metrics,
+            _permit: permit,
+        }
+    }
+}
+
+impl Drop for InFlight<'_> {
+    fn drop(&mut self) {
+        self.metrics.in_flight.dec();
+    }
+}
+
 /// Logs a call whose future was dropped before it finished (deadline passed or cancelled):
 /// everything it had not yet done is dropped with it.
 struct DropGuard {
@@ -101,7 +125,7 @@ impl RewardSvc {
     }
 
     async fn score_inner(&self, req: ScoreRequest) -> Result<ScoreResponse, Status> {
-        let _permit = self
+        let permit = self
             .state
             .admission
             .clone()
@@ -112,6 +136,7 @@ impl RewardSvc {
                     self.state.max_concurrent
                 ))
             })?;
+        let _in_flight = InFlight::new(&self.state.metrics, permit);
         let r = ready(&self.state)?;
         let start = Instant::now();
         let state = self.state.clone();
@@ -131,6 +156,12 @@ impl RewardSvc {
             reply: tx,
         })?;
         let out = rx.await.map_err(|_| CallError::Dropped)??;
+        self.state.metrics.scored(
+            out.scores.len(),
+            out.scores.len() * r.input.frames(),
+            out.queue_time,
+            prep_time + out.compute_time,
+        );
         let scores = out
             .scores
             .into_iter()
@@ -156,6 +187,14 @@ impl RewardSvc {
     }
 }
 
+/// The gRPC code a call ends with.
+fn code_of<T>(res: &Result<T, Status>) -> tonic::Code {
+    match res {
+        Ok(_) => tonic::Code::Ok,
+        Err(s) => s.code(),
+    }
+}
+
 type ScoreStream = Pin<Box<dyn Stream<Item = Result<ScoreResponse, Status>> + Send + 'static>>;
 
 #[tonic::async_trait]
@@ -168,6 +207,9 @@ impl RewardService for RewardSvc {
         let n = req.trajectories.len();
         let t0 = Instant::now();
         let res = self.score(req).await;
+        self.state
+            .metrics
+            .request("ScoreTrajectories", code_of(&res));
         match &res {
             Ok(_) => tracing::info!(
                 trajectories = n,
@@ -195,6 +237,7 @@ impl RewardService for RewardSvc {
                     Ok(req) => svc.score(req).await,
                     Err(status) => Err(crate::decode_errors::as_invalid_argument(status)),
                 };
+                svc.state.metrics.request("StreamScores", code_of(&res));
                 let stop = res.is_err();
                 if tx.send(res).await.is_err() || stop {
                     break;
@@ -210,6 +253,9 @@ impl RewardService for RewardSvc {
         &self,
         _request: Request<GetModelInfoRequest>,
     ) -> Result<Response<ModelInfo>, Status> {
-        Ok(Response::new(ready(&self.state)?.info.clone()))
+        let res = ready(&self.state).map(|r| r.info.clone());
+        let res = res.map_err(Status::from);
+        self.state.metrics.request("GetModelInfo", code_of(&res));
+        Ok(Response::new(res?))
     }
 }

@@ -14,6 +14,7 @@ use adapt2reward::{load_model, Manifest, TrajectoryScore};
 use candle_core::{Device, Tensor};
 use tokio::sync::oneshot;
 
+use crate::metrics::Metrics;
 use crate::status::CallError;
 
 /// Work for the model: N trajectories of T preprocessed frames.
@@ -58,6 +59,7 @@ pub struct PoolSettings {
 #[derive(Clone)]
 pub struct InferencePool {
     tx: mpsc::Sender<Job>,
+    metrics: Metrics,
 }
 
 impl InferencePool {
@@ -66,6 +68,7 @@ impl InferencePool {
         model_dir: PathBuf,
         search: Vec<PathBuf>,
         settings: PoolSettings,
+        metrics: Metrics,
     ) -> Result<(Self, LoadedInfo), String> {
         let (tx, rx) = mpsc::channel::<Job>();
         let rx = Arc::new(Mutex::new(rx));
@@ -77,9 +80,10 @@ impl InferencePool {
             let dir = model_dir.clone();
             let search = search.clone();
             let settings = settings.clone();
+            let metrics = metrics.clone();
             std::thread::Builder::new()
                 .name(format!("inference-{i}"))
-                .spawn(move || worker(i, dir, search, settings, rx, ready))
+                .spawn(move || worker(i, dir, search, settings, rx, ready, metrics))
                 .map_err(|e| format!("cannot start inference thread: {e}"))?;
         }
         drop(ready_tx);
@@ -92,12 +96,14 @@ impl InferencePool {
             }
         }
         let info = info.ok_or("no inference thread started")?;
-        Ok((Self { tx }, info))
+        Ok((Self { tx, metrics }, info))
     }
 
     /// Queues a job; fails only when the workers are gone.
     pub fn submit(&self, job: Job) -> Result<(), CallError> {
-        self.tx.send(job).map_err(|_| CallError::WorkersGone)
+        self.tx.send(job).map_err(|_| CallError::WorkersGone)?;
+        self.metrics.queued_jobs.inc();
+        Ok(())
     }
 }
 
@@ -164,10 +170,12 @@ fn next_batch(
     frame_len: usize,
     max_frames: usize,
     max_wait: Duration,
+    metrics: &Metrics,
 ) -> Option<Gathered> {
     let frames_of = |j: &Job| j.images.len() / frame_len.max(1);
     let guard = rx.lock().ok()?;
     let first = guard.recv().ok()?;
+    metrics.queued_jobs.dec();
     let mut frames = frames_of(&first);
     let mut batch = vec![first];
     let until = Instant::now() + max_wait;
@@ -177,6 +185,7 @@ fn next_batch(
             _ => guard.try_recv().map_err(|_| RecvTimeoutError::Timeout),
         };
         let Ok(job) = next else { break };
+        metrics.queued_jobs.dec();
         let n = frames_of(&job);
         if frames + n > max_frames {
             return Some(Gathered {
@@ -200,6 +209,7 @@ fn worker(
     settings: PoolSettings,
     rx: Arc<Mutex<mpsc::Receiver<Job>>>,
     ready: mpsc::Sender<Result<LoadedInfo, String>>,
+    metrics: Metrics,
 ) {
     let device = Device::Cpu;
     let t0 = Instant::now();
@@ -225,20 +235,40 @@ fn worker(
         content_hash: loaded.content_hash.clone(),
         precision,
     }));
+    // Text-cache counts so far (warm-up included), so the metrics count only calls.
+    let mut cache_seen = loaded.model.text_cache().stats();
     while let Some(Gathered { batch, overflow }) = next_batch(
         &rx,
         frame_len,
         settings.batch_max_frames.max(1),
         settings.batch_max_wait,
+        &metrics,
     ) {
-        run_batch(&mut loaded.model, batch);
+        run_batch(&mut loaded.model, batch, &metrics, &mut cache_seen);
         if let Some(job) = overflow {
-            run_batch(&mut loaded.model, vec![job]);
+            run_batch(&mut loaded.model, vec![job], &metrics, &mut cache_seen);
         }
     }
 }
 
-fn run_batch(model: &mut adapt2reward::RewardModel, jobs: Vec<Job>) {
+/// Adds the text-cache hits and misses since `seen` to the metrics.
+fn count_text_cache(model: &adapt2reward::RewardModel, metrics: &Metrics, seen: &mut (u64, u64)) {
+    let (hits, misses) = model.text_cache().stats();
+    metrics.text_cache_hits.inc_by(hits.saturating_sub(seen.0));
+    metrics
+        .text_cache_misses
+        .inc_by(misses.saturating_sub(seen.1));
+    *seen = (hits, misses);
+}
+
+/// Scores `jobs` in one batch and answers each (metrics first, so an answered caller sees
+/// them counted).
+fn run_batch(
+    model: &mut adapt2reward::RewardModel,
+    jobs: Vec<Job>,
+    metrics: &Metrics,
+    cache_seen: &mut (u64, u64),
+) {
     let jobs: Vec<Job> = jobs
         .into_iter()
         .filter(|j| {
@@ -269,8 +299,11 @@ fn run_batch(model: &mut adapt2reward::RewardModel, jobs: Vec<Job>) {
     let cancelled = |i: usize| jobs[i].reply.is_closed();
     let outcome = model.score_batch(&requests, &cancelled);
     let compute_time = start.elapsed();
+    count_text_cache(model, metrics, cache_seen);
     match outcome {
         Ok((results, stats)) => {
+            metrics.batch_requests.observe(stats.requests as f64);
+            metrics.batch_frames.observe(stats.frames as f64);
             tracing::info!(
                 requests = stats.requests,
                 frames = stats.frames,

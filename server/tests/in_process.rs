@@ -106,25 +106,72 @@ fn video(frames: usize) -> Video {
     }
 }
 
+/// A server running in this process on loopback, with its tiny model.
+struct InProcess {
+    addr: String,
+    /// The metrics endpoint, where the test bound it.
+    metrics_addr: Option<String>,
+    client: RewardClient,
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<Result<(), ServeError>>,
+    _tmp: tempfile::TempDir,
+}
+
+impl InProcess {
+    /// Starts `run` (metrics off), or `run_with_metrics` on a listener of the test's, and waits
+    /// for SERVING.
+    async fn start(with_metrics: bool) -> InProcess {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let model = tiny(tmp.path());
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("addr").to_string();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let shutdown = async {
+            let _ = stopped.await;
+        };
+        let mut a = args(&model);
+        let (task, metrics_addr) = if with_metrics {
+            let m = TcpListener::bind("127.0.0.1:0")
+                .await
+                .expect("bind metrics");
+            let maddr = m.local_addr().expect("addr").to_string();
+            let run = a2r_server::run_with_metrics(listener, Some(m), shutdown, a);
+            (tokio::spawn(run), Some(maddr))
+        } else {
+            a.metrics_addr = a2r_server::config::MetricsAddr(None);
+            (tokio::spawn(a2r_server::run(listener, shutdown, a)), None)
+        };
+        let client = RewardClient::connect_lazy(&addr).expect("client");
+        client
+            .wait_for_health(Duration::from_secs(60))
+            .await
+            .expect("SERVING");
+        InProcess {
+            addr,
+            metrics_addr,
+            client,
+            stop,
+            task,
+            _tmp: tmp,
+        }
+    }
+
+    /// Completes the shutdown future and checks that `run` returns Ok.
+    async fn shutdown(self) {
+        self.stop.send(()).expect("server still running");
+        let ended = tokio::time::timeout(Duration::from_secs(30), self.task)
+            .await
+            .expect("run returns after shutdown")
+            .expect("run task");
+        assert!(ended.is_ok(), "{ended:?}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn run_serves_until_its_shutdown_future_completes() {
-    let tmp = tempfile::tempdir().expect("tmp");
-    let model = tiny(tmp.path());
-    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-    let addr = listener.local_addr().expect("addr").to_string();
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(a2r_server::run(
-        listener,
-        async {
-            let _ = stopped.await;
-        },
-        args(&model),
-    ));
-
-    let mut c = RewardClient::connect_lazy(&addr).expect("client");
-    c.wait_for_health(Duration::from_secs(60))
-        .await
-        .expect("SERVING");
+    let server = InProcess::start(false).await;
+    let addr = server.addr.clone();
+    let mut c = server.client.clone();
     let info = c.info().await.expect("info");
     assert_eq!(info.model_id, "a2r-tiny-untrained-seed3");
     assert_eq!(info.precision, "f32");
@@ -205,12 +252,7 @@ async fn run_serves_until_its_shutdown_future_completes() {
         1
     );
 
-    stop.send(()).expect("server still running");
-    let ended = tokio::time::timeout(Duration::from_secs(30), server)
-        .await
-        .expect("run returns after shutdown")
-        .expect("run task");
-    assert!(ended.is_ok(), "{ended:?}");
+    server.shutdown().await;
     // The port is closed once run has returned.
     assert!(tokio::net::TcpStream::connect(&addr).await.is_err());
 }
@@ -234,4 +276,80 @@ async fn a_model_that_cannot_load_is_a_start_up_error_naming_the_file() {
         }
         other => panic!("expected a start-up error, got {other:?}"),
     }
+}
+
+/// `GET /metrics` over plain HTTP/1.1: the exposition text.
+async fn scrape(addr: &str) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr)
+        .await
+        .expect("metrics port");
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        .await
+        .expect("request");
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.expect("response");
+    assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+    out
+}
+
+/// The value of the sample `name` (with its labels, exactly as exposed), 0 when absent.
+fn sample(text: &str, name: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.parse().ok())
+        .unwrap_or(0.0)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_count_what_the_calls_did() {
+    let server = InProcess::start(true).await;
+    let metrics_addr = server.metrics_addr.clone().expect("metrics listener");
+    let mut c = server.client.clone();
+    let before = scrape(&metrics_addr).await;
+    assert!(
+        before.contains(r#"a2r_model_info{model_id="a2r-tiny-untrained-seed3""#),
+        "{before}"
+    );
+    assert_eq!(sample(&before, "a2r_trajectories_scored_total"), 0.0);
+
+    // Two calls with one instruction (3 trajectories, T = 4 each), one with a new
+    // instruction, one bad call.
+    c.score("closing drawer", &[video(8), video(12)])
+        .await
+        .expect("score");
+    c.score("closing drawer", &[video(6)]).await.expect("score");
+    c.score("opening a door", &[video(6)]).await.expect("score");
+    let bad = ScoreRequest {
+        instruction: String::new(),
+        trajectories: vec![video(4).to_trajectory()],
+        request_id: String::new(),
+    };
+    c.raw()
+        .score_trajectories(bad)
+        .await
+        .expect_err("empty instruction");
+
+    let after = scrape(&metrics_addr).await;
+    let ok = r#"a2r_requests_total{rpc="ScoreTrajectories",code="Ok"}"#;
+    let bad = r#"a2r_requests_total{rpc="ScoreTrajectories",code="InvalidArgument"}"#;
+    assert_eq!(sample(&after, ok), 3.0, "{after}");
+    assert_eq!(sample(&after, bad), 1.0, "{after}");
+    assert_eq!(sample(&after, "a2r_trajectories_scored_total"), 4.0);
+    assert_eq!(sample(&after, "a2r_frames_scored_total"), 16.0);
+    assert_eq!(sample(&after, "a2r_compute_seconds_count"), 3.0);
+    assert_eq!(sample(&after, "a2r_queue_seconds_count"), 3.0);
+    assert_eq!(sample(&after, "a2r_batch_requests_count"), 3.0);
+    assert_eq!(sample(&after, "a2r_batch_frames_sum"), 16.0);
+    // "closing drawer" was warmed at start-up: hits for both of its calls; the new
+    // instruction misses once.
+    assert_eq!(sample(&after, "a2r_text_cache_hits_total"), 2.0, "{after}");
+    assert_eq!(
+        sample(&after, "a2r_text_cache_misses_total"),
+        1.0,
+        "{after}"
+    );
+    assert_eq!(sample(&after, "a2r_in_flight_requests"), 0.0);
+    assert_eq!(sample(&after, "a2r_queued_jobs"), 0.0);
+
+    server.shutdown().await;
 }

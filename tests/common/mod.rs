@@ -96,6 +96,8 @@ impl ServerProc {
         let log = dir.path().join("server.log");
         let child = Command::new(bin("a2r-server"))
             .args(["--addr", "127.0.0.1:0", "--log-format", "text"])
+            // Metrics on a port of their own per server: tests run servers side by side.
+            .args(["--metrics-addr", "127.0.0.1:0"])
             .arg("--bound-addr-file")
             .arg(&addr_file)
             .arg("--model-dir")

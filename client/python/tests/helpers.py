@@ -87,6 +87,9 @@ def start_server(model_dir: Path, workdir: Path, extra_args: Sequence[str] = ())
         str(addr_file),
         "--model-dir",
         str(model_dir),
+        # Metrics on a port of their own per server: tests run servers side by side.
+        "--metrics-addr",
+        "127.0.0.1:0",
         *extra_args,
     ]
     with log.open("wb") as log_file:
