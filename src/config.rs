@@ -1,5 +1,5 @@
 //! Model configuration: backbone architectures, image size, frames and their sampling rule,
-//! heads and prompts. Every choice `method.md` leaves open is a value here, stored in the model
+//! heads and prompts. Every choice the paper leaves open (`docs/method.md`) is a value here, stored in the model
 //! manifest.
 use serde::{Deserialize, Serialize};
 

@@ -7,6 +7,7 @@ pub mod data;
 pub mod error;
 pub mod init;
 pub mod input;
+pub mod instruction;
 pub mod manifest;
 pub mod model;
 pub mod paths;

@@ -49,8 +49,8 @@ use image::{ColorType, ExtendedColorType, ImageDecoder, ImageEncoder};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::data::splits::normalize_task;
 use crate::error::{Error, Result};
+use crate::instruction::normalize;
 
 /// Name of the index file inside a dataset directory.
 pub const INDEX_FILE: &str = "episodes.jsonl";
@@ -683,10 +683,10 @@ impl EpisodeDataset {
         self.records.iter().filter(|r| pred(r)).collect()
     }
 
-    /// Records of one task; instructions compare after [`normalize_task`] (case and spacing).
+    /// Records of one task; instructions compare after [`normalize`] (case and spacing).
     pub fn by_instruction(&self, instruction: &str) -> Vec<&EpisodeRecord> {
-        let want = normalize_task(instruction);
-        self.filter(|r| normalize_task(&r.instruction) == want)
+        let want = normalize(instruction);
+        self.filter(|r| normalize(&r.instruction) == want)
     }
 
     /// Records of one scene variant (exact match).

@@ -10,7 +10,7 @@
 //! - `variants`: robot episodes by `variant` (exact); does not apply to human videos;
 //! - `templates`: human videos by SSv2 template; does not apply to robot episodes.
 //!
-//! Task texts and templates compare after [`normalize_task`] (lower case, runs of white space
+//! Task texts and templates compare after [`crate::instruction::normalize`] (lower case, runs of white space
 //! collapsed), templates also with their slots' brackets dropped ([`normalize_template`]), so
 //! `"Closing drawer"` matches `"closing drawer"` and `"Closing [Something]"` matches the SSv2
 //! template `"Closing [something]"` and the labels-file key `"Closing something"`.
@@ -63,19 +63,12 @@ pub const PAPER_HUMAN_TEMPLATES: [&str; 12] = [
     "Pushing [something] with [something]",
 ];
 
-/// Lower case, white space trimmed and collapsed to single spaces: the form in which task texts
-/// compare.
-pub fn normalize_task(text: &str) -> String {
-    text.split_whitespace()
-        .collect::<Vec<_>>()
-        .join(" ")
-        .to_lowercase()
-}
+use crate::instruction::normalize;
 
-/// [`normalize_task`] of the template with its slots' brackets dropped
+/// [`normalize`] of the template with its slots' brackets dropped
 /// (`"Closing [Something]"` → `"closing something"`).
 pub fn normalize_template(template: &str) -> String {
-    normalize_task(&generic_template(template))
+    normalize(&generic_template(template))
 }
 
 /// Which episodes / videos a split holds (see the module header). `Default` selects everything.
@@ -123,8 +116,8 @@ impl SplitSpec {
         match &self.tasks {
             None => true,
             Some(tasks) => {
-                let want = normalize_task(text);
-                tasks.iter().any(|t| normalize_task(t) == want)
+                let want = normalize(text);
+                tasks.iter().any(|t| normalize(t) == want)
             }
         }
     }
@@ -433,7 +426,7 @@ mod tests {
         );
         assert!(preset("nope").unwrap_err().to_string().contains("nope"));
         assert_eq!(
-            normalize_task("  Pushing   cup\tfrom LEFT to right "),
+            normalize("  Pushing   cup\tfrom LEFT to right "),
             "pushing cup from left to right"
         );
         assert_eq!(

@@ -28,8 +28,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::data::episodes::{validate_id, Frames};
-use crate::data::splits::normalize_task;
 use crate::error::{Error, Result};
+use crate::instruction::normalize;
 
 /// Folder under the root that holds one folder of frames per video.
 pub const FRAMES_DIR: &str = "frames";
@@ -262,12 +262,12 @@ impl Ssv2Dataset {
         self.by_id.get(id).map(|&i| &self.videos[i])
     }
 
-    /// Videos whose task text equals `text` after [`normalize_task`].
+    /// Videos whose task text equals `text` after [`normalize`].
     pub fn by_text(&self, text: &str) -> Vec<&Ssv2Video> {
-        let want = normalize_task(text);
+        let want = normalize(text);
         self.videos
             .iter()
-            .filter(|v| normalize_task(&v.text) == want)
+            .filter(|v| normalize(&v.text) == want)
             .collect()
     }
 

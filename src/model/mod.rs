@@ -10,6 +10,4 @@ pub mod temporal;
 pub mod text_cache;
 pub mod text_encoder;
 
-pub use reward_model::{
-    normalize_instruction, Adapter, InstructionFeatures, RewardModel, TrajectoryScore,
-};
+pub use reward_model::{Adapter, InstructionFeatures, RewardModel, TrajectoryScore};

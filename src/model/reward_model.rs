@@ -13,14 +13,7 @@ use super::text_cache::TextCache;
 use super::text_encoder::{splice_prompt, splice_prompts, TextEncoder, TextTokenizer};
 use crate::config::{ModelConfig, RegionGrid};
 
-/// Canonical form of an instruction for matching failure-prompt pools: trimmed, lower-case,
-/// inner whitespace collapsed.
-pub fn normalize_instruction(s: &str) -> String {
-    s.split_whitespace()
-        .collect::<Vec<_>>()
-        .join(" ")
-        .to_lowercase()
-}
+use crate::instruction::normalize;
 
 /// The adapter: everything that is not a pretrained backbone.
 #[derive(Debug, Clone)]
@@ -107,7 +100,7 @@ impl RewardModel {
         let tasks = task_names
             .iter()
             .enumerate()
-            .map(|(i, t)| (normalize_instruction(t), i))
+            .map(|(i, t)| (normalize(t), i))
             .collect();
         let frozen_frame_layers = frame_encoder.num_layers();
         Self {
@@ -148,7 +141,7 @@ impl RewardModel {
 
     /// Index of the failure-prompt pool of `instruction`, if it has one.
     pub fn task_index(&self, instruction: &str) -> Option<usize> {
-        self.tasks.get(&normalize_instruction(instruction)).copied()
+        self.tasks.get(&normalize(instruction)).copied()
     }
 
     /// Pooled sentence feature [1, D_text] (before projection), with an optional prompt
@@ -199,7 +192,7 @@ impl RewardModel {
         &mut self,
         instruction: &str,
     ) -> crate::Result<InstructionFeatures> {
-        let key = normalize_instruction(instruction);
+        let key = normalize(instruction);
         if let Some(f) = self.cache.get(&key) {
             return Ok(f);
         }

@@ -1,4 +1,4 @@
-//! Failure clustering for the failure prompts (`method.md`, "Failure clustering"): at the end of
+//! Failure clustering for the failure prompts (`docs/method.md`, "Failure clustering"): at the end of
 //! every epoch each task's failure-video features are L2-normalised and grouped by spherical
 //! k-means (cosine assignment, centres renormalised), and the new clusters are aligned to the
 //! previous epoch's (exact assignment on centre similarity, Hungarian algorithm) so that failure

@@ -13,8 +13,8 @@ use crate::data::episodes::{EpisodeDataset, EpisodeRecord};
 use crate::data::splits::SplitSpec;
 use crate::error::{Error, Result};
 use crate::input::InputBuilder;
+use crate::instruction::normalize;
 use crate::manifest::load_model;
-use crate::model::normalize_instruction;
 use crate::model::reward_model::{scores_from_features, TrajectoryScore};
 use crate::preprocess::FrameRef;
 use crate::sampling::SamplingRule;
@@ -177,10 +177,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
         feats.push(model.video_features(&Tensor::cat(&tokens, 0)?)?);
     }
     let video = Tensor::cat(&feats, 0)?;
-    let mut tasks: Vec<String> = records
-        .iter()
-        .map(|r| normalize_instruction(&r.instruction))
-        .collect();
+    let mut tasks: Vec<String> = records.iter().map(|r| normalize(&r.instruction)).collect();
     tasks.sort();
     tasks.dedup();
     // Every episode scored with every task text (the model's own scoring: reward, success
@@ -194,7 +191,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     let mut groups: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
     for (i, r) in records.iter().enumerate() {
         groups
-            .entry((normalize_instruction(&r.instruction), r.variant.clone()))
+            .entry((normalize(&r.instruction), r.variant.clone()))
             .or_default()
             .push(i);
     }

@@ -1,4 +1,4 @@
-//! The Adapt2Reward losses on L2-normalised features, as `method.md` states them:
+//! The Adapt2Reward losses on L2-normalised features, as `docs/method.md` states them:
 //! CDC (supervised contrastive over video features, anchors from both domains), VLC (symmetric
 //! video↔text InfoNCE with the task's failure texts as extra negatives in the video→text
 //! direction), fVLC (a failed video against {its task's text, its task's failure texts}, target

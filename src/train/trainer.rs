@@ -25,11 +25,12 @@ use crate::data::splits::SplitSpec;
 use crate::data::ssv2::{Ssv2Dataset, TaskText};
 use crate::error::{Error, Result};
 use crate::input::InputBuilder;
+use crate::instruction::normalize;
 use crate::manifest::{resolve, FileRef, Manifest, ModelFiles, FORMAT};
 use crate::model::frame_encoder::FrameEncoder;
 use crate::model::layers::l2_normalize;
 use crate::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
-use crate::model::{normalize_instruction, Adapter, RewardModel};
+use crate::model::{Adapter, RewardModel};
 use crate::sampling::segment_random_indices;
 use crate::weights::{load_tensors, save_tensors, verify_sha256, CheckedWeights};
 
@@ -273,7 +274,7 @@ impl Run {
         for (idx, r) in selected {
             videos.push(Video {
                 key: format!("robot/{}", r.id),
-                task: normalize_instruction(&r.instruction),
+                task: normalize(&r.instruction),
                 success: r.success,
                 human: false,
                 source: VideoSource::Robot(idx),
@@ -283,7 +284,7 @@ impl Run {
             for v in h.videos() {
                 videos.push(Video {
                     key: format!("human/{}", v.id),
-                    task: normalize_instruction(&v.text),
+                    task: normalize(&v.text),
                     success: true,
                     human: true,
                     source: VideoSource::Human(v.id.clone()),
