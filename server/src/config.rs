@@ -61,6 +61,11 @@ pub struct ServerArgs {
     /// Requests admitted at once; more fail at once with RESOURCE_EXHAUSTED.
     #[arg(long, env = "A2R_MAX_CONCURRENT_REQUESTS", default_value_t = 64)]
     pub max_concurrent_requests: usize,
+    /// Bytes the server may hold for reward calls: messages being received, then each admitted
+    /// call's decoded request and model input until it answers; a call past it gets
+    /// RESOURCE_EXHAUSTED.
+    #[arg(long, env = "A2R_MEMORY_BUDGET_BYTES", default_value_t = 1 << 30)]
+    pub memory_budget_bytes: u64,
     /// Inference threads, each with its own copy of the model.
     #[arg(long, env = "A2R_INFERENCE_THREADS", default_value_t = 1)]
     pub inference_threads: usize,

@@ -3,6 +3,7 @@
 //! in-process tests start exactly the same server. It listens at once with health
 //! NOT_SERVING, loads and warms the model on inference threads, then reports SERVING; when
 //! `shutdown` completes it reports NOT_SERVING, drains in-flight calls and returns.
+mod budget;
 pub mod config;
 mod decode_errors;
 mod info;
@@ -80,6 +81,7 @@ where
     F: Future<Output = ()> + Send,
 {
     let metrics = metrics::Metrics::new();
+    let budget = budget::Budget::new(args.memory_budget_bytes, metrics.clone());
     if let Some(l) = metrics_listener {
         let addr = l
             .local_addr()
@@ -117,6 +119,7 @@ where
         admission: Arc::new(Semaphore::new(args.max_concurrent_requests.max(1))),
         max_concurrent: args.max_concurrent_requests.max(1),
         metrics: metrics.clone(),
+        budget: budget.clone(),
     });
     let svc = RewardServiceServer::new(RewardSvc {
         state: state.clone(),
@@ -134,6 +137,7 @@ where
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tonic::transport::Server::builder()
         .layer(decode_errors::layer())
+        .layer(budget::layer(budget.clone()))
         .add_service(health)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

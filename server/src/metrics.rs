@@ -1,8 +1,8 @@
 //! Prometheus metrics of the server (the `prometheus-client` crate writes the exposition
 //! format), served at `/metrics` on their own port (`--metrics-addr`, `off` to disable):
 //! requests by RPC and status code, trajectories and sampled frames scored, queue and compute
-//! time, batch sizes, requests in flight and jobs queued, text-cache hits and misses, and the
-//! model's identity as an info metric.
+//! time, batch sizes, requests in flight and jobs queued, text-cache hits and misses, the memory
+//! budget's use, and the model's identity as an info metric.
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -33,6 +33,10 @@ pub struct Metrics {
     pub queued_jobs: Gauge,
     pub text_cache_hits: Counter<u64, AtomicU64>,
     pub text_cache_misses: Counter<u64, AtomicU64>,
+    pub budget_bytes: Gauge,
+    pub budget_in_use: Gauge,
+    pub budget_peak: Gauge,
+    pub budget_rejections: Counter,
 }
 
 impl Default for Metrics {
@@ -111,6 +115,30 @@ impl Metrics {
             "Instructions whose text features had to be computed",
             text_cache_misses.clone(),
         );
+        let budget_bytes = Gauge::default();
+        r.register(
+            "memory_budget_bytes",
+            "The memory budget for reward calls (--memory-budget-bytes)",
+            budget_bytes.clone(),
+        );
+        let budget_in_use = Gauge::default();
+        r.register(
+            "memory_in_use_bytes",
+            "Budget held now by calls being received, queued and scored",
+            budget_in_use.clone(),
+        );
+        let budget_peak = Gauge::default();
+        r.register(
+            "memory_in_use_peak_bytes",
+            "The most budget held at once since start-up",
+            budget_peak.clone(),
+        );
+        let budget_rejections = Counter::default();
+        r.register(
+            "memory_budget_rejections",
+            "Calls or message frames refused because the budget was full",
+            budget_rejections.clone(),
+        );
         Self {
             registry: Arc::new(Mutex::new(r)),
             requests,
@@ -124,6 +152,10 @@ impl Metrics {
             queued_jobs,
             text_cache_hits,
             text_cache_misses,
+            budget_bytes,
+            budget_in_use,
+            budget_peak,
+            budget_rejections,
         }
     }
 

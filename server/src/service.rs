@@ -14,6 +14,7 @@ use tokio::sync::{oneshot, OnceCell, Semaphore};
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
+use crate::budget::Budget;
 use crate::metrics::Metrics;
 use crate::status::CallError;
 use crate::validate::{frame_at, trajectory_len, validate, RequestLimits};
@@ -34,6 +35,7 @@ pub struct State {
     pub admission: Arc<Semaphore>,
     pub max_concurrent: usize,
     pub metrics: Metrics,
+    pub budget: Budget,
 }
 
 /// The service.
@@ -138,6 +140,12 @@ impl RewardSvc {
             })?;
         let _in_flight = InFlight::new(&self.state.metrics, permit);
         let r = ready(&self.state)?;
+        // The call's share of the memory budget: its decoded request and its model input.
+        let input_bytes = (req.trajectories.len() * r.input.trajectory_len() * 4) as u64;
+        let _memory = self.state.budget.try_hold(
+            prost::Message::encoded_len(&req) as u64 + input_bytes,
+            &format!("this call ({} trajectories)", req.trajectories.len()),
+        )?;
         let start = Instant::now();
         let state = self.state.clone();
         let (req, images) = tokio::task::spawn_blocking(move || {

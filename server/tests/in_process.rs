@@ -67,8 +67,8 @@ async fn raw_stream(addr: &str, instruction: &[u8]) -> tonic::Status {
     }
 }
 
-fn args(model: &Path) -> ServerArgs {
-    ServerArgs::parse_from([
+fn args(model: &Path, extra: &[&str]) -> ServerArgs {
+    let mut argv = vec![
         "a2r-server",
         "--model-dir",
         model.to_str().expect("utf-8 path"),
@@ -76,7 +76,9 @@ fn args(model: &Path) -> ServerArgs {
         "f32",
         "--shutdown-grace-seconds",
         "10",
-    ])
+    ];
+    argv.extend_from_slice(extra);
+    ServerArgs::parse_from(argv)
 }
 
 fn tiny(dir: &Path) -> std::path::PathBuf {
@@ -92,18 +94,9 @@ fn tiny(dir: &Path) -> std::path::PathBuf {
     out
 }
 
-/// A 56x42 RGB video of `frames` frames whose brightness grows with the frame index.
+/// A 56x42 RGB video of `frames` frames.
 fn video(frames: usize) -> Video {
-    let (h, w) = (42, 56);
-    let data = (0..frames)
-        .flat_map(|t| std::iter::repeat_n((t * 4) as u8, h * w * 3))
-        .collect();
-    Video::Packed {
-        frames,
-        height: h,
-        width: w,
-        data,
-    }
+    packed(frames, 1)
 }
 
 /// A server running in this process on loopback, with its tiny model.
@@ -121,6 +114,11 @@ impl InProcess {
     /// Starts `run` (metrics off), or `run_with_metrics` on a listener of the test's, and waits
     /// for SERVING.
     async fn start(with_metrics: bool) -> InProcess {
+        Self::start_with(with_metrics, &[]).await
+    }
+
+    /// As `start`, with more server flags.
+    async fn start_with(with_metrics: bool, extra: &[&str]) -> InProcess {
         let tmp = tempfile::tempdir().expect("tmp");
         let model = tiny(tmp.path());
         let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
@@ -129,7 +127,7 @@ impl InProcess {
         let shutdown = async {
             let _ = stopped.await;
         };
-        let mut a = args(&model);
+        let mut a = args(&model, extra);
         let (task, metrics_addr) = if with_metrics {
             let m = TcpListener::bind("127.0.0.1:0")
                 .await
@@ -243,14 +241,7 @@ async fn run_serves_until_its_shutdown_future_completes() {
         "{}",
         err.message()
     );
-    // The server still answers.
-    assert_eq!(
-        c.score("closing drawer", &[video(5)])
-            .await
-            .expect("score")
-            .len(),
-        1
-    );
+    still_scores(&c).await;
 
     server.shutdown().await;
     // The port is closed once run has returned.
@@ -266,7 +257,7 @@ async fn a_model_that_cannot_load_is_a_start_up_error_naming_the_file() {
     let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let res = tokio::time::timeout(
         Duration::from_secs(60),
-        a2r_server::run(listener, std::future::pending::<()>(), args(&model)),
+        a2r_server::run(listener, std::future::pending::<()>(), args(&model, &[])),
     )
     .await
     .expect("start-up ends");
@@ -351,5 +342,118 @@ async fn metrics_count_what_the_calls_did() {
     assert_eq!(sample(&after, "a2r_in_flight_requests"), 0.0);
     assert_eq!(sample(&after, "a2r_queued_jobs"), 0.0);
 
+    server.shutdown().await;
+}
+
+/// The server still scores a call after what came before.
+async fn still_scores(c: &RewardClient) {
+    let mut c = c.clone();
+    let scores = c.score("closing drawer", &[video(5)]).await.expect("score");
+    assert_eq!(scores.len(), 1);
+}
+
+/// A packed 56x42 video of `frames` frames whose bytes vary with `seed`.
+fn packed(frames: usize, seed: u8) -> Video {
+    let (h, w) = (42, 56);
+    let data = (0..frames * h * w * 3)
+        .map(|i| (i as u8).wrapping_mul(seed))
+        .collect();
+    Video::Packed {
+        frames,
+        height: h,
+        width: w,
+        data,
+    }
+}
+
+fn request(videos: &[Video]) -> ScoreRequest {
+    ScoreRequest {
+        instruction: "closing drawer".into(),
+        trajectories: videos.iter().map(Video::to_trajectory).collect(),
+        request_id: String::new(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_memory_budget_bounds_what_calls_hold_and_refuses_the_rest() {
+    // 4 MiB: a trajectory's model input is 4 x 3 x 42 x 56 f32 = 113 KiB, a 60-frame packed
+    // trajectory's message 423 KiB.
+    let budget: u64 = 4 << 20;
+    let server = InProcess::start_with(true, &["--memory-budget-bytes", &budget.to_string()]).await;
+    let metrics = server.metrics_addr.clone().expect("metrics");
+    let c = server.client.clone();
+
+    // A message larger than the whole budget is refused while it is received.
+    // Three 300-frame trajectories: a 6.1 MiB message.
+    let big = request(&[packed(300, 3)]);
+    let big = ScoreRequest {
+        trajectories: [
+            big.trajectories.clone(),
+            big.trajectories.clone(),
+            big.trajectories,
+        ]
+        .concat(),
+        ..big
+    };
+    let err = c
+        .raw()
+        .score_trajectories(big)
+        .await
+        .expect_err("over budget");
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    assert!(err.message().contains("memory budget"), "{}", err.message());
+
+    // A small message whose model input alone passes the budget: refused before any work.
+    let many: Vec<Video> = (0..40).map(|i| packed(1, i)).collect();
+    let err = c
+        .raw()
+        .score_trajectories(request(&many))
+        .await
+        .expect_err("input over budget");
+    assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
+    assert!(
+        err.message().contains("this call (40 trajectories) needs"),
+        "{}",
+        err.message()
+    );
+
+    // Many concurrent calls of about 1.3 MiB each: every one is scored or refused with the
+    // reason (none lost), the budget is never passed, and it is all given back.
+    let mut calls = Vec::new();
+    for i in 0..12u8 {
+        let mut raw = c.raw();
+        let req = request(&[packed(60, i + 1), packed(60, i + 2), packed(60, i + 3)]);
+        calls.push(tokio::spawn(
+            async move { raw.score_trajectories(req).await },
+        ));
+    }
+    let (mut ok, mut refused) = (0, 0);
+    for call in calls {
+        match call.await.expect("task") {
+            Ok(r) => {
+                assert_eq!(r.into_inner().scores.len(), 3);
+                ok += 1;
+            }
+            Err(s) => {
+                assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                assert!(s.message().contains("memory budget"), "{}", s.message());
+                refused += 1;
+            }
+        }
+    }
+    assert_eq!(ok + refused, 12);
+    assert!(ok >= 1, "no call fitted the budget");
+    let text = scrape(&metrics).await;
+    assert_eq!(sample(&text, "a2r_memory_budget_bytes"), budget as f64);
+    assert_eq!(sample(&text, "a2r_memory_in_use_bytes"), 0.0, "{text}");
+    let peak = sample(&text, "a2r_memory_in_use_peak_bytes");
+    assert!(peak > 0.0 && peak <= budget as f64, "peak {peak}");
+    assert!(sample(&text, "a2r_memory_budget_rejections_total") >= 2.0);
+    // Health and the next call still answer.
+    assert_eq!(
+        c.health().await.expect("health"),
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+    still_scores(&c).await;
     server.shutdown().await;
 }
