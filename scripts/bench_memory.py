@@ -42,12 +42,14 @@ def worker(args: tuple[str, int, int, int, mp.synchronize.Barrier]) -> list[str]
     with RewardClient(addr, timeout=600) as c:
         c.wait_for_health(timeout=120)
         for _ in range(rounds):
-            barrier.wait()
+            barrier.wait(timeout=600)
             try:
                 c.score("closing drawer", videos, sample=False)
                 codes.append("OK")
             except RewardServiceError as e:
                 codes.append(e.code)
+            except Exception as e:  # counted as lost, and named
+                codes.append(f"{type(e).__name__}: {e}"[:200])
     return codes
 
 

@@ -78,7 +78,7 @@ impl Budget {
         self.metrics.budget_peak.set(self.peak() as i64);
     }
 
-    /// Takes `bytes` for `what`, or says why it cannot.
+    /// Takes `bytes` for `what` (a call, or a message being received), or says why it cannot.
     pub fn try_hold(&self, bytes: u64, what: &str) -> Result<Held, Status> {
         let n = units(bytes).max(1);
         let refuse = |why: String| {
@@ -99,7 +99,8 @@ impl Budget {
             .ok_or_else(|| {
                 refuse(format!(
                     "the server's memory budget is in use ({:.1} of {:.1} MiB held for calls \
-                     being received, queued and scored); {what} needs {:.1} MiB; retry later",
+                     being received, queued and scored); {what} needs {:.1} MiB more; retry \
+                     later",
                     mib(self.in_use()),
                     mib(self.total),
                     mib(bytes)
@@ -155,7 +156,10 @@ impl HttpBody for Counted {
             if let Some(data) = frame.data_ref() {
                 let len = data.len() as u64;
                 self.received += len;
-                let what = format!("a message of {:.1} MiB so far", mib(self.received));
+                let what = format!(
+                    "the message being received ({:.1} MiB so far)",
+                    mib(self.received)
+                );
                 let share = self.budget.try_hold(len, &what)?;
                 match &mut self.held {
                     Some(h) => h.merge(share),
