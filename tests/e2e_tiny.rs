@@ -622,3 +622,64 @@ fn without_onednn_the_server_serves_in_f32_and_says_why() {
         "no reason logged:\n{log}"
     );
 }
+
+#[test]
+fn the_rust_client_retries_through_a_server_killed_and_restarted() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 5);
+    let mut first = ServerProc::start(&model, &["--precision", "f32"]);
+    let addr = first.addr.clone();
+    let videos: Vec<Video> = (0..2).map(|i| moving_square(12, 50 * i)).collect();
+    rt().block_on(async {
+        let mut patient = serving_client(&addr).await;
+        patient.retry = a2r_client::RetryPolicy {
+            attempts: 60,
+            initial_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_millis(500),
+            multiplier: 2.0,
+        };
+        let before = patient
+            .score("closing drawer", &videos)
+            .await
+            .expect("score");
+        let mut impatient = patient.clone();
+        impatient.retry = a2r_client::RetryPolicy::none();
+
+        first.child.kill().expect("SIGKILL"); // no drain: the port just goes away
+        first.child.wait().expect("reaped");
+        let err = impatient
+            .score("closing drawer", &videos)
+            .await
+            .expect_err("nothing listens");
+        match err {
+            a2r_client::ClientError::Status(s) => {
+                assert!(a2r_client::is_unreachable(&s), "{s:?}");
+                assert!(
+                    matches!(s.code(), Code::Unavailable | Code::Unknown),
+                    "{s:?}"
+                );
+            }
+            other => panic!("expected an unreachable server, got {other:?}"),
+        }
+
+        let videos2 = videos.clone();
+        let call = tokio::spawn(async move { patient.score("closing drawer", &videos2).await });
+        tokio::time::sleep(Duration::from_millis(800)).await;
+        assert!(!call.is_finished(), "the call did not wait for the server");
+        let second = ServerProc::start_at(&model, &addr, &["--precision", "f32"]);
+        let after = tokio::time::timeout(Duration::from_secs(60), call)
+            .await
+            .expect("the retried call finishes")
+            .expect("task")
+            .expect("scored after the restart");
+        for (a, b) in before.iter().zip(&after) {
+            assert!(
+                (a.reward - b.reward).abs() < 1e-6,
+                "{} vs {}",
+                a.reward,
+                b.reward
+            );
+        }
+        drop(second);
+    });
+}

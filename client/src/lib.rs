@@ -60,6 +60,8 @@ pub struct RewardClient {
     /// saving bandwidth; where the server reports no rule this client knows, every frame is
     /// sent and the server samples. On by default.
     pub sample_client_side: bool,
+    /// How idempotent calls are retried while the server is unreachable.
+    pub retry: RetryPolicy,
 }
 
 fn uri(addr: &str) -> String {
@@ -70,46 +72,119 @@ fn uri(addr: &str) -> String {
     }
 }
 
+/// Retries of idempotent calls (`GetModelInfo`, `ScoreTrajectories`, health) while the server
+/// cannot be reached ([`is_unreachable`]: restarting, not yet listening, connection lost): up to
+/// `attempts` tries in all, sleeping `initial_backoff` after the first failure and
+/// `multiplier` times longer after each next one, at most `max_backoff`. `attempts: 1` turns
+/// retries off. Other errors are never retried.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RetryPolicy {
+    pub attempts: u32,
+    pub initial_backoff: Duration,
+    pub max_backoff: Duration,
+    pub multiplier: f64,
+}
+
+impl Default for RetryPolicy {
+    fn default() -> Self {
+        Self {
+            attempts: 5,
+            initial_backoff: Duration::from_millis(200),
+            max_backoff: Duration::from_secs(3),
+            multiplier: 2.0,
+        }
+    }
+}
+
+impl RetryPolicy {
+    /// No retries: every error is returned at once.
+    pub fn none() -> Self {
+        Self {
+            attempts: 1,
+            ..Self::default()
+        }
+    }
+
+    /// The sleeps between attempts (`attempts - 1` of them).
+    pub fn delays(&self) -> impl Iterator<Item = Duration> + '_ {
+        let mut delay = self.initial_backoff;
+        (1..self.attempts.max(1)).map(move |_| {
+            let d = delay.min(self.max_backoff);
+            delay = delay.mul_f64(self.multiplier.max(1.0));
+            d
+        })
+    }
+
+    /// Runs `call`, again after each delay while it fails with UNAVAILABLE.
+    pub async fn run<T, F, Fut>(&self, mut call: F) -> Result<T, tonic::Status>
+    where
+        F: FnMut() -> Fut,
+        Fut: std::future::Future<Output = Result<T, tonic::Status>>,
+    {
+        let mut delays = self.delays();
+        loop {
+            match call().await {
+                Err(s) if is_unreachable(&s) => match delays.next() {
+                    Some(d) => {
+                        tracing::debug!("{}; retrying in {d:?}", s.message());
+                        tokio::time::sleep(d).await
+                    }
+                    None => return Err(s),
+                },
+                other => return other,
+            }
+        }
+    }
+}
+
+/// Whether a call failed because the server could not be reached: UNAVAILABLE (nothing
+/// listens, connection refused), or tonic's "transport error" of a connection that broke under
+/// the call (a server killed mid-call), which tonic reports as UNKNOWN.
+pub fn is_unreachable(s: &tonic::Status) -> bool {
+    match s.code() {
+        tonic::Code::Unavailable => true,
+        tonic::Code::Unknown => std::error::Error::source(s)
+            .is_some_and(|e| e.downcast_ref::<tonic::transport::Error>().is_some()),
+        _ => false,
+    }
+}
+
+fn endpoint(addr: &str) -> Result<Endpoint, ClientError> {
+    Endpoint::from_shared(uri(addr))
+        .map(|e| e.connect_timeout(Duration::from_secs(5)))
+        .map_err(|e| ClientError::Connect {
+            addr: addr.into(),
+            message: e.to_string(),
+        })
+}
+
 impl RewardClient {
-    /// Connects lazily (the first call connects), so it works while the server starts.
-    pub fn connect_lazy(addr: &str) -> Result<Self, ClientError> {
-        let channel = Endpoint::from_shared(uri(addr))
-            .map_err(|e| ClientError::Connect {
-                addr: addr.into(),
-                message: e.to_string(),
-            })?
-            .connect_timeout(Duration::from_secs(5))
-            .connect_lazy();
-        Ok(Self {
+    fn with_channel(addr: &str, channel: Channel) -> Self {
+        Self {
             addr: addr.to_string(),
             channel,
             info: None,
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             sample_client_side: true,
-        })
+            retry: RetryPolicy::default(),
+        }
+    }
+
+    /// Connects lazily (the first call connects), so it works while the server starts.
+    pub fn connect_lazy(addr: &str) -> Result<Self, ClientError> {
+        Ok(Self::with_channel(addr, endpoint(addr)?.connect_lazy()))
     }
 
     /// Connects now.
     pub async fn connect(addr: &str) -> Result<Self, ClientError> {
-        let channel = Endpoint::from_shared(uri(addr))
-            .map_err(|e| ClientError::Connect {
-                addr: addr.into(),
-                message: e.to_string(),
-            })?
-            .connect_timeout(Duration::from_secs(5))
+        let channel = endpoint(addr)?
             .connect()
             .await
             .map_err(|e| ClientError::Connect {
                 addr: addr.into(),
                 message: e.to_string(),
             })?;
-        Ok(Self {
-            addr: addr.to_string(),
-            channel,
-            info: None,
-            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
-            sample_client_side: true,
-        })
+        Ok(Self::with_channel(addr, channel))
     }
 
     pub fn address(&self) -> &str {
@@ -123,8 +198,7 @@ impl RewardClient {
             .max_encoding_message_size(self.max_message_bytes)
     }
 
-    /// `grpc.health.v1` status of the whole server (service "").
-    pub async fn health(&self) -> Result<ServingStatus, ClientError> {
+    async fn health_once(&self) -> Result<ServingStatus, tonic::Status> {
         let mut h = HealthClient::new(self.channel.clone());
         let r = h
             .check(HealthCheckRequest {
@@ -134,11 +208,16 @@ impl RewardClient {
         Ok(ServingStatus::try_from(r.into_inner().status).unwrap_or(ServingStatus::Unknown))
     }
 
+    /// `grpc.health.v1` status of the whole server (service ""), retried by `self.retry`.
+    pub async fn health(&self) -> Result<ServingStatus, ClientError> {
+        Ok(self.retry.run(|| self.health_once()).await?)
+    }
+
     /// Polls health until SERVING or `timeout`.
     pub async fn wait_for_health(&self, timeout: Duration) -> Result<(), ClientError> {
         let start = Instant::now();
         loop {
-            if let Ok(ServingStatus::Serving) = self.health().await {
+            if let Ok(ServingStatus::Serving) = self.health_once().await {
                 return Ok(());
             }
             if start.elapsed() >= timeout {
@@ -153,9 +232,13 @@ impl RewardClient {
         if let Some(i) = &self.info {
             return Ok(i.clone());
         }
+        let raw = self.raw();
         let i = self
-            .raw()
-            .get_model_info(GetModelInfoRequest {})
+            .retry
+            .run(|| {
+                let mut raw = raw.clone();
+                async move { raw.get_model_info(GetModelInfoRequest {}).await }
+            })
             .await?
             .into_inner();
         self.info = Some(i.clone());
@@ -199,14 +282,22 @@ impl RewardClient {
             requests: 0,
             metadata: Vec::new(),
         };
-        let mut raw = self.raw();
+        let raw = self.raw();
         for range in chunks {
             let req = ScoreRequest {
                 instruction: instruction.to_string(),
                 trajectories: videos[range].iter().map(Video::to_trajectory).collect(),
                 request_id: String::new(),
             };
-            let r: ScoreResponse = raw.score_trajectories(req).await?.into_inner();
+            // Scoring is idempotent: a call lost to an outage is sent again.
+            let r: ScoreResponse = self
+                .retry
+                .run(|| {
+                    let (mut raw, req) = (raw.clone(), req.clone());
+                    async move { raw.score_trajectories(req).await }
+                })
+                .await?
+                .into_inner();
             if let Some(m) = r.metadata {
                 out.queue_time_us += m.queue_time_us;
                 out.compute_time_us += m.compute_time_us;

@@ -16,6 +16,10 @@ struct Cli {
         global = true
     )]
     addr: String,
+    /// Tries of `info` and `score` while the server is unreachable (restarting), with
+    /// backoff; 1 turns retries off. `health` always answers at once (see --wait).
+    #[arg(long, env = "A2R_RETRIES", default_value_t = 5, global = true)]
+    retries: u32,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -79,8 +83,10 @@ fn info_json(i: &a2r_client::proto::ModelInfo) -> serde_json::Value {
 async fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let mut client = RewardClient::connect_lazy(&cli.addr)?;
+    client.retry.attempts = cli.retries.max(1);
     match cli.cmd {
         Cmd::Health { wait } => {
+            client.retry = a2r_client::RetryPolicy::none();
             if wait > 0 {
                 let _ = client.wait_for_health(Duration::from_secs(wait)).await;
             }

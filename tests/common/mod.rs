@@ -72,21 +72,27 @@ pub struct ServerProc {
 impl ServerProc {
     /// Starts `a2r-server` on 127.0.0.1:0 and waits until it has bound its port.
     pub fn start(model_dir: &Path, args: &[&str]) -> ServerProc {
-        Self::spawn_with_env(model_dir, args, &[], true)
+        Self::spawn_with_env(model_dir, "127.0.0.1:0", args, &[], true)
+    }
+
+    /// Starts it on `addr` (a fixed port, e.g. to restart a server where it was).
+    pub fn start_at(model_dir: &Path, addr: &str, args: &[&str]) -> ServerProc {
+        Self::spawn_with_env(model_dir, addr, args, &[], true)
     }
 
     /// As `start`, with extra environment variables.
     pub fn start_with_env(model_dir: &Path, args: &[&str], env: &[(&str, &str)]) -> ServerProc {
-        Self::spawn_with_env(model_dir, args, env, true)
+        Self::spawn_with_env(model_dir, "127.0.0.1:0", args, env, true)
     }
 
     /// Starts it without waiting for the port (for start-up failures).
     pub fn spawn(model_dir: &Path, args: &[&str], wait_bound: bool) -> ServerProc {
-        Self::spawn_with_env(model_dir, args, &[], wait_bound)
+        Self::spawn_with_env(model_dir, "127.0.0.1:0", args, &[], wait_bound)
     }
 
     fn spawn_with_env(
         model_dir: &Path,
+        addr: &str,
         args: &[&str],
         env: &[(&str, &str)],
         wait_bound: bool,
@@ -95,7 +101,7 @@ impl ServerProc {
         let addr_file = dir.path().join("addr");
         let log = dir.path().join("server.log");
         let child = Command::new(bin("a2r-server"))
-            .args(["--addr", "127.0.0.1:0", "--log-format", "text"])
+            .args(["--addr", addr, "--log-format", "text"])
             // Metrics on a port of their own per server: tests run servers side by side.
             .args(["--metrics-addr", "127.0.0.1:0"])
             .arg("--bound-addr-file")

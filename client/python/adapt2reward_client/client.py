@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
@@ -16,6 +17,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from adapt2reward_client._proto.adapt2reward.v1 import reward_pb2, reward_pb2_grpc
 from adapt2reward_client.sampling import FrameSampling, sample_frames
+
+_log = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
@@ -260,6 +263,37 @@ def _plan_batches(
     return batches
 
 
+@dataclass(frozen=True)
+class RetryPolicy:
+    """Retries of idempotent calls (``GetModelInfo``, ``ScoreTrajectories``, health checks) while
+    the server cannot be reached (``UNAVAILABLE``: restarting, not yet listening, connection
+    lost): up to ``attempts`` tries in all, sleeping ``initial_backoff`` seconds after the first
+    failure and ``multiplier`` times longer after each next one, at most ``max_backoff``.
+    ``RetryPolicy(attempts=1)`` turns retries off. Other errors are never retried: bad input
+    stays bad, and a full server (``RESOURCE_EXHAUSTED``) is the caller's to pace."""
+
+    attempts: int = 5
+    initial_backoff: float = 0.2
+    max_backoff: float = 3.0
+    multiplier: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.attempts < 1:
+            raise ValueError(f"attempts must be at least 1, got {self.attempts}")
+        if self.initial_backoff < 0 or self.max_backoff < 0 or self.multiplier < 1:
+            raise ValueError("backoffs must be >= 0 and the multiplier >= 1")
+
+    def delays(self) -> Iterator[float]:
+        """The sleeps between attempts (``attempts - 1`` of them)."""
+        delay = self.initial_backoff
+        for _ in range(self.attempts - 1):
+            yield min(delay, self.max_backoff)
+            delay *= self.multiplier
+
+
+_T = TypeVar("_T")
+
+
 class RewardClient:
     """Client of an adapt2reward server.
 
@@ -269,6 +303,8 @@ class RewardClient:
         max_message_bytes: the channel's send/receive limit (default 256 MiB). Batches are also
             split to stay under it.
         credentials: channel credentials for TLS; an insecure channel where ``None``.
+        retry: how idempotent calls are retried while the server is unreachable
+            (:class:`RetryPolicy`; default 5 attempts, 0.2 s backoff doubling to 3 s).
 
     The client is thread-safe (gRPC channels are); use it as a context manager or call
     :meth:`close`.
@@ -281,7 +317,9 @@ class RewardClient:
         max_message_bytes: int | None = None,
         *,
         credentials: grpc.ChannelCredentials | None = None,
+        retry: RetryPolicy | None = None,
     ) -> None:
+        self.retry = retry if retry is not None else RetryPolicy()
         if max_message_bytes is None:
             max_message_bytes = DEFAULT_MAX_MESSAGE_BYTES
         if max_message_bytes <= 0:
@@ -324,16 +362,26 @@ class RewardClient:
     def __repr__(self) -> str:
         return f"RewardClient(address={self.address!r}, timeout={self.timeout!r})"
 
+    def _call(self, what: str, call: Callable[[], _T]) -> _T:
+        """Runs an idempotent call, retried on UNAVAILABLE by ``self.retry``."""
+        delays = self.retry.delays()
+        while True:
+            try:
+                return call()
+            except grpc.RpcError as err:
+                error = RewardServiceError.from_rpc_error(err)
+                delay = next(delays, None)
+                if error.status_code != grpc.StatusCode.UNAVAILABLE or delay is None:
+                    raise error from err
+                _log.info("%s: %s; retrying in %.2f s", what, error, delay)
+                time.sleep(delay)
+
     # -- health and model info -------------------------------------------------------------
 
     def health(self, service: str = "") -> str:
         """The server's health status name: ``"SERVING"``, ``"NOT_SERVING"``, ..."""
-        try:
-            resp = self._health.Check(
-                health_pb2.HealthCheckRequest(service=service), timeout=self.timeout
-            )
-        except grpc.RpcError as err:
-            raise RewardServiceError.from_rpc_error(err) from err
+        request = health_pb2.HealthCheckRequest(service=service)
+        resp = self._call("health", lambda: self._health.Check(request, timeout=self.timeout))
         return str(health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status))
 
     def wait_for_health(self, timeout: float = 60.0, service: str = "") -> None:
@@ -374,12 +422,12 @@ class RewardClient:
         """The model and the server's limits, fetched once and cached (``refresh`` refetches)."""
         with self._info_lock:
             if self._info is None or refresh:
-                try:
-                    msg = self._stub.GetModelInfo(
+                msg = self._call(
+                    "GetModelInfo",
+                    lambda: self._stub.GetModelInfo(
                         reward_pb2.GetModelInfoRequest(), timeout=self.timeout
-                    )
-                except grpc.RpcError as err:
-                    raise RewardServiceError.from_rpc_error(err) from err
+                    ),
+                )
                 self._info = ModelInfo.from_proto(msg)
             return self._info
 
@@ -430,10 +478,10 @@ class RewardClient:
             request = reward_pb2.ScoreRequest(
                 instruction=instruction, trajectories=[prepared[i].to_proto() for i in batch]
             )
-            try:
-                resp = self._stub.ScoreTrajectories(request, timeout=self.timeout)
-            except grpc.RpcError as err:
-                raise RewardServiceError.from_rpc_error(err) from err
+            resp = self._call(
+                "ScoreTrajectories",
+                lambda request=request: self._stub.ScoreTrajectories(request, timeout=self.timeout),
+            )
             scores.extend(_scores_of(resp, len(batch)))
             model_id = model_id or resp.metadata.model_id
             queue_us += int(resp.metadata.queue_time_us)

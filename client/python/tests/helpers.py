@@ -73,8 +73,11 @@ class ServerProcess:
     log: Path
 
 
-def start_server(model_dir: Path, workdir: Path, extra_args: Sequence[str] = ()) -> ServerProcess:
-    """Start ``a2r-server`` on an ephemeral port and wait until it is SERVING."""
+def start_server(
+    model_dir: Path, workdir: Path, extra_args: Sequence[str] = (), address: str = "127.0.0.1:0"
+) -> ServerProcess:
+    """Start ``a2r-server`` on ``address`` (default: an ephemeral port) and wait until it is
+    SERVING."""
     server = find_binary("a2r-server")
     workdir.mkdir(parents=True, exist_ok=True)
     addr_file = workdir / "bound-addr"
@@ -82,7 +85,7 @@ def start_server(model_dir: Path, workdir: Path, extra_args: Sequence[str] = ())
     cmd = [
         str(server),
         "--addr",
-        "127.0.0.1:0",
+        address,
         "--bound-addr-file",
         str(addr_file),
         "--model-dir",
