@@ -11,6 +11,9 @@ services:
     environment:
       A2R_LOG_FORMAT: json
       A2R_SHUTDOWN_GRACE_SECONDS: "30"
+      # Access control: mount a tokens file (one token per line) and name it; the eval job then
+      # needs A2R_TOKEN. Health stays open for the health check.
+      # A2R_AUTH_TOKENS_FILE: /run/secrets/a2r-tokens
     ports:
       - "127.0.0.1:${A2R_PORT:-50051}:50051"
       - "127.0.0.1:${A2R_METRICS_PORT:-9464}:9464"

@@ -69,6 +69,11 @@ spec:
           envFrom:
             - configMapRef:
                 name: a2r-server
+          # Access control: create a Secret `a2r-auth` with a key `tokens` (one bearer token per
+          # line), mount it (a volume `auth` from secretName a2r-auth at /etc/a2r/auth) and set
+          #   - name: A2R_AUTH_TOKENS_FILE
+          #     value: /etc/a2r/auth/tokens
+          # The gRPC probes need no token: health stays open unless A2R_AUTH_PROTECT_HEALTH.
           ports:
             - name: grpc
               containerPort: 50051

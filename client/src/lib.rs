@@ -62,6 +62,8 @@ pub struct RewardClient {
     pub sample_client_side: bool,
     /// How idempotent calls are retried while the server is unreachable.
     pub retry: RetryPolicy,
+    /// `authorization: Bearer …` sent with every call, for servers with access control.
+    token: Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>,
 }
 
 fn uri(addr: &str) -> String {
@@ -167,7 +169,31 @@ impl RewardClient {
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             sample_client_side: true,
             retry: RetryPolicy::default(),
+            token: None,
         }
+    }
+
+    /// Sends `token` as a bearer token with every call (servers started with
+    /// `--auth-tokens-file` / `A2R_AUTH_TOKENS`).
+    pub fn with_token(mut self, token: &str) -> Result<Self, ClientError> {
+        let value =
+            format!("Bearer {}", token.trim())
+                .parse()
+                .map_err(|_| ClientError::Connect {
+                    addr: self.addr.clone(),
+                    message: "the token is not valid header text".into(),
+                })?;
+        self.token = Some(value);
+        Ok(self)
+    }
+
+    /// `msg` as a request carrying this client's token, if it has one.
+    pub fn request<T>(&self, msg: T) -> tonic::Request<T> {
+        let mut req = tonic::Request::new(msg);
+        if let Some(t) = &self.token {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        req
     }
 
     /// Connects lazily (the first call connects), so it works while the server starts.
@@ -201,9 +227,9 @@ impl RewardClient {
     async fn health_once(&self) -> Result<ServingStatus, tonic::Status> {
         let mut h = HealthClient::new(self.channel.clone());
         let r = h
-            .check(HealthCheckRequest {
+            .check(self.request(HealthCheckRequest {
                 service: String::new(),
-            })
+            }))
             .await?;
         Ok(ServingStatus::try_from(r.into_inner().status).unwrap_or(ServingStatus::Unknown))
     }
@@ -236,8 +262,8 @@ impl RewardClient {
         let i = self
             .retry
             .run(|| {
-                let mut raw = raw.clone();
-                async move { raw.get_model_info(GetModelInfoRequest {}).await }
+                let (mut raw, req) = (raw.clone(), self.request(GetModelInfoRequest {}));
+                async move { raw.get_model_info(req).await }
             })
             .await?
             .into_inner();
@@ -293,7 +319,7 @@ impl RewardClient {
             let r: ScoreResponse = self
                 .retry
                 .run(|| {
-                    let (mut raw, req) = (raw.clone(), req.clone());
+                    let (mut raw, req) = (raw.clone(), self.request(req.clone()));
                     async move { raw.score_trajectories(req).await }
                 })
                 .await?

@@ -20,6 +20,9 @@ struct Cli {
     /// backoff; 1 turns retries off. `health` always answers at once (see --wait).
     #[arg(long, env = "A2R_RETRIES", default_value_t = 5, global = true)]
     retries: u32,
+    /// Bearer token for a server with access control.
+    #[arg(long, env = "A2R_TOKEN", hide_env_values = true, global = true)]
+    token: Option<String>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -83,6 +86,9 @@ fn info_json(i: &a2r_client::proto::ModelInfo) -> serde_json::Value {
 async fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let mut client = RewardClient::connect_lazy(&cli.addr)?;
+    if let Some(t) = &cli.token {
+        client = client.with_token(t)?;
+    }
     client.retry.attempts = cli.retries.max(1);
     match cli.cmd {
         Cmd::Health { wait } => {

@@ -93,6 +93,17 @@ pub struct ServerArgs {
     /// Address of the Prometheus `/metrics` endpoint (HTTP), or `off`.
     #[arg(long, env = "A2R_METRICS_ADDR", default_value = "0.0.0.0:9464", value_parser = parse_metrics_addr)]
     pub metrics_addr: MetricsAddr,
+    /// Bearer tokens accepted for the reward RPCs, one per line (blank lines and `#` comments
+    /// skipped); without tokens (this and --auth-tokens unset) the server is open.
+    #[arg(long, env = "A2R_AUTH_TOKENS_FILE")]
+    pub auth_tokens_file: Option<PathBuf>,
+    /// Bearer tokens, comma-separated (prefer the environment variable or the file: a command
+    /// line is visible to other users of the machine).
+    #[arg(long, env = "A2R_AUTH_TOKENS", hide_env_values = true)]
+    pub auth_tokens: Option<String>,
+    /// Require a token for health and reflection too (default: they stay open for probes).
+    #[arg(long, env = "A2R_AUTH_PROTECT_HEALTH")]
+    pub auth_protect_health: bool,
     /// Log format.
     #[arg(long, env = "A2R_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,

@@ -3,6 +3,7 @@
 //! in-process tests start exactly the same server. It listens at once with health
 //! NOT_SERVING, loads and warms the model on inference threads, then reports SERVING; when
 //! `shutdown` completes it reports NOT_SERVING, drains in-flight calls and returns.
+mod auth;
 mod budget;
 pub mod config;
 mod decode_errors;
@@ -96,6 +97,24 @@ where
     let search = vec![args.backbones.clone().unwrap_or_else(paths::backbones_dir)];
     let transport = |e: &dyn std::fmt::Display| ServeError::Transport(e.to_string());
 
+    let tokens = auth::Tokens::load(
+        args.auth_tokens_file.as_deref(),
+        args.auth_tokens.as_deref(),
+    )
+    .map_err(|e| ServeError::StartUp(e.to_string()))?;
+    if tokens.enabled() {
+        tracing::info!(
+            protect_health = args.auth_protect_health,
+            "reward RPCs require a bearer token"
+        );
+    }
+    // Health and reflection get the same check only when asked to (probes cannot send tokens).
+    let open_tokens = if args.auth_protect_health {
+        tokens.clone()
+    } else {
+        auth::Tokens::default()
+    };
+    let guard = move |t: auth::Tokens| move |req| t.check(req);
     let (reporter, health) = tonic_health::server::health_reporter();
     set_health(&reporter, ServingStatus::NotServing).await;
     let reflection_v1 = info::reflection_builder()
@@ -135,13 +154,20 @@ where
     tracing::info!(addr = %local, model_dir = %model_dir.display(), "listening; loading model");
 
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    use tonic::service::interceptor::InterceptedService;
     let server = tonic::transport::Server::builder()
         .layer(decode_errors::layer())
         .layer(budget::layer(budget.clone()))
-        .add_service(health)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(svc)
+        .add_service(InterceptedService::new(health, guard(open_tokens.clone())))
+        .add_service(InterceptedService::new(
+            reflection_v1,
+            guard(open_tokens.clone()),
+        ))
+        .add_service(InterceptedService::new(
+            reflection_v1alpha,
+            guard(open_tokens),
+        ))
+        .add_service(InterceptedService::new(svc, guard(tokens)))
         .serve_with_incoming_shutdown(
             tokio_stream::wrappers::TcpListenerStream::new(listener),
             async {

@@ -117,8 +117,23 @@ impl InProcess {
         Self::start_with(with_metrics, &[]).await
     }
 
+    /// As `start_with` for a server whose health needs a token: waits for SERVING with the
+    /// first `--auth-tokens` value.
+    async fn start_protected(extra: &[&str]) -> InProcess {
+        let token = extra
+            .iter()
+            .position(|a| *a == "--auth-tokens")
+            .and_then(|i| extra.get(i + 1))
+            .expect("--auth-tokens given");
+        Self::launch(false, extra, Some(token)).await
+    }
+
     /// As `start`, with more server flags.
     async fn start_with(with_metrics: bool, extra: &[&str]) -> InProcess {
+        Self::launch(with_metrics, extra, None).await
+    }
+
+    async fn launch(with_metrics: bool, extra: &[&str], token: Option<&str>) -> InProcess {
         let tmp = tempfile::tempdir().expect("tmp");
         let model = tiny(tmp.path());
         let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
@@ -139,11 +154,17 @@ impl InProcess {
             a.metrics_addr = a2r_server::config::MetricsAddr(None);
             (tokio::spawn(a2r_server::run(listener, shutdown, a)), None)
         };
-        let client = RewardClient::connect_lazy(&addr).expect("client");
+        let mut client = RewardClient::connect_lazy(&addr).expect("client");
+        if let Some(t) = token {
+            client = client.with_token(t).expect("token");
+        }
         client
             .wait_for_health(Duration::from_secs(60))
             .await
             .expect("SERVING");
+        if token.is_some() {
+            client = RewardClient::connect_lazy(&addr).expect("anonymous client");
+        }
         InProcess {
             addr,
             metrics_addr,
@@ -456,4 +477,78 @@ async fn the_memory_budget_bounds_what_calls_hold_and_refuses_the_rest() {
     );
     still_scores(&c).await;
     server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bearer_tokens_guard_the_reward_rpcs_and_leave_probes_open() {
+    let server = InProcess::start_with(false, &["--auth-tokens", "s3cret-one, s3cret-two"]).await;
+    // start_with waited for SERVING without a token: health stays open.
+    let anonymous = server.client.clone();
+    let mut c = anonymous.clone();
+    let err = c.info().await.expect_err("no token");
+    match err {
+        a2r_client::ClientError::Status(s) => {
+            assert_eq!(s.code(), Code::Unauthenticated, "{s:?}");
+            assert!(s.message().contains("Bearer"), "{}", s.message());
+        }
+        other => panic!("expected UNAUTHENTICATED, got {other:?}"),
+    }
+    let mut wrong = anonymous.clone().with_token("s3cret-on").expect("token");
+    let err = wrong
+        .score("closing drawer", &[video(4)])
+        .await
+        .expect_err("wrong");
+    assert!(err.to_string().contains("not accepted"), "{err}");
+    for t in ["s3cret-one", "s3cret-two"] {
+        let mut ok = anonymous.clone().with_token(t).expect("token");
+        assert_eq!(
+            ok.score("closing drawer", &[video(4)])
+                .await
+                .expect(t)
+                .len(),
+            1
+        );
+    }
+    server.shutdown().await;
+
+    // Health and reflection too, when asked.
+    let guarded =
+        InProcess::start_protected(&["--auth-tokens", "s3cret-one", "--auth-protect-health"]).await;
+    match guarded.client.health().await {
+        Err(a2r_client::ClientError::Status(s)) => {
+            assert_eq!(s.code(), Code::Unauthenticated, "{s:?}")
+        }
+        other => panic!("health should need a token now, got {other:?}"),
+    }
+    let ok = guarded
+        .client
+        .clone()
+        .with_token("s3cret-one")
+        .expect("token");
+    assert_eq!(
+        ok.health().await.expect("health"),
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+    guarded.shutdown().await;
+
+    // A tokens file that cannot protect the server stops it from starting.
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny(tmp.path());
+    let empty = tmp.path().join("tokens");
+    std::fs::write(&empty, "# none yet\n").expect("write");
+    let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+    let empty = empty.to_str().expect("utf-8").to_string();
+    let res = a2r_server::run(
+        listener,
+        std::future::pending::<()>(),
+        args(
+            &model,
+            &["--auth-tokens-file", &empty, "--metrics-addr", "off"],
+        ),
+    )
+    .await;
+    match res {
+        Err(ServeError::StartUp(msg)) => assert!(msg.contains("holds no token"), "{msg}"),
+        other => panic!("expected a start-up error, got {other:?}"),
+    }
 }

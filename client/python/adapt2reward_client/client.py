@@ -305,6 +305,8 @@ class RewardClient:
         credentials: channel credentials for TLS; an insecure channel where ``None``.
         retry: how idempotent calls are retried while the server is unreachable
             (:class:`RetryPolicy`; default 5 attempts, 0.2 s backoff doubling to 3 s).
+        token: a bearer token sent with every call, for servers with access control
+            (``--auth-tokens-file`` / ``A2R_AUTH_TOKENS``).
 
     The client is thread-safe (gRPC channels are); use it as a context manager or call
     :meth:`close`.
@@ -318,8 +320,13 @@ class RewardClient:
         *,
         credentials: grpc.ChannelCredentials | None = None,
         retry: RetryPolicy | None = None,
+        token: str | None = None,
     ) -> None:
         self.retry = retry if retry is not None else RetryPolicy()
+        # `authorization: Bearer …` with every call, for servers with access control.
+        self._metadata: tuple[tuple[str, str], ...] = (
+            (("authorization", f"Bearer {token.strip()}"),) if token else ()
+        )
         if max_message_bytes is None:
             max_message_bytes = DEFAULT_MAX_MESSAGE_BYTES
         if max_message_bytes <= 0:
@@ -381,7 +388,10 @@ class RewardClient:
     def health(self, service: str = "") -> str:
         """The server's health status name: ``"SERVING"``, ``"NOT_SERVING"``, ..."""
         request = health_pb2.HealthCheckRequest(service=service)
-        resp = self._call("health", lambda: self._health.Check(request, timeout=self.timeout))
+        resp = self._call(
+            "health",
+            lambda: self._health.Check(request, timeout=self.timeout, metadata=self._metadata),
+        )
         return str(health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status))
 
     def wait_for_health(self, timeout: float = 60.0, service: str = "") -> None:
@@ -406,7 +416,12 @@ class RewardClient:
                     f"server at {self.address} not SERVING within {timeout} s (last: {last})"
                 )
             try:
-                resp = self._health.Check(request, timeout=min(remaining, 5.0), wait_for_ready=True)
+                resp = self._health.Check(
+                    request,
+                    timeout=min(remaining, 5.0),
+                    wait_for_ready=True,
+                    metadata=self._metadata,
+                )
                 status = str(health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status))
                 if status == "SERVING":
                     return
@@ -425,7 +440,9 @@ class RewardClient:
                 msg = self._call(
                     "GetModelInfo",
                     lambda: self._stub.GetModelInfo(
-                        reward_pb2.GetModelInfoRequest(), timeout=self.timeout
+                        reward_pb2.GetModelInfoRequest(),
+                        timeout=self.timeout,
+                        metadata=self._metadata,
                     ),
                 )
                 self._info = ModelInfo.from_proto(msg)
@@ -480,7 +497,9 @@ class RewardClient:
             )
             resp = self._call(
                 "ScoreTrajectories",
-                lambda request=request: self._stub.ScoreTrajectories(request, timeout=self.timeout),
+                lambda request=request: self._stub.ScoreTrajectories(
+                    request, timeout=self.timeout, metadata=self._metadata
+                ),
             )
             scores.extend(_scores_of(resp, len(batch)))
             model_id = model_id or resp.metadata.model_id
@@ -550,7 +569,7 @@ class RewardClient:
             finally:
                 plan.put(None)
 
-        call = self._stub.StreamScores(requests(), timeout=timeout)
+        call = self._stub.StreamScores(requests(), timeout=timeout, metadata=self._metadata)
         try:
             while True:
                 try:
