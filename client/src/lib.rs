@@ -201,6 +201,39 @@ impl RewardClient {
         Ok(Self::with_channel(addr, endpoint(addr)?.connect_lazy()))
     }
 
+    /// Connects lazily over TLS: `ca_pem` is the CA that signed the server's certificate,
+    /// `domain` the name the certificate is for (default: the host of `addr`), `identity` a
+    /// client certificate and key (PEM) for servers that require mutual TLS.
+    pub fn connect_lazy_tls(
+        addr: &str,
+        ca_pem: &[u8],
+        domain: Option<&str>,
+        identity: Option<(&[u8], &[u8])>,
+    ) -> Result<Self, ClientError> {
+        use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+        let https = if addr.contains("://") {
+            addr.replacen("http://", "https://", 1)
+        } else {
+            format!("https://{addr}")
+        };
+        let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca_pem));
+        if let Some(d) = domain {
+            tls = tls.domain_name(d);
+        }
+        if let Some((cert, key)) = identity {
+            tls = tls.identity(Identity::from_pem(cert, key));
+        }
+        let err = |e: tonic::transport::Error| ClientError::Connect {
+            addr: addr.into(),
+            message: format!("TLS: {e}"),
+        };
+        let channel = endpoint(&https)?
+            .tls_config(tls)
+            .map_err(err)?
+            .connect_lazy();
+        Ok(Self::with_channel(addr, channel))
+    }
+
     /// Connects now.
     pub async fn connect(addr: &str) -> Result<Self, ClientError> {
         let channel = endpoint(addr)?

@@ -23,6 +23,27 @@ struct Cli {
     /// Bearer token for a server with access control.
     #[arg(long, env = "A2R_TOKEN", hide_env_values = true, global = true)]
     token: Option<String>,
+    /// TLS: the CA certificate (PEM) that signed the server's certificate; connects over TLS.
+    #[arg(long, env = "A2R_TLS_CA", global = true)]
+    tls_ca: Option<std::path::PathBuf>,
+    /// TLS: the name the server's certificate is for [default: the host of --addr].
+    #[arg(long, env = "A2R_TLS_DOMAIN", global = true)]
+    tls_domain: Option<String>,
+    /// Mutual TLS: this client's certificate and key (PEM).
+    #[arg(
+        long,
+        env = "A2R_TLS_CLIENT_CERT",
+        global = true,
+        requires = "tls_client_key"
+    )]
+    tls_client_cert: Option<std::path::PathBuf>,
+    #[arg(
+        long,
+        env = "A2R_TLS_CLIENT_KEY",
+        global = true,
+        requires = "tls_client_cert"
+    )]
+    tls_client_key: Option<std::path::PathBuf>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -85,7 +106,24 @@ fn info_json(i: &a2r_client::proto::ModelInfo) -> serde_json::Value {
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    let mut client = RewardClient::connect_lazy(&cli.addr)?;
+    let mut client = match &cli.tls_ca {
+        Some(ca) => {
+            let read = |p: &std::path::Path| {
+                std::fs::read(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+            };
+            let identity = match (&cli.tls_client_cert, &cli.tls_client_key) {
+                (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+                _ => None,
+            };
+            RewardClient::connect_lazy_tls(
+                &cli.addr,
+                &read(ca)?,
+                cli.tls_domain.as_deref(),
+                identity.as_ref().map(|(c, k)| (c.as_slice(), k.as_slice())),
+            )?
+        }
+        None => RewardClient::connect_lazy(&cli.addr)?,
+    };
     if let Some(t) = &cli.token {
         client = client.with_token(t)?;
     }

@@ -104,6 +104,15 @@ pub struct ServerArgs {
     /// Require a token for health and reflection too (default: they stay open for probes).
     #[arg(long, env = "A2R_AUTH_PROTECT_HEALTH")]
     pub auth_protect_health: bool,
+    /// TLS: the server's certificate chain (PEM); with --tls-key, the server speaks only TLS.
+    #[arg(long, env = "A2R_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// TLS: the server's private key (PEM).
+    #[arg(long, env = "A2R_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS: only clients with a certificate signed by this CA (PEM) may connect.
+    #[arg(long, env = "A2R_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
     /// Log format.
     #[arg(long, env = "A2R_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,

@@ -42,6 +42,27 @@ pub enum ServeError {
     Transport(String),
 }
 
+/// The TLS settings of `args` (None: plain HTTP/2), reading the PEM files.
+fn tls_config(args: &ServerArgs) -> Result<Option<tonic::transport::ServerTlsConfig>, ServeError> {
+    use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+    let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) else {
+        return Ok(None);
+    };
+    let read = |p: &std::path::Path| {
+        std::fs::read(p).map_err(|e| ServeError::StartUp(format!("TLS file {}: {e}", p.display())))
+    };
+    let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?));
+    if let Some(ca) = &args.tls_client_ca {
+        tls = tls.client_ca_root(Certificate::from_pem(read(ca)?));
+    }
+    tracing::info!(
+        mutual = args.tls_client_ca.is_some(),
+        "TLS with the certificate {}",
+        cert.display()
+    );
+    Ok(Some(tls))
+}
+
 /// Sets the health of the whole server ("") and of the reward service together.
 async fn set_health(reporter: &tonic_health::server::HealthReporter, status: ServingStatus) {
     reporter.set_service_status("", status).await;
@@ -155,7 +176,13 @@ where
 
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     use tonic::service::interceptor::InterceptedService;
-    let server = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls_config(&args)? {
+        builder = builder
+            .tls_config(tls)
+            .map_err(|e| ServeError::StartUp(format!("TLS: {e}")))?;
+    }
+    let server = builder
         .layer(decode_errors::layer())
         .layer(budget::layer(budget.clone()))
         .add_service(InterceptedService::new(health, guard(open_tokens.clone())))

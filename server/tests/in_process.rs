@@ -99,6 +99,9 @@ fn video(frames: usize) -> Video {
     packed(frames, 1)
 }
 
+/// A client certificate and its key (PEM).
+type Pem<'a> = (&'a [u8], &'a [u8]);
+
 /// A server running in this process on loopback, with its tiny model.
 struct InProcess {
     addr: String,
@@ -125,15 +128,25 @@ impl InProcess {
             .position(|a| *a == "--auth-tokens")
             .and_then(|i| extra.get(i + 1))
             .expect("--auth-tokens given");
-        Self::launch(false, extra, Some(token)).await
+        Self::launch(false, extra, Some(token), None).await
     }
 
     /// As `start`, with more server flags.
     async fn start_with(with_metrics: bool, extra: &[&str]) -> InProcess {
-        Self::launch(with_metrics, extra, None).await
+        Self::launch(with_metrics, extra, None, None).await
     }
 
-    async fn launch(with_metrics: bool, extra: &[&str], token: Option<&str>) -> InProcess {
+    /// A server with TLS flags, and a client that trusts `ca` (and shows `identity`).
+    async fn start_tls(extra: &[&str], ca: &[u8], identity: Option<Pem<'_>>) -> InProcess {
+        Self::launch(false, extra, None, Some((ca, identity))).await
+    }
+
+    async fn launch(
+        with_metrics: bool,
+        extra: &[&str],
+        token: Option<&str>,
+        tls: Option<(&[u8], Option<Pem<'_>>)>,
+    ) -> InProcess {
         let tmp = tempfile::tempdir().expect("tmp");
         let model = tiny(tmp.path());
         let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
@@ -154,7 +167,13 @@ impl InProcess {
             a.metrics_addr = a2r_server::config::MetricsAddr(None);
             (tokio::spawn(a2r_server::run(listener, shutdown, a)), None)
         };
-        let mut client = RewardClient::connect_lazy(&addr).expect("client");
+        let mut client = match tls {
+            Some((ca, identity)) => {
+                RewardClient::connect_lazy_tls(&addr, ca, Some("localhost"), identity)
+                    .expect("TLS client")
+            }
+            None => RewardClient::connect_lazy(&addr).expect("client"),
+        };
         if let Some(t) = token {
             client = client.with_token(t).expect("token");
         }
@@ -551,4 +570,113 @@ async fn bearer_tokens_guard_the_reward_rpcs_and_leave_probes_open() {
         Err(ServeError::StartUp(msg)) => assert!(msg.contains("holds no token"), "{msg}"),
         other => panic!("expected a start-up error, got {other:?}"),
     }
+}
+
+/// A test CA and, signed by it, a server certificate for localhost/127.0.0.1 and a client
+/// certificate, made with the openssl command line: (ca.pem, server.pem, server.key,
+/// client.pem, client.key) in `dir`.
+fn make_certs(dir: &Path) {
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .expect("run openssl");
+        assert!(
+            out.status.success(),
+            "openssl {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let ec = [
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+    ];
+    run(&[
+        &["req", "-x509"][..],
+        &ec,
+        &[
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+            "-subj",
+            "/CN=a2r test CA",
+            "-days",
+            "2",
+        ],
+    ]
+    .concat());
+    for (name, ext) in [
+        ("server", "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n"),
+        ("client", "basicConstraints=CA:FALSE\nextendedKeyUsage=clientAuth\n"),
+    ] {
+        std::fs::write(dir.join(format!("{name}.ext")), ext).expect("ext");
+        let (key, csr, pem, extf) = (format!("{name}.key"), format!("{name}.csr"), format!("{name}.pem"), format!("{name}.ext"));
+        run(&[&["req"][..], &ec, &["-keyout", &key, "-out", &csr, "-subj", &format!("/CN={name}")]].concat());
+        run(&["x509", "-req", "-in", &csr, "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", &pem, "-days", "2", "-extfile", &extf]);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_and_mutual_tls_with_a_certificate_made_in_the_test() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    make_certs(tmp.path());
+    let p = |f: &str| tmp.path().join(f).to_str().expect("utf-8").to_string();
+    let read = |f: &str| std::fs::read(tmp.path().join(f)).expect("pem");
+    let (cert, key, ca) = (p("server.pem"), p("server.key"), p("ca.pem"));
+
+    // TLS: a client that trusts the CA scores; a plaintext client gets nowhere.
+    let server = InProcess::start_tls(
+        &["--tls-cert", &cert, "--tls-key", &key],
+        &read("ca.pem"),
+        None,
+    )
+    .await;
+    let mut tls = server.client.clone();
+    assert_eq!(
+        tls.score("closing drawer", &[video(4)])
+            .await
+            .expect("score over TLS")
+            .len(),
+        1
+    );
+    let mut plain = RewardClient::connect_lazy(&server.addr).expect("client");
+    plain.retry = a2r_client::RetryPolicy::none();
+    assert!(plain.info().await.is_err(), "a plaintext call was answered");
+    server.shutdown().await;
+
+    // Mutual TLS: only a client with a certificate from the CA gets in.
+    let flags = [
+        "--tls-cert",
+        &cert,
+        "--tls-key",
+        &key,
+        "--tls-client-ca",
+        &ca,
+    ];
+    let (client_pem, client_key) = (read("client.pem"), read("client.key"));
+    let server =
+        InProcess::start_tls(&flags, &read("ca.pem"), Some((&client_pem, &client_key))).await;
+    let mut with_cert = server.client.clone();
+    assert_eq!(
+        with_cert
+            .score("closing drawer", &[video(4)])
+            .await
+            .expect("mTLS")
+            .len(),
+        1
+    );
+    let mut without =
+        RewardClient::connect_lazy_tls(&server.addr, &read("ca.pem"), Some("localhost"), None)
+            .expect("client");
+    without.retry = a2r_client::RetryPolicy::none();
+    assert!(
+        without.info().await.is_err(),
+        "a client without a certificate was answered"
+    );
+    server.shutdown().await;
 }

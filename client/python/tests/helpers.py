@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import grpc
 import numpy as np
 import pytest
 
@@ -74,10 +75,15 @@ class ServerProcess:
 
 
 def start_server(
-    model_dir: Path, workdir: Path, extra_args: Sequence[str] = (), address: str = "127.0.0.1:0"
+    model_dir: Path,
+    workdir: Path,
+    extra_args: Sequence[str] = (),
+    address: str = "127.0.0.1:0",
+    health_ca: Path | None = None,
 ) -> ServerProcess:
     """Start ``a2r-server`` on ``address`` (default: an ephemeral port) and wait until it is
-    SERVING."""
+    SERVING (over TLS trusting ``health_ca`` when the server speaks TLS; its address is then
+    ``localhost:PORT``, the name its certificate is for)."""
     server = find_binary("a2r-server")
     workdir.mkdir(parents=True, exist_ok=True)
     addr_file = workdir / "bound-addr"
@@ -119,7 +125,11 @@ def start_server(
                 f"{_tail(log)}",
                 pytrace=False,
             )
-        with RewardClient(address) as client:
+        credentials = None
+        if health_ca is not None:
+            address = "localhost:" + address.rsplit(":", 1)[1]
+            credentials = grpc.ssl_channel_credentials(root_certificates=health_ca.read_bytes())
+        with RewardClient(address, credentials=credentials) as client:
             try:
                 client.wait_for_health(timeout=SERVER_START_TIMEOUT_S)
             except TimeoutError as err:
