@@ -217,6 +217,21 @@ fn raw_frame(w: u32, h: u32, bytes: usize) -> Frame {
     }
 }
 
+fn encoded(bytes: Vec<u8>) -> Frame {
+    Frame {
+        image: Some(frame::Image::Encoded(bytes)),
+    }
+}
+
+/// A `w`x`h` image encoded as `format`.
+fn image_bytes(w: u32, h: u32, format: image::ImageFormat) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 77]));
+    let mut buf = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut buf), format)
+        .expect("encode");
+    buf
+}
+
 #[test]
 fn bad_inputs_get_invalid_argument_and_the_server_stays_up() {
     let tmp = tempfile::tempdir().expect("tmp");
@@ -248,6 +263,21 @@ fn bad_inputs_get_invalid_argument_and_the_server_stays_up() {
             trajectories,
             request_id: String::new(),
         };
+        let one = |f: Frame| Trajectory {
+            frames: vec![f],
+            packed: None,
+        };
+        let packed = |frames: u32, height: u32, width: u32, bytes: usize| Trajectory {
+            frames: vec![],
+            packed: Some(PackedFrames {
+                frames,
+                height,
+                width,
+                rgb8: vec![3; bytes],
+            }),
+        };
+        let png = image_bytes(40, 30, image::ImageFormat::Png);
+        let jpeg = image_bytes(160, 120, image::ImageFormat::Jpeg);
         let cases: Vec<(&str, ScoreRequest, Code, &str)> = vec![
             (
                 "empty instruction",
@@ -397,6 +427,148 @@ fn bad_inputs_get_invalid_argument_and_the_server_stays_up() {
                 "has both `frames` and `packed`",
             ),
             (
+                "zero-width raw frame",
+                req("closing drawer", vec![one(raw_frame(0, 10, 0))]),
+                Code::InvalidArgument,
+                "frame has zero size (0x10)",
+            ),
+            (
+                "zero-height raw frame",
+                req("closing drawer", vec![one(raw_frame(20, 0, 0))]),
+                Code::InvalidArgument,
+                "frame has zero size (20x0)",
+            ),
+            (
+                "raw frame with too many bytes",
+                req("closing drawer", vec![one(raw_frame(20, 10, 601))]),
+                Code::InvalidArgument,
+                "needs 600 bytes of RGB8, got 601",
+            ),
+            (
+                "raw frame far larger than its bytes",
+                req("closing drawer", vec![one(raw_frame(500, 500, 10))]),
+                Code::InvalidArgument,
+                "raw frame of 500x500 needs 750000 bytes of RGB8, got 10",
+            ),
+            (
+                "packed trajectory of zero frames",
+                req("closing drawer", vec![packed(0, 10, 20, 0)]),
+                Code::InvalidArgument,
+                "trajectory 0: has no frames",
+            ),
+            (
+                "packed frames over the side limit",
+                req("closing drawer", vec![packed(1, 2, 600, 3600)]),
+                Code::InvalidArgument,
+                "packed frames: frame of 600x2 exceeds the limit of 500 pixels per side",
+            ),
+            (
+                "packed buffer too long",
+                req("closing drawer", vec![packed(2, 10, 20, 1300)]),
+                Code::InvalidArgument,
+                "needs 1200 bytes of RGB8, got 1300",
+            ),
+            (
+                "packed zero-width frames",
+                req("closing drawer", vec![packed(2, 10, 0, 0)]),
+                Code::InvalidArgument,
+                "frame has zero size",
+            ),
+            (
+                "empty encoded frame",
+                req("closing drawer", vec![one(encoded(Vec::new()))]),
+                Code::InvalidArgument,
+                "encoded frame is empty",
+            ),
+            (
+                "PNG signature only",
+                req("closing drawer", vec![one(encoded(png[..8].to_vec()))]),
+                Code::InvalidArgument,
+                "trajectory 0, frame 0: undecodable Png image",
+            ),
+            (
+                "PNG cut before its end",
+                req(
+                    "closing drawer",
+                    vec![one(encoded(png[..png.len() - 20].to_vec()))],
+                ),
+                Code::InvalidArgument,
+                "truncated PNG",
+            ),
+            (
+                "JPEG cut in its image data",
+                req(
+                    "closing drawer",
+                    vec![one(encoded(jpeg[..jpeg.len() * 3 / 4].to_vec()))],
+                ),
+                Code::InvalidArgument,
+                "truncated JPEG",
+            ),
+            (
+                "JPEG start marker then junk",
+                req(
+                    "closing drawer",
+                    vec![one(encoded(b"\xff\xd8\xff\xe0 junk".to_vec()))],
+                ),
+                Code::InvalidArgument,
+                "trajectory 0, frame 0:",
+            ),
+            (
+                "a BMP image",
+                req(
+                    "closing drawer",
+                    vec![one(encoded(
+                        b"BM\x46\0\0\0\0\0\0\0\x36\0\0\0(\0\0\0".to_vec(),
+                    ))],
+                ),
+                Code::InvalidArgument,
+                "PNG or JPEG",
+            ),
+            (
+                "PNG over the side limit (from its header)",
+                req(
+                    "closing drawer",
+                    vec![one(encoded(image_bytes(600, 2, image::ImageFormat::Png)))],
+                ),
+                Code::InvalidArgument,
+                "frame of 600x2 exceeds the limit of 500 pixels per side",
+            ),
+            (
+                "bad frame in the second trajectory",
+                req(
+                    "closing drawer",
+                    vec![good.clone(), one(raw_frame(20, 10, 5))],
+                ),
+                Code::InvalidArgument,
+                "trajectory 1, frame 0:",
+            ),
+            (
+                "bad frame the model would not sample",
+                req(
+                    "closing drawer",
+                    vec![Trajectory {
+                        frames: (0..9)
+                            .map(|i| {
+                                if i == 7 {
+                                    raw_frame(20, 10, 1)
+                                } else {
+                                    raw_frame(20, 10, 600)
+                                }
+                            })
+                            .collect(),
+                        packed: None,
+                    }],
+                ),
+                Code::InvalidArgument,
+                "trajectory 0, frame 7:",
+            ),
+            (
+                "instruction of tabs and newlines",
+                req("\t\n ", vec![good.clone()]),
+                Code::InvalidArgument,
+                "instruction is empty",
+            ),
+            (
                 "oversized message",
                 req(
                     "closing drawer",
@@ -409,6 +581,7 @@ fn bad_inputs_get_invalid_argument_and_the_server_stays_up() {
                 "message",
             ),
         ];
+        assert!(cases.len() >= 30, "{} cases", cases.len());
         for (name, request, code, needle) in cases {
             let err = raw.score_trajectories(request).await.expect_err(name);
             assert_eq!(err.code(), code, "{name}: {err:?}");
