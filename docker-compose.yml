@@ -2,6 +2,7 @@
 # rollouts through the server over the compose network, and (profile `metrics`) Prometheus
 # scraping the server. Build the images first (docker/build.sh), or run it all with one command:
 #   docker/stack.sh                      # build, run the job to a results table, tear down
+#   docker-compose up --exit-code-from eval   # the same with the images built: exits with the job's status
 # Sizes are variables (small defaults that finish in minutes): TASKS (close_drawer … or all),
 # VARIANTS, SEEDS, TRIALS, CANDIDATES; RESULTS_DIR is where the tables and plots land.
 version: "2.4"

@@ -856,3 +856,49 @@ fn the_rust_client_retries_through_a_server_killed_and_restarted() {
         drop(second);
     });
 }
+
+#[test]
+fn sigterm_under_load_finishes_in_flight_calls_and_refuses_new_ones() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 13);
+    // A long batching window keeps the calls below in flight when SIGTERM arrives.
+    let mut server = ServerProc::start(&model, &["--batch-max-wait-ms", "1500"]);
+    rt().block_on(async {
+        let mut c = serving_client(&server.addr).await;
+        c.retry = a2r_client::RetryPolicy::none();
+        c.info().await.expect("info");
+        let calls: Vec<_> = (0..6u8)
+            .map(|i| {
+                let mut c = c.clone();
+                tokio::spawn(async move {
+                    c.score("closing drawer", &[moving_square(12, 30 * i)])
+                        .await
+                })
+            })
+            .collect();
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        assert!(
+            calls.iter().all(|h| !h.is_finished()),
+            "calls finished before SIGTERM"
+        );
+        server.sigterm();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        // A new caller is refused: the server no longer accepts connections.
+        let mut late = RewardClient::connect_lazy(&server.addr).expect("client");
+        late.retry = a2r_client::RetryPolicy::none();
+        match late.score("closing drawer", &[moving_square(12, 1)]).await {
+            Err(a2r_client::ClientError::Status(s)) => {
+                assert!(a2r_client::is_unreachable(&s), "{s:?}")
+            }
+            other => panic!("a call after SIGTERM was not refused: {other:?}"),
+        }
+        // Every call in flight at SIGTERM is answered.
+        for h in calls {
+            let scores = h.await.expect("task").expect("in-flight call answered");
+            assert_eq!(scores.len(), 1);
+        }
+    });
+    let st = server.wait_exit(Duration::from_secs(30));
+    assert!(st.success(), "exit status {st}:\n{}", server.log_text());
+    assert!(server.log_text().contains("drained"));
+}
