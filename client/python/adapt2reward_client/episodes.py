@@ -1,6 +1,6 @@
 """Robot episodes on disk: reader and writer of the format of ``adapt2reward::data::episodes``.
 
-The Rust engine (``src/data/episodes.rs``) reads and writes the same format; ``docs/datasets.md``
+The Rust engine (``src/data/episodes/``) reads and writes the same format; ``docs/datasets.md``
 is the reference. A dataset is a directory::
 
     DIR/episodes.jsonl     one JSON object per line, one line per episode
