@@ -1,0 +1,202 @@
+//! Building a run: the base model and its trainable parts, the datasets and the split, the
+//! text features, the optimiser and its parameter groups.
+use super::*;
+
+impl Run {
+    pub(super) fn new(cfg: TrainConfig) -> Result<Self> {
+        let device = Device::Cpu;
+        let base = Manifest::read(&cfg.base_model)?;
+        let mcfg: ModelConfig = base.config.clone();
+        let robot = EpisodeDataset::open(&cfg.robot_data)?;
+        let human = match &cfg.human_data {
+            Some(h) => Some(Ssv2Dataset::open(&h.root, &h.labels, h.text)?),
+            None => None,
+        };
+        let mut videos = Vec::new();
+        let selected = robot
+            .records()
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| cfg.robot_split.matches(r) && (cfg.failure_data || r.success));
+        for (idx, r) in selected {
+            videos.push(Video {
+                key: format!("robot/{}", r.id),
+                task: normalize(&r.instruction),
+                success: r.success,
+                human: false,
+                source: VideoSource::Robot(idx),
+            });
+        }
+        if let Some(h) = &human {
+            for v in h.videos() {
+                videos.push(Video {
+                    key: format!("human/{}", v.id),
+                    task: normalize(&v.text),
+                    success: true,
+                    human: true,
+                    source: VideoSource::Human(v.id.clone()),
+                });
+            }
+        }
+        // Pools for the robot tasks that have failures; labels for every task text.
+        let mut tasks: Vec<String> = videos
+            .iter()
+            .filter(|v| cfg.failure_prompts && !v.human && !v.success)
+            .map(|v| v.task.clone())
+            .collect();
+        tasks.sort();
+        tasks.dedup();
+        let mut label_texts: Vec<String> = videos.iter().map(|v| v.task.clone()).collect();
+        label_texts.sort();
+        label_texts.dedup();
+        let labels = label_texts
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (t.clone(), i as u32))
+            .collect();
+
+        let search = cfg.backbones.clone();
+        let path_of = |f: &FileRef| -> Result<PathBuf> {
+            let p = resolve(&cfg.base_model, &search, f)?;
+            verify_sha256(&p, &f.sha256)?;
+            Ok(p)
+        };
+        let frame_path = path_of(&base.files.frame_encoder)?;
+        let text_path = path_of(&base.files.text_encoder)?;
+        let tok_path = path_of(&base.files.tokenizer)?;
+        let n_layers = mcfg.frame_encoder.num_hidden_layers;
+        let train_blocks = cfg.train_frame_blocks.min(n_layers);
+        let (frame_encoder, frame_vars) = if train_blocks == 0 {
+            let f = CheckedWeights::open(&frame_path)?.load(&device, &[], |vb| {
+                FrameEncoder::load(&mcfg.frame_encoder, mcfg.image_height, mcfg.image_width, vb)
+            })?;
+            (f, None)
+        } else {
+            let vm = varmap_from(load_tensors(&frame_path)?)?;
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &device);
+            let f =
+                FrameEncoder::load(&mcfg.frame_encoder, mcfg.image_height, mcfg.image_width, vb)?;
+            (f, Some(vm))
+        };
+        let text_encoder = CheckedWeights::open(&text_path)?.load(&device, IGNORED_KEYS, |vb| {
+            TextEncoder::load(&mcfg.text_encoder, vb)
+        })?;
+        let tokenizer = TextTokenizer::from_file(&tok_path, mcfg.max_text_tokens)?;
+        let adapter_vars = varmap_from(
+            crate::init::seeded_adapter(&mcfg, tasks.len(), cfg.seed)?
+                .into_iter()
+                .collect(),
+        )?;
+        let adapter = Adapter::load(
+            &mcfg,
+            tasks.len(),
+            VarBuilder::from_varmap(&adapter_vars, DType::F32, &device),
+        )?;
+        let mut model = RewardModel::new(
+            mcfg.clone(),
+            frame_encoder,
+            text_encoder,
+            tokenizer,
+            adapter,
+            tasks.clone(),
+            device.clone(),
+        );
+        model.frozen_frame_layers = n_layers - train_blocks;
+
+        // Parameter groups.
+        let mut new_vars = Vec::new();
+        let mut prompt_vars = Vec::new();
+        for (k, v) in vars_of(&adapter_vars)? {
+            if k.starts_with("failure_prompts.") {
+                prompt_vars.push((k, v));
+            } else {
+                new_vars.push((k, v));
+            }
+        }
+        let mut groups = vec![
+            ParamGroup {
+                name: "new".into(),
+                config: GroupConfig {
+                    lr: cfg.lr_new,
+                    weight_decay: cfg.weight_decay,
+                },
+                vars: new_vars,
+            },
+            ParamGroup {
+                name: "prompts".into(),
+                config: GroupConfig {
+                    lr: cfg.lr_prompts,
+                    weight_decay: 0.0,
+                },
+                vars: prompt_vars,
+            },
+        ];
+        if let Some(vm) = &frame_vars {
+            let first = n_layers - train_blocks;
+            let trained: Vec<(String, Var)> = vars_of(vm)?
+                .into_iter()
+                .filter(|(k, _)| {
+                    k.starts_with("layernorm.")
+                        || k.strip_prefix("encoder.layer.")
+                            .and_then(|r| r.split('.').next())
+                            .and_then(|n| n.parse::<usize>().ok())
+                            .is_some_and(|n| n >= first)
+                })
+                .collect();
+            groups.push(ParamGroup {
+                name: "frame_encoder".into(),
+                config: GroupConfig {
+                    lr: cfg.lr_pretrained,
+                    weight_decay: cfg.weight_decay,
+                },
+                vars: trained,
+            });
+        }
+        let opt = AdamW::new(groups, cfg.beta1, cfg.beta2);
+
+        // Pooled (frozen-encoder) sentence features of every task text.
+        let mut pooled_text = HashMap::new();
+        for t in &label_texts {
+            let ids = model.tokenizer.encode(t)?;
+            pooled_text.insert(t.clone(), model.sentence_feature(&ids, None)?.detach());
+        }
+        let cache_root = cfg
+            .cache_dir
+            .clone()
+            .unwrap_or_else(|| cfg.out.join("cache"));
+        let cache_dir = (train_blocks == 0).then(|| {
+            cache_root.join(format!(
+                "frame-tokens-{}-{}x{}{}",
+                &base.files.frame_encoder.sha256[..12],
+                mcfg.image_width,
+                mcfg.image_height,
+                if cfg.temporal_jitter {
+                    String::new()
+                } else {
+                    // `-mid{T}` for segment middles, as before the rule was a setting.
+                    format!("-{}{}", mcfg.sampling.tag(), mcfg.frames)
+                }
+            ))
+        });
+        let input = InputBuilder::new(&mcfg);
+        Ok(Self {
+            cfg,
+            model,
+            base,
+            adapter_vars,
+            frame_vars,
+            opt,
+            robot,
+            human,
+            videos,
+            tasks,
+            labels,
+            pooled_text,
+            clusters: BTreeMap::new(),
+            failure_keys: BTreeMap::new(),
+            cache_dir,
+            input,
+            device,
+        })
+    }
+}

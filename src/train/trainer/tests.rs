@@ -1,0 +1,102 @@
+//! Unit tests of the trainer on a tiny random model.
+use super::*;
+use crate::data::episodes::{write_synthetic, SynthOptions};
+use crate::init::{init_model, BackboneSource};
+
+/// A run on a tiny random model and 12 synthetic episodes (batches of 4 + 4), its
+/// failure clusters made; `tweak` adjusts the configuration first.
+fn tiny_run(dir: &std::path::Path, tweak: impl FnOnce(&mut TrainConfig)) -> Run {
+    let base = dir.join("base");
+    init_model(&base, BackboneSource::Tiny, &[], 1, None).expect("tiny");
+    let data = dir.join("data");
+    write_synthetic(
+        &data,
+        &SynthOptions {
+            episodes: 12,
+            seed: 1,
+            frames: 8,
+            height: 42,
+            width: 56,
+        },
+    )
+    .expect("synthetic data");
+    let mut cfg = TrainConfig {
+        base_model: base,
+        backbones: vec![],
+        robot_data: data,
+        out: dir.join("run"),
+        batch_human: 0,
+        batch_success: 4,
+        batch_failure: 4,
+        ..TrainConfig::default()
+    };
+    tweak(&mut cfg);
+    let mut run = Run::new(cfg).expect("run");
+    run.recluster(0).expect("clusters");
+    run
+}
+
+/// A training step moves the text projection (and the prompts): instruction features
+/// asked for after it must be recomputed, not served from the model's text cache.
+#[test]
+fn a_training_step_invalidates_cached_instruction_features() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut run = tiny_run(tmp.path(), |c| c.warmup_ratio = 0.0);
+    let text = |run: &mut Run| -> Vec<f32> {
+        run.model
+            .instruction_features("closing drawer")
+            .and_then(|f| Ok(f.text.to_vec1::<f32>()?))
+            .expect("features")
+    };
+    let before = text(&mut run);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    run.step(0, 0, 10, &mut rng).expect("step");
+    let after = text(&mut run);
+    assert_ne!(
+        before, after,
+        "features after a step came from the stale cache"
+    );
+}
+
+#[test]
+fn gradients_reach_what_trains_and_never_the_frozen_parts() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let run = tiny_run(tmp.path(), |c| {
+        c.train_frame_blocks = 1;
+        c.losses = LossWeights {
+            cdc: 1.0,
+            vlc: 1.0,
+            fvlc: 1.0,
+            bce: 1.0,
+        };
+    });
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let (loss, parts, _) = run.batch_loss(&mut rng).expect("loss");
+    for p in &parts {
+        assert!(scalar(p).is_finite());
+    }
+    let grads = loss.backward().expect("backward");
+    let has = |t: &Tensor| grads.get(t).is_some();
+    // Everything the optimiser trains gets a gradient …
+    let missing: Vec<&String> = run
+        .opt
+        .groups
+        .iter()
+        .flat_map(|g| g.vars.iter())
+        .filter(|(_, v)| !has(v.as_tensor()))
+        .map(|(n, _)| n)
+        .collect();
+    assert!(missing.is_empty(), "no gradient for {missing:?}");
+    // … the frozen first frame-encoder block and the patch embedding do not …
+    let frame = vars_of(run.frame_vars.as_ref().expect("frame vars")).expect("vars");
+    for (name, var) in &frame {
+        if name.starts_with("encoder.layer.0.") || name.starts_with("embeddings.") {
+            assert!(!has(var.as_tensor()), "frozen {name} got a gradient");
+        }
+    }
+    // … and the text encoder is frozen: its weights are no variables and get none, though
+    // the prompts' gradient flows through it.
+    let emb = run.model.text_encoder.word_embedding_weight();
+    assert!(!emb.is_variable());
+    assert!(!has(emb));
+}
