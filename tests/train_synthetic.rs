@@ -600,9 +600,33 @@ fn ablation_switches_and_shared_caches() {
         .expect("evaluate")
     };
     let fresh = eval(None);
+    let (files_before, _) = cache_listing(&shared, "frame-tokens-");
     let first = eval(Some(shared.clone()));
     let cached = eval(Some(shared.clone()));
-    assert_eq!(cache_listing(&shared, "eval-tokens-"), (16, 4));
-    assert_eq!(fresh.groups, first.groups);
+    // One naming scheme: the evaluator finds every episode's tokens in the trainer's cache.
+    assert_eq!(
+        cache_listing(&shared, "frame-tokens-"),
+        (files_before, 4),
+        "evaluation reuses the training cache"
+    );
+    // Tokens computed in other batches (training's) agree to float rounding: the same AUCs,
+    // rewards within 1e-5.
+    let close = |a: &adapt2reward::train::eval::EvalReport,
+                 b: &adapt2reward::train::eval::EvalReport| {
+        assert_eq!(a.groups.len(), b.groups.len());
+        for (x, y) in a.groups.iter().zip(&b.groups) {
+            assert_eq!((&x.task, &x.variant, x.auc), (&y.task, &y.variant, y.auc));
+            let d = |p: Option<f64>, q: Option<f64>| (p.unwrap_or(0.0) - q.unwrap_or(0.0)).abs();
+            assert!(
+                d(x.mean_reward_success, y.mean_reward_success) < 1e-5,
+                "{x:?} vs {y:?}"
+            );
+            assert!(
+                d(x.mean_reward_failure, y.mean_reward_failure) < 1e-5,
+                "{x:?} vs {y:?}"
+            );
+        }
+    };
+    close(&fresh, &first);
     assert_eq!(first.groups, cached.groups);
 }

@@ -17,7 +17,6 @@ use crate::instruction::normalize;
 use crate::manifest::load_model;
 use crate::model::reward_model::{scores_from_features, TrajectoryScore};
 use crate::preprocess::FrameRef;
-use crate::sampling::SamplingRule;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -118,17 +117,13 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     let input = InputBuilder::new(&model.config);
     let pre = *input.preprocessor();
     let cache = cfg.cache_dir.as_ref().map(|d| {
-        // The segment-middle name predates the rule setting (existing caches stay valid).
-        let rule_tag = match rule {
-            SamplingRule::SegmentMiddle => String::new(),
-            r => format!("-{}", r.tag()),
-        };
-        d.join(format!(
-            "eval-tokens-{}-{}x{}-t{t}{rule_tag}",
-            &loaded.manifest.files.frame_encoder.sha256[..12],
-            pre.width,
-            pre.height
-        ))
+        token_cache::dir(
+            d,
+            &loaded.manifest.files.frame_encoder.sha256,
+            pre.width as usize,
+            pre.height as usize,
+            Some((rule, t)),
+        )
     });
     // Video features, in chunks.
     let mut feats = Vec::with_capacity(records.len());
@@ -138,7 +133,10 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
         for (i, r) in chunk.iter().enumerate() {
             let cached = cache.as_ref().and_then(|d| {
                 let positions = model.config.temporal.positions_per_frame();
-                token_cache::load(&token_cache::file(d, &r.id, ""), positions)
+                token_cache::load(
+                    &token_cache::file(d, &token_cache::episode_key(&r.id), ""),
+                    positions,
+                )
             });
             if cached.is_none() {
                 todo.push(i);
@@ -168,7 +166,10 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             for (j, &i) in todo.iter().enumerate() {
                 let tk = computed.narrow(0, j * t, t)?;
                 if let Some(d) = &cache {
-                    token_cache::store(&token_cache::file(d, &chunk[i].id, ""), &tk)?;
+                    token_cache::store(
+                        &token_cache::file(d, &token_cache::episode_key(&chunk[i].id), ""),
+                        &tk,
+                    )?;
                 }
                 tokens[i] = Some(tk);
             }

@@ -8,6 +8,31 @@ use candle_core::Tensor;
 use crate::error::Result;
 use crate::weights::{load_tensors, save_tensors};
 
+/// The one naming scheme of cache directories, shared by the trainer and the evaluator:
+/// `frame-tokens-<frame encoder sha256, 12 hex>-<W>x<H>`, then `-<rule tag><T>` when the cache
+/// holds only the T frames a sampling rule picks (e.g. `-mid4`), nothing when it holds every
+/// frame of each video.
+pub fn dir(
+    root: &Path,
+    frame_encoder_sha256: &str,
+    width: usize,
+    height: usize,
+    sampled: Option<(crate::sampling::SamplingRule, usize)>,
+) -> PathBuf {
+    let sha = &frame_encoder_sha256[..frame_encoder_sha256.len().min(12)];
+    let frames = match sampled {
+        Some((rule, t)) => format!("-{}{t}", rule.tag()),
+        None => String::new(),
+    };
+    root.join(format!("frame-tokens-{sha}-{width}x{height}{frames}"))
+}
+
+/// The cache key of a robot episode (the trainer's and the evaluator's, so that evaluating a
+/// trained model reuses the tokens its training cached).
+pub fn episode_key(id: &str) -> String {
+    format!("robot/{id}")
+}
+
 /// The cache file of `key` in `dir`; `suffix` (e.g. `.aug1-…`) tells variants of one video apart.
 pub fn file(dir: &Path, key: &str, suffix: &str) -> PathBuf {
     dir.join(format!("{}{suffix}.safetensors", key.replace('/', "__")))

@@ -20,7 +20,7 @@ impl Run {
             .filter(|(_, r)| cfg.robot_split.matches(r) && (cfg.failure_data || r.success));
         for (idx, r) in selected {
             videos.push(Video {
-                key: format!("robot/{}", r.id),
+                key: token_cache::episode_key(&r.id),
                 task: normalize(&r.instruction),
                 success: r.success,
                 human: false,
@@ -165,18 +165,13 @@ impl Run {
             .clone()
             .unwrap_or_else(|| cfg.out.join("cache"));
         let cache_dir = (train_blocks == 0).then(|| {
-            cache_root.join(format!(
-                "frame-tokens-{}-{}x{}{}",
-                &base.files.frame_encoder.sha256[..12],
+            token_cache::dir(
+                &cache_root,
+                &base.files.frame_encoder.sha256,
                 mcfg.image_width,
                 mcfg.image_height,
-                if cfg.temporal_jitter {
-                    String::new()
-                } else {
-                    // `-mid{T}` for segment middles, as before the rule was a setting.
-                    format!("-{}{}", mcfg.sampling.tag(), mcfg.frames)
-                }
-            ))
+                (!cfg.temporal_jitter).then_some((mcfg.sampling, mcfg.frames)),
+            )
         });
         let input = InputBuilder::new(&mcfg);
         Ok(Self {
