@@ -19,18 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from adapt2reward_client import RewardClient
-
-
-def rss_mib(pid: int | None) -> dict[str, float]:
-    """VmRSS (now) and VmHWM (peak) of `pid`, in MiB."""
-    if pid is None:
-        return {}
-    out = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        key, _, value = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            out[key] = round(int(value.split()[0]) / 1024, 1)
-    return out
+from adapt2reward_client.loadtest import rss_mib
 
 
 def main() -> None:

@@ -17,9 +17,9 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-from bench_concurrency import rss_mib  # scripts/ is on the path when run as a script
 
 from adapt2reward_client import RewardClient, RewardServiceError
+from adapt2reward_client.loadtest import rss_mib
 
 
 def metric(addr: str, name: str) -> float | None:

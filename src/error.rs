@@ -52,6 +52,15 @@ pub enum Error {
 }
 
 impl Error {
+    /// The message without the "invalid input: " prefix of [`Error::InvalidInput`], for
+    /// messages that add their own context (which trajectory, which frame).
+    pub fn reason(&self) -> String {
+        match self {
+            Error::InvalidInput(m) => m.clone(),
+            other => other.to_string(),
+        }
+    }
+
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),

@@ -22,8 +22,7 @@ pub struct FrameError {
 impl FrameError {
     /// The cause without the engine's "invalid input: " prefix, for messages that add context.
     pub fn reason(&self) -> String {
-        let s = self.source.to_string();
-        s.strip_prefix("invalid input: ").unwrap_or(&s).to_string()
+        self.source.reason()
     }
 }
 

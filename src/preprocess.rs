@@ -137,9 +137,10 @@ pub fn check_frame(frame: FrameRef<'_>, limits: &FrameLimits) -> Result<()> {
 
 /// Decodes PNG/JPEG bytes to RGB8 (the caller has checked the size with `check_frame`).
 pub fn decode(bytes: &[u8]) -> Result<RgbImage> {
-    let (format, _, _) = probe_encoded(bytes)?;
+    let format = image::guess_format(bytes)
+        .map_err(|e| Error::InvalidInput(format!("undecodable image: {e}")))?;
     check_complete(format, bytes)?;
-    let img = image::load_from_memory(bytes)
+    let img = image::load_from_memory_with_format(bytes, format)
         .map_err(|e| Error::InvalidInput(format!("undecodable image: {e}")))?;
     Ok(img.to_rgb8())
 }

@@ -33,14 +33,13 @@ impl Tokens {
                 message,
             };
             let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
-            let before = tokens.len();
             tokens.extend(
                 text.lines()
                     .map(str::trim)
                     .filter(|l| !l.is_empty() && !l.starts_with('#'))
                     .map(|l| l.as_bytes().to_vec()),
             );
-            if tokens.len() == before {
+            if tokens.is_empty() {
                 return Err(err("holds no token".into()));
             }
         }

@@ -78,8 +78,9 @@ impl Budget {
         self.metrics.budget_peak.set(self.peak() as i64);
     }
 
-    /// Takes `bytes` for `what` (a call, or a message being received), or says why it cannot.
-    pub fn try_hold(&self, bytes: u64, what: &str) -> Result<Held, Status> {
+    /// Takes `bytes` for `what` (a call, or a message being received; described only when it is
+    /// refused), or says why it cannot.
+    pub fn try_hold(&self, bytes: u64, what: impl FnOnce() -> String) -> Result<Held, Status> {
         let n = units(bytes).max(1);
         let refuse = |why: String| {
             self.metrics.budget_rejections.inc();
@@ -87,8 +88,9 @@ impl Budget {
         };
         if n * UNIT > self.total {
             return Err(refuse(format!(
-                "{what} needs {:.1} MiB, more than the server's whole memory budget of {:.1} MiB \
+                "{} needs {:.1} MiB, more than the server's whole memory budget of {:.1} MiB \
                  (--memory-budget-bytes); send fewer or smaller trajectories per call",
+                what(),
                 mib(bytes),
                 mib(self.total)
             )));
@@ -99,10 +101,10 @@ impl Budget {
             .ok_or_else(|| {
                 refuse(format!(
                     "the server's memory budget is in use ({:.1} of {:.1} MiB held for calls \
-                     being received, queued and scored); {what} needs {:.1} MiB more; retry \
-                     later",
+                     being received, queued and scored); {} needs {:.1} MiB more; retry later",
                     mib(self.in_use()),
                     mib(self.total),
+                    what(),
                     mib(bytes)
                 ))
             })?;
@@ -116,13 +118,10 @@ impl Budget {
 }
 
 impl Held {
-    /// Adds `other`'s share to this one.
-    fn merge(&mut self, other: Held) {
-        let mut other = other;
-        match (&mut self.permit, other.permit.take()) {
-            (Some(p), Some(o)) => p.merge(o),
-            (slot @ None, o) => *slot = o,
-            (Some(_), None) => {}
+    /// Adds `other`'s share to this one (a share holds its permit until it is dropped).
+    fn merge(&mut self, mut other: Held) {
+        if let (Some(p), Some(o)) = (&mut self.permit, other.permit.take()) {
+            p.merge(o);
         }
     }
 }
@@ -156,11 +155,13 @@ impl HttpBody for Counted {
             if let Some(data) = frame.data_ref() {
                 let len = data.len() as u64;
                 self.received += len;
-                let what = format!(
-                    "the message being received ({:.1} MiB so far)",
-                    mib(self.received)
-                );
-                let share = self.budget.try_hold(len, &what)?;
+                let received = self.received;
+                let share = self.budget.try_hold(len, || {
+                    format!(
+                        "the message being received ({:.1} MiB so far)",
+                        mib(received)
+                    )
+                })?;
                 match &mut self.held {
                     Some(h) => h.merge(share),
                     slot @ None => *slot = Some(share),
@@ -209,19 +210,22 @@ mod tests {
     #[test]
     fn shares_are_bounded_and_given_back() {
         let b = Budget::new(10 * UNIT, Metrics::new());
-        let a = b.try_hold(6 * UNIT, "a").expect("fits");
+        let a = b.try_hold(6 * UNIT, || "a".into()).expect("fits");
         assert_eq!(b.in_use(), 6 * UNIT);
-        let e = b.try_hold(5 * UNIT, "call b").err().expect("over budget");
+        let e = b
+            .try_hold(5 * UNIT, || "call b".into())
+            .err()
+            .expect("over budget");
         assert_eq!(e.code(), tonic::Code::ResourceExhausted);
         assert!(e.message().contains("call b needs"), "{}", e.message());
-        let c = b.try_hold(4 * UNIT, "c").expect("fits exactly");
+        let c = b.try_hold(4 * UNIT, || "c".into()).expect("fits exactly");
         assert_eq!(b.in_use(), 10 * UNIT);
         drop(a);
         drop(c);
         assert_eq!(b.in_use(), 0);
         assert_eq!(b.peak(), 10 * UNIT);
         let e = b
-            .try_hold(11 * UNIT, "a huge call")
+            .try_hold(11 * UNIT, || "a huge call".into())
             .err()
             .expect("never fits");
         assert!(
@@ -231,11 +235,46 @@ mod tests {
         );
     }
 
+    /// Reads the whole body of `path`'s request (8 KiB of data) through the budget layer.
+    async fn receive(budget: &Budget, path: &str) -> Result<usize, Status> {
+        use http_body_util::BodyExt;
+        let body = Body::new(http_body_util::Full::new(bytes::Bytes::from(vec![
+            0u8;
+            8192
+        ])));
+        let req = http::Request::builder()
+            .uri(path)
+            .body(body)
+            .expect("request");
+        let body = count_request(budget, req).into_body();
+        Ok(body.collect().await?.to_bytes().len())
+    }
+
+    #[tokio::test]
+    async fn only_reward_calls_are_counted_so_probes_answer_when_the_budget_is_full() {
+        let b = Budget::new(16 * UNIT, Metrics::new());
+        let full = b.try_hold(16 * UNIT, || "everything".into()).expect("fits");
+        for open in [
+            "/grpc.health.v1.Health/Check",
+            "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+        ] {
+            assert_eq!(receive(&b, open).await.expect(open), 8192, "{open}");
+        }
+        let e = receive(&b, "/adapt2reward.v1.RewardService/ScoreTrajectories")
+            .await
+            .expect_err("a reward call is counted");
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        drop(full);
+        let n = receive(&b, "/adapt2reward.v1.RewardService/ScoreTrajectories").await;
+        assert_eq!(n.expect("fits once the budget is free"), 8192);
+        assert_eq!(b.in_use(), 0, "the body gave its share back");
+    }
+
     #[test]
     fn merged_shares_are_given_back_together() {
         let b = Budget::new(8 * UNIT, Metrics::new());
-        let mut h = b.try_hold(UNIT, "x").expect("fits");
-        h.merge(b.try_hold(3 * UNIT, "y").expect("fits"));
+        let mut h = b.try_hold(UNIT, || "x".into()).expect("fits");
+        h.merge(b.try_hold(3 * UNIT, || "y".into()).expect("fits"));
         assert_eq!(b.in_use(), 4 * UNIT);
         drop(h);
         assert_eq!(b.in_use(), 0);

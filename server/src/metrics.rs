@@ -3,7 +3,6 @@
 //! requests by RPC and status code, trajectories and sampled frames scored, queue and compute
 //! time, batch sizes, requests in flight and jobs queued, text-cache hits and misses, the memory
 //! budget's use, and the model's identity as an info metric.
-use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -13,10 +12,16 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{exponential_buckets, Histogram};
 use prometheus_client::metrics::info::Info;
-use prometheus_client::registry::Registry;
+use prometheus_client::registry::{Metric, Registry};
 use tokio::net::TcpListener;
 
 type Labels = Vec<(String, String)>;
+
+/// Registers `metric` under `name` and returns it (clones share one value).
+fn add<M: Metric + Clone>(r: &mut Registry, name: &str, help: &str, metric: M) -> M {
+    r.register(name, help, metric.clone());
+    metric
+}
 
 /// Every metric of the server; cheap to clone (shared counters).
 #[derive(Clone)]
@@ -31,8 +36,8 @@ pub struct Metrics {
     pub batch_frames: Histogram,
     pub in_flight: Gauge,
     pub queued_jobs: Gauge,
-    pub text_cache_hits: Counter<u64, AtomicU64>,
-    pub text_cache_misses: Counter<u64, AtomicU64>,
+    pub text_cache_hits: Counter,
+    pub text_cache_misses: Counter,
     pub budget_bytes: Gauge,
     pub budget_in_use: Gauge,
     pub budget_peak: Gauge,
@@ -48,114 +53,100 @@ impl Default for Metrics {
 impl Metrics {
     pub fn new() -> Self {
         let mut r = Registry::with_prefix("a2r");
-        let requests = Family::<Labels, Counter>::default();
-        r.register(
-            "requests",
-            "Calls answered, by RPC and gRPC status code (a stream counts each message)",
-            requests.clone(),
-        );
-        let trajectories = Counter::default();
-        r.register(
-            "trajectories_scored",
-            "Trajectories scored",
-            trajectories.clone(),
-        );
-        let frames = Counter::default();
-        r.register(
-            "frames_scored",
-            "Sampled frames scored (T per trajectory), before deduplication",
-            frames.clone(),
-        );
         let seconds = || Histogram::new(exponential_buckets(0.001, 2.0, 16));
-        let queue_seconds = seconds();
-        r.register(
-            "queue_seconds",
-            "Time a call's job waited for an inference worker",
-            queue_seconds.clone(),
-        );
-        let compute_seconds = seconds();
-        r.register(
-            "compute_seconds",
-            "Time of a call's preprocessing and its batch's inference",
-            compute_seconds.clone(),
-        );
-        let batch_requests = Histogram::new(exponential_buckets(1.0, 2.0, 8));
-        r.register(
-            "batch_requests",
-            "Requests scored together in one frame-encoder batch",
-            batch_requests.clone(),
-        );
-        let batch_frames = Histogram::new(exponential_buckets(4.0, 2.0, 12));
-        r.register(
-            "batch_frames",
-            "Sampled frames in one frame-encoder batch",
-            batch_frames.clone(),
-        );
-        let in_flight = Gauge::default();
-        r.register(
-            "in_flight_requests",
-            "Admitted calls not yet answered",
-            in_flight.clone(),
-        );
-        let queued_jobs = Gauge::default();
-        r.register(
-            "queued_jobs",
-            "Jobs waiting for an inference worker",
-            queued_jobs.clone(),
-        );
-        let text_cache_hits = Counter::default();
-        r.register(
-            "text_cache_hits",
-            "Instructions whose text features came from the cache",
-            text_cache_hits.clone(),
-        );
-        let text_cache_misses = Counter::default();
-        r.register(
-            "text_cache_misses",
-            "Instructions whose text features had to be computed",
-            text_cache_misses.clone(),
-        );
-        let budget_bytes = Gauge::default();
-        r.register(
-            "memory_budget_bytes",
-            "The memory budget for reward calls (--memory-budget-bytes)",
-            budget_bytes.clone(),
-        );
-        let budget_in_use = Gauge::default();
-        r.register(
-            "memory_in_use_bytes",
-            "Budget held now by calls being received, queued and scored",
-            budget_in_use.clone(),
-        );
-        let budget_peak = Gauge::default();
-        r.register(
-            "memory_in_use_peak_bytes",
-            "The most budget held at once since start-up",
-            budget_peak.clone(),
-        );
-        let budget_rejections = Counter::default();
-        r.register(
-            "memory_budget_rejections",
-            "Calls or message frames refused because the budget was full",
-            budget_rejections.clone(),
-        );
+        // Fields are initialised in the order written: the registry is moved in last.
         Self {
+            requests: add(
+                &mut r,
+                "requests",
+                "Calls answered, by RPC and gRPC status code (a stream counts each message)",
+                Family::default(),
+            ),
+            trajectories: add(
+                &mut r,
+                "trajectories_scored",
+                "Trajectories scored",
+                Counter::default(),
+            ),
+            frames: add(
+                &mut r,
+                "frames_scored",
+                "Sampled frames scored (T per trajectory), before deduplication",
+                Counter::default(),
+            ),
+            queue_seconds: add(
+                &mut r,
+                "queue_seconds",
+                "Time a call's job waited for an inference worker",
+                seconds(),
+            ),
+            compute_seconds: add(
+                &mut r,
+                "compute_seconds",
+                "Time of a call's preprocessing and its batch's inference",
+                seconds(),
+            ),
+            batch_requests: add(
+                &mut r,
+                "batch_requests",
+                "Requests scored together in one frame-encoder batch",
+                Histogram::new(exponential_buckets(1.0, 2.0, 8)),
+            ),
+            batch_frames: add(
+                &mut r,
+                "batch_frames",
+                "Sampled frames in one frame-encoder batch",
+                Histogram::new(exponential_buckets(4.0, 2.0, 12)),
+            ),
+            in_flight: add(
+                &mut r,
+                "in_flight_requests",
+                "Admitted calls not yet answered",
+                Gauge::default(),
+            ),
+            queued_jobs: add(
+                &mut r,
+                "queued_jobs",
+                "Jobs waiting for an inference worker",
+                Gauge::default(),
+            ),
+            text_cache_hits: add(
+                &mut r,
+                "text_cache_hits",
+                "Instructions whose text features came from the cache",
+                Counter::default(),
+            ),
+            text_cache_misses: add(
+                &mut r,
+                "text_cache_misses",
+                "Instructions whose text features had to be computed",
+                Counter::default(),
+            ),
+            budget_bytes: add(
+                &mut r,
+                "memory_budget_bytes",
+                "The memory budget for reward calls (--memory-budget-bytes)",
+                Gauge::default(),
+            ),
+            budget_in_use: add(
+                &mut r,
+                "memory_in_use_bytes",
+                "Budget held now by calls being received, queued and scored",
+                Gauge::default(),
+            ),
+            budget_peak: add(
+                &mut r,
+                "memory_in_use_peak_bytes",
+                "The most budget held at once since start-up",
+                Gauge::default(),
+            ),
+            budget_rejections: add(
+                &mut r,
+                "memory_budget_rejections",
+                "Calls or message frames refused because the budget was full",
+                Counter::default(),
+            ),
             registry: Arc::new(Mutex::new(r)),
-            requests,
-            trajectories,
-            frames,
-            queue_seconds,
-            compute_seconds,
-            batch_requests,
-            batch_frames,
-            in_flight,
-            queued_jobs,
-            text_cache_hits,
-            text_cache_misses,
-            budget_bytes,
-            budget_in_use,
-            budget_peak,
-            budget_rejections,
         }
     }
 

@@ -142,9 +142,10 @@ impl RewardSvc {
         let r = ready(&self.state)?;
         // The call's share of the memory budget: its decoded request and its model input.
         let input_bytes = (req.trajectories.len() * r.input.trajectory_len() * 4) as u64;
+        let n = req.trajectories.len();
         let _memory = self.state.budget.try_hold(
             prost::Message::encoded_len(&req) as u64 + input_bytes,
-            &format!("this call ({} trajectories)", req.trajectories.len()),
+            || format!("this call ({n} trajectories)"),
         )?;
         let start = Instant::now();
         let state = self.state.clone();
@@ -261,8 +262,9 @@ impl RewardService for RewardSvc {
         &self,
         _request: Request<GetModelInfoRequest>,
     ) -> Result<Response<ModelInfo>, Status> {
-        let res = ready(&self.state).map(|r| r.info.clone());
-        let res = res.map_err(Status::from);
+        let res = ready(&self.state)
+            .map(|r| r.info.clone())
+            .map_err(Status::from);
         self.state.metrics.request("GetModelInfo", code_of(&res));
         Ok(Response::new(res?))
     }

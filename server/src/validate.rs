@@ -71,7 +71,7 @@ fn check_trajectory(t: &Trajectory, limits: &RequestLimits) -> Result<usize, Str
         limits
             .frame
             .check(p.width, p.height)
-            .map_err(|e| format!("packed frames: {}", strip(&e)))?;
+            .map_err(|e| format!("packed frames: {}", e.reason()))?;
         let expected = p.frames as u64 * p.height as u64 * p.width as u64 * 3;
         if p.rgb8.len() as u64 != expected {
             return Err(format!(
@@ -84,11 +84,6 @@ fn check_trajectory(t: &Trajectory, limits: &RequestLimits) -> Result<usize, Str
         }
     }
     Ok(n)
-}
-
-fn strip(e: &adapt2reward::Error) -> String {
-    let s = e.to_string();
-    s.strip_prefix("invalid input: ").unwrap_or(&s).to_string()
 }
 
 /// Validates a request: its instruction, its limits and every frame's size and header.
@@ -123,7 +118,7 @@ pub fn validate(req: &ScoreRequest, limits: &RequestLimits) -> Result<(), Status
                     Status::invalid_argument(format!("trajectory {ti}, frame {fi}: {m}"))
                 })?;
                 check_frame(f, &limits.frame).map_err(|e| {
-                    Status::invalid_argument(format!("trajectory {ti}, frame {fi}: {}", strip(&e)))
+                    Status::invalid_argument(format!("trajectory {ti}, frame {fi}: {}", e.reason()))
                 })?;
             }
         }

@@ -45,14 +45,20 @@ class LoadResult:
     max_abs_error: float = 0.0
 
 
-def _rss_mib(pid: int) -> float | None:
+def rss_mib(pid: int | None) -> dict[str, float]:
+    """VmRSS (now) and VmHWM (peak) of process `pid`, in MiB (empty when it is gone or None)."""
+    out: dict[str, float] = {}
+    if pid is None:
+        return out
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
     except OSError:
-        return None
-    return None
+        return out
+    for line in lines:
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = round(int(value.split()[0]) / 1024, 1)
+    return out
 
 
 def run_load(
@@ -140,9 +146,9 @@ def run_load(
 
     def sample_rss(start: float) -> None:
         while server_pid is not None and not done.is_set():
-            rss = _rss_mib(server_pid)
+            rss = rss_mib(server_pid).get("VmRSS")
             if rss is not None:
-                result.rss_mib.append((round(time.perf_counter() - start, 2), round(rss, 1)))
+                result.rss_mib.append((round(time.perf_counter() - start, 2), rss))
             done.wait(0.5)
 
     start = time.perf_counter()
