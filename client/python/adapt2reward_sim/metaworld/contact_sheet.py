@@ -17,32 +17,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw, ImageFont
+from PIL import Image
 
 from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
 from adapt2reward_sim.metaworld.tasks import TASKS
 from adapt2reward_sim.metaworld.variants import VARIANTS
-
-_LABEL_H = 14
-_ROW_LABEL_W = 150
-_GAP = 4
-
-
-def _font() -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
-    return ImageFont.load_default()
-
-
-def _wrap(text: str, width: int) -> list[str]:
-    words, lines, line = text.split(), [], ""
-    for w in words:
-        if len(line) + len(w) + 1 > width and line:
-            lines.append(line)
-            line = w
-        else:
-            line = f"{line} {w}".strip()
-    if line:
-        lines.append(line)
-    return lines
+from adapt2reward_sim.sheet import compose, pair, wrap
 
 
 def build_contact_sheet(
@@ -56,49 +36,23 @@ def build_contact_sheet(
     """The sheet and, per (task, variant), whether the expert's episode succeeded."""
     results: dict[tuple[str, str], bool] = {}
     cells: dict[tuple[str, str], np.ndarray] = {}
-    h = w = 0
     for task in tasks:
         for variant in variants:
             t0 = time.perf_counter()
             with MetaWorldTaskEnv(task, variant, scene_seed=scene_seed) as env:
                 last = env.frames_per_episode
                 ep = env.run_expert(seed, render=[0, last])
-                h, w = env.height, env.width
             assert ep.frames is not None
-            cells[task, variant] = np.concatenate(
-                [ep.frames[0], np.full((h, _GAP // 2, 3), 255, np.uint8), ep.frames[-1]], axis=1
-            )
+            cells[task, variant] = pair(ep.frames[0], ep.frames[-1])
             results[task, variant] = ep.success
             if log:
                 dt = time.perf_counter() - t0
                 print(f"{task:24s} {variant:6s} success={ep.success} ({dt:.2f}s)", file=sys.stderr)
 
-    cell_w = 2 * w + _GAP // 2
-    width = _ROW_LABEL_W + len(variants) * (cell_w + _GAP)
-    height = _LABEL_H + len(tasks) * (h + _LABEL_H + _GAP)
-    sheet = Image.new("RGB", (width, height), (255, 255, 255))
-    draw = ImageDraw.Draw(sheet)
-    font = _font()
-    for j, variant in enumerate(variants):
-        x = _ROW_LABEL_W + j * (cell_w + _GAP)
-        draw.text((x + 2, 1), f"{variant}  (first | last frame)", fill=(0, 0, 0), font=font)
-    for i, task in enumerate(tasks):
-        y = _LABEL_H + i * (h + _LABEL_H + _GAP)
-        spec = TASKS[task]
-        lines = [f"{task}", f"[{spec.env_name}]", *_wrap(f'"{spec.instruction}"', 24)]
-        for k, line in enumerate(lines):
-            draw.text((4, y + _LABEL_H + 2 + 11 * k), line, fill=(0, 0, 0), font=font)
-        for j, variant in enumerate(variants):
-            x = _ROW_LABEL_W + j * (cell_w + _GAP)
-            ok = results[task, variant]
-            colour = (0, 120, 0) if ok else (190, 0, 0)
-            draw.text(
-                (x + 2, y + 1), f"{variant}: {'success' if ok else 'FAIL'}", fill=colour, font=font
-            )
-            sheet.paste(Image.fromarray(cells[task, variant]), (x, y + _LABEL_H))
-    if scale != 1:
-        sheet = sheet.resize((width * scale, height * scale), Image.Resampling.NEAREST)
-    return sheet, results
+    labels = {
+        t: [t, f"[{TASKS[t].env_name}]", *wrap(f'"{TASKS[t].instruction}"', 24)] for t in tasks
+    }
+    return compose(tasks, variants, cells, results, labels, scale), results
 
 
 def main(argv: Sequence[str] | None = None) -> int:
