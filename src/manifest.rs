@@ -69,7 +69,12 @@ impl Manifest {
     pub fn read(dir: &Path) -> Result<Self> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
-        let m: Manifest = serde_json::from_str(&text).map_err(|e| Error::Json {
+        Self::parse(&text, path)
+    }
+
+    /// Parses and checks a manifest's text; `path` names it in errors.
+    pub fn parse(text: &str, path: PathBuf) -> Result<Self> {
+        let m: Manifest = serde_json::from_str(text).map_err(|e| Error::Json {
             path: path.clone(),
             message: e.to_string(),
         })?;

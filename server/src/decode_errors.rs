@@ -1,6 +1,7 @@
 //! Malformed request messages are bad input. tonic's prost codec answers a message it cannot
 //! decode (a `string` field that is not UTF-8, a field cut short) with INTERNAL ("failed to
-//! decode Protobuf message: …"); the server is not at fault, so this layer rewrites that answer
+//! decode Protobuf message: …"), and a request body that ends inside a message (half sent) with
+//! INTERNAL ("Unexpected EOF decoding stream."); the server is not at fault, so this layer rewrites that answer
 //! to INVALID_ARGUMENT with the same message. Unary calls answer such an error in the response
 //! headers (trailers-only), which is where the layer looks; a malformed message inside a stream
 //! reaches the handler, which maps it with [`as_invalid_argument`].
@@ -9,9 +10,13 @@ use tonic::{Code, Status};
 /// How tonic's prost codec starts the message of a decode failure.
 pub const DECODE_ERROR_PREFIX: &str = "failed to decode Protobuf message";
 
+/// How tonic's codec words a request body that ends inside a message.
+pub const TRUNCATED_MESSAGE: &str = "Unexpected EOF decoding stream";
+
 /// Whether `status` is the codec's answer to a request message it could not decode.
 pub fn is_decode_error(code: Code, message: &str) -> bool {
-    code == Code::Internal && message.starts_with(DECODE_ERROR_PREFIX)
+    code == Code::Internal
+        && (message.starts_with(DECODE_ERROR_PREFIX) || message.starts_with(TRUNCATED_MESSAGE))
 }
 
 /// `status` as INVALID_ARGUMENT where it is a decode failure of the request; unchanged otherwise.
@@ -59,6 +64,7 @@ mod tests {
             r("13", "failed%20to%20decode%20Protobuf%20message:%20bad"),
             "3"
         );
+        assert_eq!(r("13", "Unexpected%20EOF%20decoding%20stream."), "3");
         assert_eq!(r("13", "inference%20failed:%20shape"), "13");
         assert_eq!(r("8", "failed%20to%20decode%20Protobuf%20message"), "8");
         let s = as_invalid_argument(Status::internal("failed to decode Protobuf message: bad"));

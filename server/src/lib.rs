@@ -11,7 +11,7 @@ mod info;
 pub mod metrics;
 mod service;
 mod status;
-mod validate;
+pub mod validate;
 mod worker;
 
 use std::future::Future;

@@ -248,3 +248,16 @@ pub fn png_frame(v: &Video, t: usize) -> Vec<u8> {
         .expect("png");
     buf
 }
+
+/// Resident memory of process `pid` in KiB (VmRSS; 0 where /proc has no such process).
+pub fn rss_kib(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).map(str::to_string))
+        })
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
