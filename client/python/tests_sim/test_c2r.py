@@ -18,6 +18,7 @@ from adapt2reward_client.episodes import EpisodeDataset
 from adapt2reward_sim.c2r import FRAMES, HELDOUT_TASKS, TASKS, TRAIN_TASKS, VARIANTS, C2REnv
 from adapt2reward_sim.c2r.rl import Agent, RLConfig
 from adapt2reward_sim.c2r.tasks import decode_action, encode_action
+from adapt2reward_sim.vmpc import PlanConfig, oracle_reward, plan_and_execute
 
 _CLIENT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(_CLIENT / "tests"))
@@ -217,3 +218,17 @@ def test_rl_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     # The 32 episodes are kept as they were and 16 more are added, numbered on.
     assert rows[:32] == first and len(rows) == 48
     assert [json.loads(r)["episode"] for r in rows] == list(range(48))
+
+
+def test_the_metaworld_planner_runs_on_the_c2r_env_unchanged() -> None:
+    """The PlanningEnv seam: visual MPC's code plans one goal action (a one-frame "sequence")
+    from a saved state with the oracle, and executes the best candidate exactly."""
+    env = C2REnv("move_book_down", "train")
+    env.reset(7)
+    cfg = PlanConfig(candidates=12, frames=1, frames_per_video=1, render=False, seed=3)
+    res = plan_and_execute(env, env.instruction, oracle_reward(), cfg)
+    assert len(res.rewards) == 12 and res.best_reward == max(res.rewards)
+    assert res.oracle_of_best == pytest.approx(res.best_reward, abs=1e-12)
+    # Random goal actions pass this task about 40 % of the time: among 12, the oracle's pick does.
+    assert 0.0 < res.candidate_success_rate < 1.0
+    assert res.success
