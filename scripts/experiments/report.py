@@ -13,7 +13,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
+from adapt2reward_sim.plots import grouped_bars
 
 TARGETS = {
     "closing drawer": "close_drawer",
@@ -180,47 +180,13 @@ def vmpc_tables(vmpc: dict[str, list[dict[str, object]]], out: Path) -> list[str
     return lines
 
 
-_COLOURS = [
-    (150, 150, 150),
-    (200, 200, 200),
-    (44, 160, 44),
-    (31, 119, 180),
-    (255, 127, 14),
-    (214, 39, 40),
-    (148, 103, 189),
-]
-
-
 def bar_chart(
     title: str, cols: list[str], rows: list[list[object]], split: str, path: Path
 ) -> None:
     mine = [r for r in rows if r[0] == split]
-    width, height = max(500, 80 + len(mine) * (14 * len(cols) + 24)), 440
-    img = Image.new("RGB", (width, height), "white")
-    d = ImageDraw.Draw(img)
-    top, bottom, left = 40, height - 130, 40
-    d.text((left, 10), title + ": VMPC success (%)", fill="black")
-    for pct in range(0, 101, 20):
-        y = bottom - (bottom - top) * pct / 100
-        d.line([(left, y), (width - 10, y)], fill=(225, 225, 225))
-        d.text((8, y - 6), str(pct), fill="black")
-    x = left + 8
-    for r in mine:
-        for i, val in enumerate(r[4:]):
-            v = float(val)  # type: ignore[arg-type]
-            if not np.isnan(v):
-                y = bottom - (bottom - top) * v / 100
-                d.rectangle([x, y, x + 12, bottom], fill=_COLOURS[i % len(_COLOURS)])
-            x += 14
-        d.text((x - 14 * len(cols), bottom + 6), str(r[1])[:22], fill="black")
-        d.text((x - 14 * len(cols), bottom + 20), f"[{r[2]}]", fill="black")
-        x += 24
-    for i, c in enumerate(cols):
-        xx = left + (i % 4) * 150
-        yy = height - 60 + (i // 4) * 18
-        d.rectangle([xx, yy, xx + 12, yy + 12], fill=_COLOURS[i % len(_COLOURS)])
-        d.text((xx + 16, yy), c, fill="black")
-    img.save(path)
+    series = {c: [float(r[4 + i]) for r in mine] for i, c in enumerate(cols)}  # type: ignore[arg-type]
+    groups = [f"{str(r[1])[:22]} [{r[2]}]" for r in mine]
+    grouped_bars(groups, series, path, title=title + ": VMPC success (%)")
 
 
 def main() -> None:

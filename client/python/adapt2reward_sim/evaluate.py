@@ -14,8 +14,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
 
+from .plots import grouped_bars
 from .vmpc import PlanConfig, PlanningEnv, RewardSource, plan_and_execute
 
 
@@ -160,46 +160,22 @@ def write_tables(rows: list[dict[str, object]], out: Path) -> None:
     bar_chart(rows, out / "success.png")
 
 
-_COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
-
-
 def bar_chart(rows: list[dict[str, object]], path: Path) -> None:
     """Grouped bars: one group per (task, variant), one bar per source, with std whiskers."""
     groups = sorted({(str(r["task"]), str(r["variant"])) for r in rows})
     sources = sorted({str(r["source"]) for r in rows})
-    width = max(400, 60 + len(groups) * (20 * len(sources) + 30))
-    height = 420
-    img = Image.new("RGB", (width, height), "white")
-    d = ImageDraw.Draw(img)
-    top, bottom, left = 40, height - 120, 50
-    d.text((left, 10), "VMPC success rate (%)", fill="black")
-    for pct in range(0, 101, 20):
-        y = bottom - (bottom - top) * pct / 100
-        d.line([(left, y), (width - 10, y)], fill=(225, 225, 225))
-        d.text((10, y - 6), f"{pct}", fill="black")
     lookup = {(str(r["task"]), str(r["variant"]), str(r["source"])): r for r in rows}
-    x = left + 10
-    for task, variant in groups:
-        for si, s in enumerate(sources):
-            r = lookup.get((task, variant, s))
-            if r is not None:
-                mean = float(r["success_mean"])  # type: ignore[arg-type]
-                std = float(r["success_std"])  # type: ignore[arg-type]
-                y = bottom - (bottom - top) * mean / 100
-                d.rectangle([x, y, x + 16, bottom], fill=_COLOURS[si % len(_COLOURS)])
-                lo = bottom - (bottom - top) * max(0.0, mean - std) / 100
-                hi = bottom - (bottom - top) * min(100.0, mean + std) / 100
-                d.line([(x + 8, lo), (x + 8, hi)], fill="black")
-            x += 20
-        d.text((x - 20 * len(sources), bottom + 6), f"{task[:18]}", fill="black")
-        d.text((x - 20 * len(sources), bottom + 20), f"[{variant}]", fill="black")
-        x += 30
-    for si, s in enumerate(sources):
-        d.rectangle(
-            [left + si * 110, height - 30, left + si * 110 + 12, height - 18],
-            fill=_COLOURS[si % len(_COLOURS)],
-        )
-        d.text((left + si * 110 + 16, height - 31), s, fill="black")
-    tmp = path.with_suffix(".png.part")
-    img.save(tmp, format="PNG")
-    tmp.replace(path)
+
+    def col(s: str, key: str) -> list[float]:
+        return [
+            float(lookup[(t, v, s)][key]) if (t, v, s) in lookup else float("nan")  # type: ignore[arg-type]
+            for t, v in groups
+        ]
+
+    grouped_bars(
+        [f"{t} [{v}]" for t, v in groups],
+        {s: col(s, "success_mean") for s in sources},
+        path,
+        title="VMPC success rate (%)",
+        errors={s: col(s, "success_std") for s in sources},
+    )

@@ -40,6 +40,7 @@ import numpy as np
 from adapt2reward_client import RewardClient
 from adapt2reward_client.sampling import FrameSampling, sample_indices
 
+from ..plots import moving_average_curves
 from .env import FRAMES, C2REnv
 from .nets import MLP, Adam
 from .tasks import get_task
@@ -369,26 +370,8 @@ def evaluate(
 
 def curve(rew: np.ndarray, succ: np.ndarray, path: Path, title: str) -> None:
     """The learning curve: reward and success (moving averages over 32 episodes)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    k = max(1, min(32, len(rew)))
-    kern = np.ones(k) / k
-    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=100)
-    x = np.arange(k, len(rew) + 1)
-    ax.plot(x, np.convolve(rew, kern, "valid"), label="reward")
-    ax.plot(x, np.convolve(succ.astype(float), kern, "valid"), label="success (criterion)")
-    ax.set_xlabel("episode")
-    ax.set_ylim(-0.05, 1.05)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    tmp = path.with_suffix(".part.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    series = {"reward": rew.tolist(), "success (criterion)": succ.astype(float).tolist()}
+    moving_average_curves(series, path, title=title)
 
 
 def model_frame_steps(client: RewardClient) -> tuple[str, tuple[int, ...]]:
