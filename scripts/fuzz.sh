@@ -11,10 +11,12 @@ JOBS=${JOBS:-1}
 targets=("${@:-request frame manifest npy}")
 [ -d fuzz/corpus/request ] || .venv/bin/python scripts/fuzz_seed.py
 mkdir -p fuzz/logs
+# Several jobs run as forked workers whose logs libFuzzer writes to fuzz-N.log in the cwd.
+parallel=(); [ "$JOBS" -gt 1 ] && parallel=(-jobs="$JOBS" -workers="$JOBS")
 for t in ${targets[*]}; do
   echo "fuzzing $t for ${SECONDS_EACH}s"
   cargo +nightly fuzz run "$t" -- -max_total_time="$SECONDS_EACH" -timeout=10 -rss_limit_mb=2048 \
-    -jobs="$JOBS" -workers="$JOBS" -print_final_stats=1 > "fuzz/logs/$t.log" 2>&1 || {
+    "${parallel[@]}" -print_final_stats=1 > "fuzz/logs/$t.log" 2>&1 || {
       echo "fuzz target $t found a crash, hang or leak: see fuzz/logs/$t.log and fuzz/artifacts/$t/"
       exit 1
     }

@@ -135,10 +135,25 @@ pub fn check_frame(frame: FrameRef<'_>, limits: &FrameLimits) -> Result<()> {
     }
 }
 
-/// Decodes PNG/JPEG bytes to RGB8 (the caller has checked the size with `check_frame`).
+/// The largest image any decode here will allocate for: 64 Mpx (192 MiB of RGB8), 16384 px a
+/// side. A few hundred bytes of JPEG header can announce 16396 x 9472 pixels (a fuzzer found
+/// one); callers check their own, stricter limits first (the server's `--max-frame-*`, which
+/// it refuses to set above these).
+pub const DECODE_LIMITS: FrameLimits = FrameLimits {
+    max_pixels: 1 << 26,
+    max_side: 16384,
+};
+
+/// Decodes PNG/JPEG bytes to RGB8 within [`DECODE_LIMITS`].
 pub fn decode(bytes: &[u8]) -> Result<RgbImage> {
-    let format = image::guess_format(bytes)
-        .map_err(|e| Error::InvalidInput(format!("undecodable image: {e}")))?;
+    decode_within(bytes, &DECODE_LIMITS)
+}
+
+/// Decodes PNG/JPEG bytes to RGB8, refusing (before allocating) an image whose header
+/// announces more than `limits`, and one that is cut off.
+pub fn decode_within(bytes: &[u8], limits: &FrameLimits) -> Result<RgbImage> {
+    let (format, w, h) = probe_encoded(bytes)?;
+    limits.check(w, h)?;
     check_complete(format, bytes)?;
     let img = image::load_from_memory_with_format(bytes, format)
         .map_err(|e| Error::InvalidInput(format!("undecodable image: {e}")))?;
@@ -276,6 +291,20 @@ mod tests {
         img.write_to(&mut Cursor::new(&mut buf), ImageFormat::Jpeg)
             .expect("encode jpeg");
         buf
+    }
+
+    #[test]
+    fn a_jpeg_header_announcing_a_huge_image_is_refused_before_decoding() {
+        // Found by `scripts/fuzz.sh` (target `frame`): 695 bytes whose SOF0 says 9472 x 16396;
+        // decoding it took over 14 s and 466 MB. Now refused from the header, at once.
+        let bytes = include_bytes!("../tests/fixtures/fuzz/huge-jpeg-header.jpg");
+        let t = std::time::Instant::now();
+        let e = decode(bytes).unwrap_err();
+        assert!(e.to_string().contains("9472x16396"), "{e}");
+        assert!(t.elapsed() < std::time::Duration::from_secs(1));
+        let e = decode_within(bytes, &LIMITS).unwrap_err();
+        assert!(e.to_string().contains("exceeds the limit"), "{e}");
+        assert!(check_frame(FrameRef::Encoded(bytes), &LIMITS).is_err());
     }
 
     #[test]

@@ -52,11 +52,13 @@ pub struct ServerArgs {
     /// Most frames across all trajectories of one request.
     #[arg(long, env = "A2R_MAX_FRAMES_PER_REQUEST", default_value_t = 65536)]
     pub max_frames_per_request: u32,
-    /// Largest frame, in pixels.
-    #[arg(long, env = "A2R_MAX_FRAME_PIXELS", default_value_t = 4096 * 4096)]
+    /// Largest frame, in pixels (at most 67108864, what the decoder will allocate for).
+    #[arg(long, env = "A2R_MAX_FRAME_PIXELS", default_value_t = 4096 * 4096,
+          value_parser = clap::value_parser!(u64).range(1..=adapt2reward::preprocess::DECODE_LIMITS.max_pixels))]
     pub max_frame_pixels: u64,
-    /// Largest frame side, in pixels.
-    #[arg(long, env = "A2R_MAX_FRAME_SIDE", default_value_t = 8192)]
+    /// Largest frame side, in pixels (at most 16384).
+    #[arg(long, env = "A2R_MAX_FRAME_SIDE", default_value_t = 8192,
+          value_parser = clap::value_parser!(u32).range(1..=adapt2reward::preprocess::DECODE_LIMITS.max_side as i64))]
     pub max_frame_side: u32,
     /// Requests admitted at once; more fail at once with RESOURCE_EXHAUSTED.
     #[arg(long, env = "A2R_MAX_CONCURRENT_REQUESTS", default_value_t = 64)]
@@ -116,4 +118,20 @@ pub struct ServerArgs {
     /// Log format.
     #[arg(long, env = "A2R_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frame_limits_cannot_exceed_what_the_decoder_allocates_for() {
+        let parse = |flag: &str, v: &str| ServerArgs::try_parse_from(["a2r-server", flag, v]);
+        let max = adapt2reward::preprocess::DECODE_LIMITS;
+        assert!(parse("--max-frame-pixels", &max.max_pixels.to_string()).is_ok());
+        let e = parse("--max-frame-pixels", &(max.max_pixels + 1).to_string()).unwrap_err();
+        assert!(e.to_string().contains("max-frame-pixels"), "{e}");
+        assert!(parse("--max-frame-side", &(max.max_side + 1).to_string()).is_err());
+        assert!(parse("--max-frame-side", "0").is_err());
+    }
 }
