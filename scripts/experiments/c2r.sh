@@ -18,24 +18,20 @@ EPOCHS=${EPOCHS:-4}
 EPISODES=${EPISODES:-384}
 TRIALS=${TRIALS:-50}
 ALL="server server-nocem handcrafted random"
-# variant task rewards: the paper's tables (seen and unseen tasks; viewpoint, distractors and
-# changed objects against the hand-crafted reward).
+# variant task rewards: the paper's tables (seen and unseen tasks with every reward; viewpoint,
+# distractors and changed objects: the server's reward against the hand-crafted one).
 RL_PLAN=${RL_PLAN:-"train push_box_left_to_right $ALL
 train push_box_onto_book $ALL
 train move_book_up $ALL
 train move_box_up $ALL
 train push_cup_right_to_left $ALL
-train push_cup_onto_book $ALL
 viewpoint push_box_left_to_right server handcrafted
-viewpoint push_box_onto_book server handcrafted
 viewpoint move_book_up server handcrafted
 viewpoint move_book_down server handcrafted
 distractors push_box_left_to_right server handcrafted
-distractors push_box_onto_book server handcrafted
 distractors move_box_away_from_box server handcrafted
 distractors move_box_closer_to_box server handcrafted
 objects push_cup_left_to_right server handcrafted
-objects push_cup_onto_book server handcrafted
 objects move_box_up server handcrafted
 objects move_box_down server handcrafted"}
 MODEL=$RUNS/c2r-a2r-112x84/model

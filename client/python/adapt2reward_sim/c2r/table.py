@@ -14,6 +14,7 @@ import numpy as np
 
 from ..plots import grouped_bars
 from .tasks import TASKS
+from .variants import VARIANTS
 
 COLUMNS = (
     ("server", True, "Adapt2Reward (server) + CEM"),
@@ -51,7 +52,10 @@ def rows_of(results: list[dict[str, object]]) -> list[dict[str, object]]:
         row["trials"] = r["eval_trials"]
         if r["reward"] == "server":
             row["model_id"] = r["model_id"]
-    return [cells[k] for k in sorted(cells, key=lambda k: (k[1], not cells[k]["seen"], k[0]))]
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    return [
+        cells[k] for k in sorted(cells, key=lambda k: (order[k[1]], not cells[k]["seen"], k[0]))
+    ]
 
 
 def write(rows: list[dict[str, object]], out: Path) -> None:
