@@ -181,3 +181,23 @@ pub fn load_model(dir: &Path, search: &[PathBuf], device: &Device) -> Result<Loa
         model,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_parsed_manifest_writes_back_to_the_same_content() {
+        // Found by `scripts/fuzz.sh` (target `manifest`): its "layer_norm_eps": 1e-24 parsed to
+        // 1.0000000000000001e-24 (serde_json's default float parsing is not correctly
+        // rounded), so writing the manifest back changed its content hash. Fixed by serde_json's
+        // `float_roundtrip` feature.
+        let text = include_str!("../tests/fixtures/fuzz/manifest-round-trip.json");
+        let m = Manifest::parse(text, PathBuf::from("model.json")).expect("parses");
+        let again = serde_json::to_string(&m).expect("serialises");
+        let m2 = Manifest::parse(&again, PathBuf::from("model.json")).expect("round trip");
+        assert_eq!(m, m2);
+        assert_eq!(m.content_hash(), m2.content_hash());
+        assert_eq!(m.config.text_encoder.layer_norm_eps, 1e-24);
+    }
+}

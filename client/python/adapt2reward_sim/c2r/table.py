@@ -1,7 +1,8 @@
 """``python -m adapt2reward_sim.c2r.table``: the RL results of ``rl.py`` runs as the paper's
 tables: success rate (%) after the same budget of episodes, per task (seen or unseen by the
 reward model) and scene variant, for each reward (the server's, with and without CEM; the
-hand-crafted criterion; random), as markdown, CSV and a PNG bar chart."""
+hand-crafted criterion; random), as markdown, CSV and a PNG bar chart; cells with several
+training seeds are their mean."""
 
 from __future__ import annotations
 
@@ -47,7 +48,11 @@ def rows_of(results: list[dict[str, object]]) -> list[dict[str, object]]:
                 "variant": key[1],
             },
         )
-        row[col] = 100.0 * float(r["eval_success_rate"])  # type: ignore[arg-type]
+        seeds = row.setdefault("per_seed", {})
+        assert isinstance(seeds, dict)
+        seeds.setdefault(col, []).append(100.0 * float(r["eval_success_rate"]))  # type: ignore[arg-type]
+        row[col] = float(np.mean(seeds[col]))
+        row["seeds"] = max(len(v) for v in seeds.values())
         row["episodes"] = cfg["episodes"]
         row["trials"] = r["eval_trials"]
         if r["reward"] == "server":
@@ -61,15 +66,24 @@ def rows_of(results: list[dict[str, object]]) -> list[dict[str, object]]:
 def write(rows: list[dict[str, object]], out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     names = [c[2] for c in COLUMNS]
-    fields = ["task", "instruction", "seen", "variant", *names, "episodes", "trials", "model_id"]
+    fields = ["task", "instruction", "seen", "variant", *names, "seeds", "episodes", "trials"]
+    fields.append("model_id")
     with (out / "rl_success.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
     head = "| task | seen by the reward model | variant | " + " | ".join(names) + " |"
     lines = [head, "| --- | --- | --- |" + " ---: |" * len(names)]
+
+    def cell(r: dict[str, object], n: str) -> str:
+        if n not in r:
+            return "-"
+        per = r["per_seed"][n]  # type: ignore[index]
+        each = f" ({', '.join(f'{v:.0f}' for v in per)})" if len(per) > 1 else ""
+        return f"{r[n]:.0f}{each}"
+
     for r in rows:
-        vals = " | ".join(f"{r[n]:.0f}" if n in r else "-" for n in names)
+        vals = " | ".join(cell(r, n) for n in names)
         lines.append(
             f"| {r['instruction']} | {'yes' if r['seen'] else 'no'} | {r['variant']} | {vals} |"
         )
@@ -77,7 +91,8 @@ def write(rows: list[dict[str, object]], out: Path) -> None:
         lines.append("")
         lines.append(
             f"Success % over {rows[0].get('trials')} fresh seeds of the greedy policy after "
-            f"{rows[0].get('episodes')} training episodes, one training seed per cell; "
+            f"{rows[0].get('episodes')} training episodes; one training seed per cell unless "
+            f"several are given in brackets (the cell is their mean); "
             f"reward model `{next((r['model_id'] for r in rows if 'model_id' in r), '-')}`."
         )
     (out / "rl_success.md").write_text("\n".join(lines) + "\n")
