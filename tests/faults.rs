@@ -1,6 +1,7 @@
 //! Client faults against the real server (tiny model, ephemeral port): clients that give up
-//! mid-request and mid-stream, a stream whose client stops reading (back-pressure, nothing
-//! buffered without bound), and half-sent messages written straight onto HTTP/2. After each,
+//! mid-request and mid-stream, a deadline that expires while the call is queued, a stream whose
+//! client stops reading (back-pressure, nothing buffered without bound), and half-sent messages
+//! written straight onto HTTP/2. After each,
 //! the server answers the next caller with the same scores as before and has not panicked.
 mod common;
 
@@ -154,6 +155,53 @@ fn a_stream_whose_client_stops_reading_is_held_back_not_buffered() {
     // The server never held the 512 MiB the client offered.
     let rss = common::rss_kib(server.child.id());
     assert!(rss < 400 * 1024, "server RSS {rss} KiB");
+}
+
+#[test]
+fn a_deadline_that_expires_while_queued_drops_the_work_before_compute() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 24);
+    // A 1.5 s batching window: a call with a 200 ms deadline expires while it waits in it.
+    let server = ServerProc::start(&model, &["--batch-max-wait-ms", "1500"]);
+    rt().block_on(async {
+        let mut c = serving_client(&server.addr).await;
+        let v = moving_square(8, 11);
+        let before = reference(&mut c, &v).await;
+        let mut req = c.request(request(&v));
+        req.set_timeout(Duration::from_millis(200));
+        let t0 = std::time::Instant::now();
+        let err = c
+            .raw()
+            .score_trajectories(req)
+            .await
+            .expect_err("the deadline passes first");
+        // tonic's client reports its own timer as CANCELLED ("Timeout expired"), the server's
+        // as DEADLINE_EXCEEDED; whichever fires first.
+        assert!(
+            matches!(
+                err.code(),
+                tonic::Code::DeadlineExceeded | tonic::Code::Cancelled
+            ),
+            "{err:?}"
+        );
+        assert!(
+            t0.elapsed() < Duration::from_millis(1200),
+            "{:?}",
+            t0.elapsed()
+        );
+        // The queued job is skipped when its batch forms, never computed.
+        assert!(
+            server.wait_log(
+                "skipping a job whose caller went away",
+                Duration::from_secs(10)
+            ),
+            "{}",
+            server.log_text()
+        );
+        let after = reference(&mut c, &v).await;
+        assert!((before - after).abs() < 1e-6);
+    });
+    assert_no_panic(&server);
 }
 
 /// Sends `body` as the request body of `path` over a raw HTTP/2 connection, ending the stream
