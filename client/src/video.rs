@@ -225,7 +225,12 @@ pub fn parse_npy(bytes: &[u8]) -> Result<Video, String> {
         return Err(format!("shape {shape:?}: last dimension must be 3 (RGB)"));
     }
     let data = &bytes[start + hlen..];
-    let need = t * h * w * 3;
+    // A header can claim any shape: its byte count must not overflow (the fuzzer found one).
+    let need = t
+        .checked_mul(*h)
+        .and_then(|v| v.checked_mul(*w))
+        .and_then(|v| v.checked_mul(3))
+        .ok_or_else(|| format!("shape {shape:?} is too large"))?;
     if data.len() != need {
         return Err(format!(
             "{} data bytes for shape {shape:?}, expected {need}",
@@ -243,6 +248,20 @@ pub fn parse_npy(bytes: &[u8]) -> Result<Video, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_shape_whose_size_overflows_is_an_error_not_a_panic() {
+        // Found by `scripts/fuzz.sh` (target `npy`): T·H·W·3 overflowed usize and panicked.
+        let found = include_bytes!("../../tests/fixtures/fuzz/npy-shape-overflow.npy");
+        assert!(parse_npy(found).is_err());
+        let header =
+            "{'descr': '|u1', 'fortran_order': False, 'shape': (4294967296, 4294967296, 2, 3), }";
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(header.as_bytes());
+        let e = parse_npy(&bytes).unwrap_err();
+        assert!(e.contains("too large"), "{e}");
+    }
 
     fn npy(shape: &str, descr: &str, data: &[u8]) -> Vec<u8> {
         let mut header =
