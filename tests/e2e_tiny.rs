@@ -7,23 +7,8 @@ use std::time::Duration;
 
 use a2r_client::proto::{frame, Frame, PackedFrames, RawImage, ScoreRequest, Trajectory};
 use a2r_client::{RewardClient, Video};
-use common::{moving_square, png_frame, tiny_model, ServerProc};
+use common::{moving_square, png_frame, rt, serving_client, tiny_model, ServerProc};
 use tonic::Code;
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .expect("runtime")
-}
-
-async fn serving_client(addr: &str) -> RewardClient {
-    let c = RewardClient::connect_lazy(addr).expect("client");
-    c.wait_for_health(Duration::from_secs(60))
-        .await
-        .expect("SERVING");
-    c
-}
 
 fn packed_traj(v: &Video) -> Trajectory {
     v.to_trajectory()

@@ -12,24 +12,10 @@ use std::time::Duration;
 use a2r_client::proto::reward_service_client::RewardServiceClient;
 use a2r_client::proto::ScoreRequest;
 use a2r_client::{RewardClient, Video};
-use common::{moving_square, tiny_model, ServerProc};
+use common::{
+    deadline_passed, moving_square, rt_multi as rt, serving_client, tiny_model, ServerProc,
+};
 use tokio_stream::StreamExt;
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .expect("runtime")
-}
-
-async fn serving_client(addr: &str) -> RewardClient {
-    let c = RewardClient::connect_lazy(addr).expect("client");
-    c.wait_for_health(Duration::from_secs(60))
-        .await
-        .expect("SERVING");
-    c
-}
 
 async fn reference(c: &mut RewardClient, v: &Video) -> f32 {
     c.score("closing drawer", std::slice::from_ref(v))
@@ -175,15 +161,7 @@ fn a_deadline_that_expires_while_queued_drops_the_work_before_compute() {
             .score_trajectories(req)
             .await
             .expect_err("the deadline passes first");
-        // tonic's client reports its own timer as CANCELLED ("Timeout expired"), the server's
-        // as DEADLINE_EXCEEDED; whichever fires first.
-        assert!(
-            matches!(
-                err.code(),
-                tonic::Code::DeadlineExceeded | tonic::Code::Cancelled
-            ),
-            "{err:?}"
-        );
+        assert!(deadline_passed(err.code()), "{err:?}");
         assert!(
             t0.elapsed() < Duration::from_millis(1200),
             "{:?}",

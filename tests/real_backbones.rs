@@ -17,7 +17,7 @@ use adapt2reward::model::layers::l2_normalize;
 use adapt2reward::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
 use adapt2reward::weights::CheckedWeights;
 use candle_core::{Device, Tensor};
-use common::{committed_model_dir, moving_square, ServerProc};
+use common::{committed_model_dir, moving_square, rt_multi as rt, ServerProc};
 use tonic_health::pb::health_check_response::ServingStatus;
 
 fn backbones() -> (PathBuf, BackboneFiles) {
@@ -216,14 +216,6 @@ fn text_encoder_matches_numpy_reference() {
     assert!((c23 - 0.855).abs() < 0.005, "{c23}");
 }
 
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .expect("runtime")
-}
-
 async fn watch(addr: &str) -> tonic::Streaming<tonic_health::pb::HealthCheckResponse> {
     let ch = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
         .expect("url")
@@ -312,13 +304,7 @@ fn default_model_serves_health_scores_cancels_and_drains() {
         });
         req.set_timeout(Duration::from_millis(400));
         let err = c.raw().score_trajectories(req).await.expect_err("deadline");
-        assert!(
-            matches!(
-                err.code(),
-                tonic::Code::DeadlineExceeded | tonic::Code::Cancelled
-            ),
-            "{err:?}"
-        );
+        assert!(common::deadline_passed(err.code()), "{err:?}");
         assert!(
             server.wait_log("caller went away", Duration::from_secs(120)),
             "the cancelled job was not dropped:\n{}",

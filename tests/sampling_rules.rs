@@ -9,14 +9,7 @@ use std::time::Duration;
 use a2r_client::proto::FrameSampling;
 use a2r_client::{sample_indices, RewardClient, Video};
 use adapt2reward::sampling::SamplingRule;
-use common::{bin, moving_square, packed_parts, ServerProc};
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .expect("runtime")
-}
+use common::{bin, moving_square, packed_parts, rt, ServerProc};
 
 fn init_tiny(dir: &std::path::Path, extra: &[&str]) -> std::process::Output {
     Command::new(bin("a2r"))

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use a2r_client::Video;
+use a2r_client::{RewardClient, Video};
 
 /// Directory of the workspace's binaries (`$A2R_BIN_DIR`, else beside this test's deps dir).
 pub fn bin_dir() -> PathBuf {
@@ -260,4 +260,36 @@ pub fn rss_kib(pid: u32) -> u64 {
         })
         .and_then(|v| v.parse().ok())
         .unwrap_or(0)
+}
+
+/// A single-threaded runtime for a test's client side.
+pub fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+/// A two-thread runtime, for tests whose client tasks must run beside a blocked one.
+pub fn rt_multi() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+/// A client of `addr` once the server reports SERVING (60 s at most).
+pub async fn serving_client(addr: &str) -> RewardClient {
+    let c = RewardClient::connect_lazy(addr).expect("client");
+    c.wait_for_health(Duration::from_secs(60))
+        .await
+        .expect("SERVING");
+    c
+}
+
+/// Whether a call ended because its deadline passed: tonic's client reports its own timer as
+/// CANCELLED ("Timeout expired"), the server's as DEADLINE_EXCEEDED, whichever fires first.
+pub fn deadline_passed(code: tonic::Code) -> bool {
+    matches!(code, tonic::Code::DeadlineExceeded | tonic::Code::Cancelled)
 }

@@ -19,7 +19,12 @@ def _pyplot():  # noqa: ANN202 (matplotlib's module)
     return plt
 
 
-def _save(fig: object, path: Path) -> None:
+def _finish(fig: object, ax: object, path: Path, title: str) -> None:
+    """Title, legend, layout, then the PNG written atomically."""
+    if title:
+        ax.set_title(title, fontsize=9)  # type: ignore[attr-defined]
+    ax.legend(fontsize=7)  # type: ignore[attr-defined]
+    fig.tight_layout()  # type: ignore[attr-defined]
     plt = _pyplot()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".part.png")
@@ -57,11 +62,7 @@ def grouped_bars(
     ax.set_xticks(x, list(groups), fontsize=7, rotation=25, ha="right")
     ax.set_ylabel(ylabel)
     ax.set_ylim(*ylim)
-    if title:
-        ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    _save(fig, path)
+    _finish(fig, ax, path, title)
 
 
 def moving_average_curves(
@@ -83,8 +84,4 @@ def moving_average_curves(
     ax.set_xlabel(xlabel)
     if ylim is not None:
         ax.set_ylim(*ylim)
-    if title:
-        ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    _save(fig, path)
+    _finish(fig, ax, path, title)

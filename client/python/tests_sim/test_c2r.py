@@ -16,7 +16,7 @@ import pytest
 
 from adapt2reward_client.episodes import EpisodeDataset
 from adapt2reward_sim.c2r import FRAMES, HELDOUT_TASKS, TASKS, TRAIN_TASKS, VARIANTS, C2REnv
-from adapt2reward_sim.c2r.rl import Agent, RLConfig
+from adapt2reward_sim.c2r.rl import Agent, EnvPool, RLConfig
 from adapt2reward_sim.c2r.tasks import decode_action, encode_action
 from adapt2reward_sim.vmpc import PlanConfig, oracle_reward, plan_and_execute
 
@@ -167,6 +167,11 @@ def test_cem_improves_the_critics_value_over_the_actors_action() -> None:
         gains.append(float(agent.q(o[None], c[None])[0] - agent.q(o[None], a[None])[0]))
     assert min(gains) >= 0.0  # CEM keeps the actor's action when it finds nothing better
     assert np.mean(gains) > 0.05
+    # Action selection uses it: with CEM on, the actor's action is CEM's pick (before noise).
+    o = obs[0]
+    picked = agent.act(o, np.random.default_rng(5), 0.0, cem=True)
+    assert np.array_equal(picked, agent.cem(o, agent.actor(o[None])[0], np.random.default_rng(5)))
+    assert np.array_equal(agent.act(o, rng, 0.0, cem=False), agent.actor(o[None])[0])
     # And the critic learnt the shape: CEM's picks are nearer the optimum than the actor's.
     picks = np.stack([agent.cem(o, agent.actor(o[None])[0], rng) for o in obs[:20]])
     actor = agent.actor(obs[:20])
@@ -202,6 +207,25 @@ def test_rl_learns_an_easy_task_against_a_real_server(tmp_path: Path) -> None:
     result = json.loads((out / "eval.json").read_text())
     assert result["eval_success_rate"] >= warmup + 0.25, (warmup, result)
     assert (out / "curve.png").stat().st_size > 1000
+
+
+def test_the_env_pool_builds_each_episodes_scene_once() -> None:
+    pool = EnvPool("move_book_down", "train", 2)
+    try:
+        seeds = [11, 12, 13, 14, 15]
+        obs = pool.observe(seeds)
+        results = pool.rollout(seeds, np.tile(NOTHING, (5, 1)), (FRAMES,))
+        # One reset per episode, at its observation; the rollout runs from that state.
+        assert pool.resets() == 5
+        # The same as a fresh env reset to the seed and run.
+        env = C2REnv("move_book_down")
+        for s, o, r in zip(seeds, obs, results, strict=True):
+            env.reset(s)
+            assert np.array_equal(env.observation(), o)
+            ep = env.run(NOTHING, (FRAMES,))
+            assert ep.success == r[0] and np.array_equal(ep.frames, r[2])
+    finally:
+        pool.close()
 
 
 def test_rl_resumes_from_its_checkpoint(tmp_path: Path) -> None:

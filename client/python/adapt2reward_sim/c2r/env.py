@@ -99,6 +99,7 @@ class C2REnv:
     """A task in a variant; ``reset(seed)`` builds that seed's scene."""
 
     action_dim = 7
+    observation_dim = 9
     frames_per_episode = FRAMES
 
     def __init__(self, task: str | TaskSpec, variant: str = "train") -> None:
@@ -114,11 +115,14 @@ class C2REnv:
         self._axes = Axes(np.array([0.0, 1.0]), np.array([-1.0, 0.0]))
         self._last: Outcome | None = None
         self.seed = -1
+        self.resets = 0
+        """Scenes built so far (each reset rebuilds the world)."""
 
     # ---- scene -------------------------------------------------------------------------------
 
     def reset(self, seed: int) -> None:
         self.seed = seed
+        self.resets += 1
         key_id = sum((i + 1) * b for i, b in enumerate(self.task.key.encode()))
         rng = np.random.default_rng([seed, key_id])
         cam = camera_for(self.variant, seed)
@@ -168,8 +172,6 @@ class C2REnv:
         while len(feats) < 3:
             feats.append(np.zeros(3))
         return (np.concatenate(feats) / 0.3).astype(np.float32)
-
-    observation_dim = 9
 
     # ---- grasping ----------------------------------------------------------------------------
 
@@ -232,9 +234,9 @@ class C2REnv:
         via, goal, grip = decode_action(anchor, action)
         pick = abs(grip) > 1.0 / 3.0
         release = grip > 1.0 / 3.0
-        path = trajectory(
-            self.world.ee_position(), via, goal, release or not (pick or self._held), carry=pick
-        )
+        # The hand backs off at the end unless it holds on to what it carries.
+        retreat = release or not (pick or self._held)
+        path = trajectory(self.world.ee_position(), via, goal, retreat, carry=pick)
         yaw = 0.0 if self._held is not None else push_yaw(goal - via)
         want = set(render)
         frames: dict[int, np.ndarray] = {}
@@ -293,6 +295,11 @@ class C2REnv:
 
     def render(self) -> np.ndarray:
         return self.world.render()
+
+    @property
+    def ran(self) -> bool:
+        """Whether an action ran since the last reset or restore."""
+        return self._last is not None
 
     def success(self) -> bool:
         return bool(self._last is not None and self._last.success)

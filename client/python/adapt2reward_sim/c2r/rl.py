@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -45,6 +46,8 @@ from .env import FRAMES, C2REnv
 from .nets import MLP, Adam
 from .tasks import get_task
 from .variants import VARIANTS
+
+_T = TypeVar("_T")
 
 REWARDS = ("server", "handcrafted", "random")
 
@@ -145,53 +148,79 @@ class Agent:
 
 # ---- environments in worker processes --------------------------------------------------------
 
-_ENV: C2REnv | None = None
+_TASK: tuple[str, str] = ("", "")
+_ENVS: dict[int, C2REnv] = {}
+"""The worker's environments, one per slot of a batch that this worker holds."""
 
 
 def _init(task: str, variant: str) -> None:
-    global _ENV
-    _ENV = C2REnv(task, variant)
+    global _TASK
+    _TASK = (task, variant)
 
 
-def _observe(seed: int) -> np.ndarray:
-    env = _ENV
-    assert env is not None
+def _env(slot: int) -> C2REnv:
+    if slot not in _ENVS:
+        _ENVS[slot] = C2REnv(*_TASK)
+    return _ENVS[slot]
+
+
+def _observe(slot: int, seed: int) -> np.ndarray:
+    env = _env(slot)
     env.reset(seed)
     return env.observation()
 
 
 def _rollout(
-    args: tuple[int, np.ndarray, tuple[int, ...]],
+    slot: int, seed: int, action: np.ndarray, steps: tuple[int, ...]
 ) -> tuple[bool, float, np.ndarray | None]:
-    """(success, dense progress, frames) of the goal action from seed's initial state."""
-    seed, action, steps = args
-    env = _ENV
-    assert env is not None
-    env.reset(seed)
+    """(success, dense progress, frames) of the goal action from seed's initial state. The
+    slot's env was reset to that seed when it was observed (resets are history-independent,
+    so a fresh one is the same state); only if it was not, it is reset here."""
+    env = _env(slot)
+    if env.seed != seed or env.ran:
+        env.reset(seed)
     ep = env.run(action, steps)
     return ep.success, ep.outcome.progress, ep.frames
 
 
+def _resets() -> int:
+    return sum(e.resets for e in _ENVS.values())
+
+
 class EnvPool:
-    """``workers`` processes, each with the task's env; episodes are addressed by seed."""
+    """``workers`` processes holding the task's envs. Episode ``i`` of a batch lives in worker
+    ``i % workers``, slot ``i // workers``, from its observation to its rollout, so that each
+    episode's scene is built once (a reset, about 60 ms, is most of an unrendered episode)."""
 
     def __init__(self, task: str, variant: str, workers: int) -> None:
         self.task, self.variant = task, variant
-        self._pool = mp.get_context("spawn").Pool(workers, _init, (task, variant))
+        ctx = mp.get_context("spawn")
+        self._pools = [ctx.Pool(1, _init, (task, variant)) for _ in range(max(1, workers))]
+
+    def _map(self, fn: Callable[..., _T], args: Sequence[tuple[object, ...]]) -> list[_T]:
+        w = len(self._pools)
+        jobs = [self._pools[i % w].apply_async(fn, (i // w, *a)) for i, a in enumerate(args)]
+        return [j.get() for j in jobs]
 
     def observe(self, seeds: Sequence[int]) -> np.ndarray:
-        return np.stack(self._pool.map(_observe, seeds))
+        """The observations of ``seeds`` (at most one batch: each holds an env per slot)."""
+        return np.stack(self._map(_observe, [(s,) for s in seeds]))
 
     def rollout(
         self, seeds: Sequence[int], actions: np.ndarray, steps: tuple[int, ...]
     ) -> list[tuple[bool, float, np.ndarray | None]]:
-        return self._pool.map(
-            _rollout, [(s, a, steps) for s, a in zip(seeds, actions, strict=True)]
-        )
+        """The episodes of ``seeds`` (as last observed, in the same order) with ``actions``."""
+        args = [(s, a, steps) for s, a in zip(seeds, actions, strict=True)]
+        return self._map(_rollout, args)
+
+    def resets(self) -> int:
+        """Scenes built in all workers so far."""
+        return sum(p.apply(_resets) for p in self._pools)
 
     def close(self) -> None:
-        self._pool.terminate()
-        self._pool.join()
+        for pool in self._pools:
+            pool.terminate()
+            pool.join()
 
 
 # ---- rewards ---------------------------------------------------------------------------------
@@ -360,11 +389,12 @@ def evaluate(
     agent: Agent, pool: EnvPool, cfg: RLConfig, trials: int, rng: np.random.Generator
 ) -> dict[str, object]:
     """Success rate of the greedy policy (CEM as configured, no noise) on fresh seeds."""
-    seeds = [eval_seed(cfg, i) for i in range(trials)]
-    obs = pool.observe(seeds)
-    acts = np.stack([agent.act(o, rng, 0.0, cfg.cem) for o in obs])
-    results = pool.rollout(seeds, acts, ())
-    succ = [r[0] for r in results]
+    succ: list[bool] = []
+    for start in range(0, trials, cfg.batch):
+        seeds = [eval_seed(cfg, i) for i in range(start, min(trials, start + cfg.batch))]
+        obs = pool.observe(seeds)
+        acts = np.stack([agent.act(o, rng, 0.0, cfg.cem) for o in obs])
+        succ += [r[0] for r in pool.rollout(seeds, acts, ())]
     return {"eval_trials": trials, "eval_success_rate": float(np.mean(succ)) if succ else 0.0}
 
 

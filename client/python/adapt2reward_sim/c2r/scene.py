@@ -57,10 +57,8 @@ class Camera:
         and the direction away from the camera, as the instructions mean them."""
         f = np.array(self.target) - np.array(self.eye)
         away = f[:2] / np.linalg.norm(f[:2])
-        right = np.array([-away[1], away[0]])
         # Right is forward x up: for forward -x, +y.
-        right = -right
-        return right, away
+        return np.array([away[1], -away[0]]), away
 
 
 TRAIN_CAMERA = Camera.orbit(0.0, 42.0, 0.62, (-0.03, 0.0, 0.0))
@@ -270,19 +268,6 @@ class World:
         )
         img = np.asarray(rgba, dtype=np.uint8).reshape(IMAGE_H, IMAGE_W, 4)
         return np.ascontiguousarray(img[:, :, :3])
-
-    def visible_fraction(self, name: str) -> float:
-        """Fraction of the image that shows body ``name`` (from the segmentation mask)."""
-        cam = self.spec.camera
-        view = p.computeViewMatrix(cam.eye, cam.target, (0, 0, 1), physicsClientId=self.cid)
-        proj = p.computeProjectionMatrixFOV(
-            cam.fov, IMAGE_W / IMAGE_H, 0.05, 4.0, physicsClientId=self.cid
-        )
-        seg = p.getCameraImage(
-            IMAGE_W, IMAGE_H, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self.cid
-        )[4]
-        mask = np.asarray(seg).reshape(IMAGE_H, IMAGE_W)
-        return float(np.mean(mask == self.bodies[name]))
 
     def close(self) -> None:
         if self.cid >= 0:

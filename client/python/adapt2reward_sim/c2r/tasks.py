@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .scene import STYLES, ObjectStyle, Placement
+from .scene import ObjectStyle, Placement
 
 VIA_XY = 0.12
 VIA_Z = (0.0, 0.2)
@@ -124,8 +124,15 @@ def _on_axes(axes: Axes, r: float, a: float) -> np.ndarray:
     return r * axes.right + a * axes.away
 
 
-def _place(name: str, styles: dict[str, ObjectStyle], xy: np.ndarray, **kw: object) -> Placement:
-    return Placement(name, styles[name], (float(xy[0]), float(xy[1])), **kw)  # type: ignore[arg-type]
+def _place(
+    name: str,
+    styles: dict[str, ObjectStyle],
+    xy: np.ndarray,
+    yaw: float = 0.0,
+    z: float | None = None,
+    held: bool = False,
+) -> Placement:
+    return Placement(name, styles[name], (float(xy[0]), float(xy[1])), yaw, z, held)
 
 
 def _yaw(rng: np.random.Generator, limit_deg: float) -> float:
@@ -162,7 +169,7 @@ def lone_layout(obj: str, held: bool = False) -> Layout:
 
 
 def beside_book_layout(obj: str, held: bool = False) -> Layout:
-    """The book and ``obj`` beside it (8-16 cm apart), or ``obj`` held above the table."""
+    """The book and ``obj`` beside it (10-15 cm apart), or ``obj`` held above the table."""
 
     def layout(rng: np.random.Generator, st: dict[str, ObjectStyle], axes: Axes) -> list[Placement]:
         book = _xy(rng, (-0.08, 0.06), (-0.1, 0.1))
@@ -216,8 +223,9 @@ LIFT_HEIGHT = 0.08
 LOWER_HEIGHT = 0.06
 
 
-def _tilt_ok(pose: Pose, limit: float = 30.0) -> bool:
-    return pose.up_tilt_deg < limit
+def _upright(obj: str, final: State, st: dict[str, ObjectStyle]) -> bool:
+    """A cup must end upright (tilted under 30 degrees); boxes and books may lie any way."""
+    return st[obj].shape != "cylinder" or final[obj].up_tilt_deg < 30.0
 
 
 def push_criterion(obj: str, axis: str, sign: float) -> Criterion:
@@ -229,7 +237,7 @@ def push_criterion(obj: str, axis: str, sign: float) -> Criterion:
         u = axes.right if axis == "right" else axes.away
         moved = float(sign * d @ u)
         on_table = bool(final[obj].pos[2] > 0.0)
-        upright = _tilt_ok(final[obj]) if st[obj].shape == "cylinder" else True
+        upright = _upright(obj, final, st)
         ok = moved >= PUSH_DISTANCE and on_table and upright
         return Outcome(
             ok,
@@ -264,7 +272,7 @@ def _yaw_of(quat: np.ndarray) -> float:
 def onto_book_criterion(obj: str) -> Criterion:
     def crit(init: State, final: State, axes: Axes, st: dict[str, ObjectStyle]) -> Outcome:
         on, dist = _on_book(obj, final, st)
-        upright = _tilt_ok(final[obj]) if st[obj].shape == "cylinder" else True
+        upright = _upright(obj, final, st)
         ok = on and upright
         d0 = float(np.linalg.norm(init[obj].pos[:2] - init["book"].pos[:2]))
         progress = 1.0 if ok else 0.9 * float(np.clip(1 - dist / max(d0, 1e-6), 0, 1))
@@ -535,7 +543,3 @@ def get_task(name: str) -> TaskSpec:
         if t.instruction == norm:
             return t
     raise KeyError(f"unknown task {name!r}; known: {', '.join(TASKS)}")
-
-
-def default_styles() -> dict[str, ObjectStyle]:
-    return dict(STYLES)

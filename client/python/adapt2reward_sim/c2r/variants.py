@@ -20,8 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .scene import TRAIN_CAMERA, Camera, ObjectStyle, Placement
-from .tasks import STYLES
+from .scene import STYLES, TRAIN_CAMERA, Camera, ObjectStyle, Placement
 
 VARIANTS = ("train", "viewpoint", "distractors", "objects")
 
