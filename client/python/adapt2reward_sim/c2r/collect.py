@@ -31,8 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adapt2reward_client.episodes import EpisodeWriter
-
+from ..collection import collect_balanced, open_writer, resume
 from .env import FRAMES, C2REnv
 from .tasks import HELDOUT_TASKS, TASKS, TRAIN_TASKS, get_task
 from .variants import VARIANTS
@@ -131,57 +130,54 @@ def collect_task(
     """Collects one task's episodes into ``out`` (resuming); False when short after the
     attempt limit (50x the episodes asked for unless given)."""
     spec = get_task(task)
-    writer = (
-        EpisodeWriter.append(out)
-        if (out / "episodes.jsonl").is_file()
-        else EpisodeWriter.create(out)
-    )
+    writer = open_writer(out)
     prefix = f"c2r-{spec.key}-{variant}-s{seed}"
-    mine = [r for r in writer.records if r.id.startswith(prefix + "-")]
-    have = {True: sum(r.success for r in mine), False: sum(not r.success for r in mine)}
+    have, start = resume(writer, prefix)
     want = {True: successes, False: failures}
-    nxt = 1 + max((int(r.metadata.get("attempt", -1)) for r in mine), default=-1)
     limit = max_attempts or 50 * (successes + failures)
-    while nxt < limit and (have[True] < want[True] or have[False] < want[False]):
-        need = sum(max(0, want[k] - have[k]) for k in (True, False))
-        batch = range(nxt, min(limit, nxt + max(16, min(256, 3 * need))))
-        planned, keep, last = dict(have), {}, nxt - 1
-        for i, ok in pool.imap(_outcome_star, ((i, seed) for i in batch), chunksize=4):
-            last = i
-            if planned[ok] < want[ok]:
-                keep[i] = ok
-                planned[ok] += 1
-        nxt = last + 1
-        for a in pool.imap(_attempt_star, ((i, seed) for i in keep)):
-            if a.success != keep[a.index] or a.frames is None:
-                raise RuntimeError(f"{prefix}: attempt {a.index} replayed to another outcome")
-            writer.write(
-                f"{prefix}-{a.index:06d}",
-                a.frames,
-                instruction=spec.instruction,
-                success=a.success,
-                source=SOURCE[a.kind],
-                variant=variant,
-                seed=a.seed,
-                metadata={
-                    "attempt": a.index,
-                    "generator": a.kind,
-                    "criterion": a.values,
-                    "task_key": spec.key,
-                    "domain": "c2r",
-                    "split": spec.split,
-                    "action": a.action,
-                    "frames_after_step": list(STORED_STEPS),
-                    "episode_frames": FRAMES,
-                },
-            )
-            have[a.success] += 1
+
+    def record(a: Attempt) -> None:
+        if a.frames is None:
+            raise RuntimeError(f"{prefix}: attempt {a.index} replayed without frames")
+        writer.write(
+            f"{prefix}-{a.index:06d}",
+            a.frames,
+            instruction=spec.instruction,
+            success=a.success,
+            source=SOURCE[a.kind],
+            variant=variant,
+            seed=a.seed,
+            metadata={
+                "attempt": a.index,
+                "generator": a.kind,
+                "criterion": a.values,
+                "task_key": spec.key,
+                "domain": "c2r",
+                "split": spec.split,
+                "action": a.action,
+                "frames_after_step": list(STORED_STEPS),
+                "episode_frames": FRAMES,
+            },
+        )
+
+    def progress(nxt: int) -> None:
         print(
             f"{spec.key} [{variant}]: {have[True]}/{want[True]} successes, "
             f"{have[False]}/{want[False]} failures after {nxt} attempts",
             file=sys.stderr,
             flush=True,
         )
+
+    collect_balanced(
+        have,
+        want,
+        start,
+        limit,
+        lambda batch: pool.imap(_outcome_star, ((i, seed) for i in batch), chunksize=4),
+        lambda keep: pool.imap(_attempt_star, ((i, seed) for i in keep)),
+        record,
+        progress,
+    )
     writer.close()
     return have[True] >= want[True] and have[False] >= want[False]
 

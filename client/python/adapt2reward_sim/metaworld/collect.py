@@ -29,6 +29,7 @@ import numpy as np
 
 from adapt2reward_client.episodes import EpisodeWriter
 
+from ..collection import collect_balanced, open_writer, resume
 from .appearance import Lighting, oriented_task, random_scene
 from .env import MetaWorldTaskEnv
 from .tasks import CupPushExpert, TaskSpec, get_task
@@ -323,17 +324,10 @@ def run(args: argparse.Namespace, scene: FixedScene | None) -> int:
     """Collect as ``main`` does, with ``scene`` (None: the named variant) for every attempt."""
 
     spec = get_task(args.task)
-    out: Path = args.out
-    writer = (
-        EpisodeWriter.append(out)
-        if (out / "episodes.jsonl").is_file()
-        else EpisodeWriter.create(out)
-    )
+    writer = open_writer(args.out)
     prefix = f"{spec.key}-{args.variant}-s{args.seed}"
-    mine = [r for r in writer.records if r.id.startswith(prefix + "-")]
-    have = {True: sum(r.success for r in mine), False: sum(not r.success for r in mine)}
+    have, start = resume(writer, prefix)
     want = {True: args.successes, False: args.failures}
-    start = 1 + max((int(r.metadata.get("attempt", -1)) for r in mine), default=-1)
     limit = args.max_attempts or 50 * (args.successes + args.failures)
     print(
         f"{spec.instruction} [{args.variant}]: have {have[True]} successes, {have[False]} "
@@ -349,43 +343,35 @@ def run(args: argparse.Namespace, scene: FixedScene | None) -> int:
             ids = tuple(stored_frames_at(60, args.segments, args.segment_frames))
         else:
             ids = tuple(stored_frames(60, args.segments, args.frames_per_segment))
-        nxt = start
-        while nxt < limit and (have[True] < want[True] or have[False] < want[False]):
-            need = sum(max(0, want[k] - have[k]) for k in (True, False))
-            batch = range(nxt, min(limit, nxt + max(16, min(256, 3 * need))))
-            planned = dict(have)
-            keep: dict[int, bool] = {}
-            last = nxt - 1
-            for i, ok in pool.imap(_outcome_star, ((i, args.seed) for i in batch), chunksize=4):
-                last = i
-                if planned[ok] < want[ok]:
-                    keep[i] = ok
-                    planned[ok] += 1
-                if planned[True] >= want[True] and planned[False] >= want[False]:
-                    break
-            nxt = last + 1
-            for a in pool.imap(_attempt_star, ((i, args.seed, ids) for i in keep)):
-                if a.success != keep[a.index]:
-                    raise RuntimeError(
-                        f"attempt {a.index} replayed with rendering gave a different outcome"
-                    )
-                write_attempt(
-                    writer,
-                    f"{prefix}-{a.index:06d}",
-                    a,
-                    spec,
-                    args.variant,
-                    ids,
-                    scene_seed=args.scene_seed,
-                )
-                have[a.success] += 1
-                print(
-                    f"[{have[True]}/{want[True]} successes, {have[False]}/{want[False]} "
-                    f"failures] attempt {a.index} {a.kind}: "
-                    f"{'success' if a.success else 'failure'}",
-                    file=sys.stderr,
-                    flush=True,
-                )
+
+        def record(a: Attempt) -> None:
+            write_attempt(
+                writer,
+                f"{prefix}-{a.index:06d}",
+                a,
+                spec,
+                args.variant,
+                ids,
+                scene_seed=args.scene_seed,
+            )
+            done = have[True] + (a.success is True), have[False] + (a.success is False)
+            print(
+                f"[{done[0]}/{want[True]} successes, {done[1]}/{want[False]} "
+                f"failures] attempt {a.index} {a.kind}: "
+                f"{'success' if a.success else 'failure'}",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        collect_balanced(
+            have,
+            want,
+            start,
+            limit,
+            lambda batch: pool.imap(_outcome_star, ((i, args.seed) for i in batch), chunksize=4),
+            lambda keep: pool.imap(_attempt_star, ((i, args.seed, ids) for i in keep)),
+            record,
+        )
         pool.terminate()
     writer.close()
     short = {k: want[k] - have[k] for k in (True, False) if have[k] < want[k]}
