@@ -14,7 +14,7 @@ IMAGES=${IMAGES:-"server model sim"}
 MODEL=${A2R_MODEL:-models/adapt2reward-metaworld}
 [ "$BASE" = a2r-debian:bookworm ] && A2R_BASE=$BASE docker/build-base.sh
 if [ ! -x target/release/a2r-server ] || [ ! -x target/release/a2r-client ] || [ ! -x target/release/a2r ]; then
-  cargo build --release -p adapt2reward -p a2r-server -p a2r-client --bins
+  cargo build --release -p a2r-cli -p a2r-server -p a2r-client --bins
 fi
 PY=${PY:-python3}
 [ -x .venv/bin/python ] && PY=.venv/bin/python

@@ -1,7 +1,8 @@
-"""Robot episodes on disk: reader and writer of the format of ``adapt2reward::data::episodes``.
+"""Robot episodes on disk: reader and writer of the format of
+``adapt2reward_train::data::episodes``.
 
-The Rust engine (``src/data/episodes/``) reads and writes the same format; ``docs/datasets.md``
-is the reference. A dataset is a directory::
+The Rust training crate (``train/src/data/episodes/``) reads and writes the same format;
+``docs/datasets.md`` is the reference. A dataset is a directory::
 
     DIR/episodes.jsonl     one JSON object per line, one line per episode
     DIR/frames/<id>.png    the episode's frames stacked vertically: 8-bit RGB, W wide, T*H high

@@ -9,7 +9,7 @@ use std::path::Path;
 use font8x8::{UnicodeFonts, BASIC_FONTS};
 use image::{Rgb, RgbImage};
 
-use crate::error::{Error, Result};
+use adapt2reward::error::{Error, Result};
 
 /// One named line of a [`line_chart`]; points are connected in the given order, and a
 /// non-finite point (NaN or infinite coordinate) is skipped and breaks the line.

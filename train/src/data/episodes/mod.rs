@@ -56,7 +56,7 @@ use image::{ColorType, ImageDecoder};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::error::{Error, Result};
+use adapt2reward::error::{Error, Result};
 
 pub use reader::{Counts, EpisodeDataset, Summary};
 pub use synth::{write_synthetic, SynthOptions, SYNTH_TASKS, SYNTH_VARIANTS};

@@ -23,20 +23,20 @@ use super::clustering::{align_to_previous, spherical_kmeans, Clustering};
 use super::losses::{bce_loss, cdc_loss, fvlc_loss, vlc_loss};
 use super::optim::{cosine_with_warmup, AdamW, GroupConfig, ParamGroup};
 use super::token_cache;
-use crate::config::ModelConfig;
 use crate::data::episodes::{EpisodeDataset, Frames};
 use crate::data::splits::SplitSpec;
 use crate::data::ssv2::{Ssv2Dataset, TaskText};
-use crate::error::{Error, Result};
-use crate::input::InputBuilder;
-use crate::instruction::normalize;
-use crate::manifest::{resolve, FileRef, Manifest, ModelFiles, FORMAT};
-use crate::model::frame_encoder::FrameEncoder;
-use crate::model::layers::l2_normalize;
-use crate::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
-use crate::model::{Adapter, RewardModel};
-use crate::sampling::segment_random_indices;
-use crate::weights::{load_tensors, save_tensors, verify_sha256, CheckedWeights};
+use adapt2reward::config::ModelConfig;
+use adapt2reward::error::{Error, Result};
+use adapt2reward::input::InputBuilder;
+use adapt2reward::instruction::normalize;
+use adapt2reward::manifest::{resolve, FileRef, Manifest, ModelFiles, FORMAT};
+use adapt2reward::model::frame_encoder::FrameEncoder;
+use adapt2reward::model::layers::l2_normalize;
+use adapt2reward::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
+use adapt2reward::model::{Adapter, RewardModel};
+use adapt2reward::sampling::segment_random_indices;
+use adapt2reward::weights::{load_tensors, save_tensors, verify_sha256, CheckedWeights};
 
 mod batch;
 mod checkpoint;
@@ -128,8 +128,8 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            base_model: crate::paths::default_model_dir(),
-            backbones: vec![crate::paths::backbones_dir()],
+            base_model: adapt2reward::paths::default_model_dir(),
+            backbones: vec![adapt2reward::paths::backbones_dir()],
             robot_data: PathBuf::new(),
             robot_split: SplitSpec::default(),
             human_data: None,

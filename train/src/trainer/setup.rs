@@ -83,7 +83,7 @@ impl Run {
         })?;
         let tokenizer = TextTokenizer::from_file(&tok_path, mcfg.max_text_tokens)?;
         let adapter_vars = varmap_from(
-            crate::init::seeded_adapter(&mcfg, tasks.len(), cfg.seed)?
+            adapt2reward::init::seeded_adapter(&mcfg, tasks.len(), cfg.seed)?
                 .into_iter()
                 .collect(),
         )?;

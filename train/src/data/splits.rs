@@ -10,7 +10,7 @@
 //! - `variants`: robot episodes by `variant` (exact); does not apply to human videos;
 //! - `templates`: human videos by SSv2 template; does not apply to robot episodes.
 //!
-//! Task texts and templates compare after [`crate::instruction::normalize`] (lower case, runs of white space
+//! Task texts and templates compare after [`adapt2reward::instruction::normalize`] (lower case, runs of white space
 //! collapsed), templates also with their slots' brackets dropped ([`normalize_template`]), so
 //! `"Closing drawer"` matches `"closing drawer"` and `"Closing [Something]"` matches the SSv2
 //! template `"Closing [something]"` and the labels-file key `"Closing something"`.
@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::episodes::EpisodeRecord;
 use crate::data::ssv2::{generic_template, Ssv2Video};
-use crate::error::{Error, Result};
+use adapt2reward::error::{Error, Result};
 
 /// The paper's four target tasks (environment generalisation trains and tests on them; task
 /// generalisation tests on them).
@@ -63,7 +63,7 @@ pub const PAPER_HUMAN_TEMPLATES: [&str; 12] = [
     "Pushing [something] with [something]",
 ];
 
-use crate::instruction::normalize;
+use adapt2reward::instruction::normalize;
 
 /// [`normalize`] of the template with its slots' brackets dropped
 /// (`"Closing [Something]"` → `"closing something"`).

@@ -1,7 +1,7 @@
 //! Unit tests of the trainer on a tiny random model.
 use super::*;
 use crate::data::episodes::{write_synthetic, SynthOptions};
-use crate::init::{init_model, BackboneSource};
+use adapt2reward::init::{init_model, BackboneSource};
 
 /// A run on a tiny random model and 12 synthetic episodes (batches of 4 + 4), its
 /// failure clusters made; `tweak` adjusts the configuration first.

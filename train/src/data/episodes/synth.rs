@@ -6,7 +6,7 @@ use std::path::Path;
 use image::codecs::png::CompressionType;
 
 use super::*;
-use crate::error::Result;
+use adapt2reward::error::Result;
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SynthOptions {

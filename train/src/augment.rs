@@ -7,8 +7,8 @@ use image::{ImageBuffer, Rgb};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
-use crate::preprocess::{Preprocessor, IMAGENET_MEAN, IMAGENET_STD};
+use adapt2reward::error::{Error, Result};
+use adapt2reward::preprocess::{Preprocessor, IMAGENET_MEAN, IMAGENET_STD};
 
 /// Augmentation strengths (0 disables a part).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -251,7 +251,7 @@ fn homography(from: &[[f64; 2]; 4], to: &[[f64; 2]; 4]) -> Option<[f64; 8]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::preprocess::FrameRef;
+    use adapt2reward::preprocess::FrameRef;
     use rand::SeedableRng;
 
     #[test]

@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 
 use candle_core::Tensor;
 
-use crate::error::Result;
-use crate::weights::{load_tensors, save_tensors};
+use adapt2reward::error::Result;
+use adapt2reward::weights::{load_tensors, save_tensors};
 
 /// The one naming scheme of cache directories, shared by the trainer and the evaluator:
 /// `frame-tokens-<frame encoder sha256, 12 hex>-<W>x<H>`, then `-<rule tag><T>` when the cache
@@ -17,7 +17,7 @@ pub fn dir(
     frame_encoder_sha256: &str,
     width: usize,
     height: usize,
-    sampled: Option<(crate::sampling::SamplingRule, usize)>,
+    sampled: Option<(adapt2reward::sampling::SamplingRule, usize)>,
 ) -> PathBuf {
     let sha = &frame_encoder_sha256[..frame_encoder_sha256.len().min(12)];
     let frames = match sampled {

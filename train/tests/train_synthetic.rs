@@ -6,16 +6,19 @@
 //! exactly the result of an uninterrupted one; the trained model directory is served as it is.
 //! The project's own `a2r dataset synth` task (a displacement past a threshold from a random
 //! start, random colours, near misses and random failures) is learned too.
+#[path = "../../tests/common/mod.rs"]
 mod common;
 
 use std::path::{Path, PathBuf};
 
-use adapt2reward::data::episodes::{write_synthetic, EpisodeInfo, EpisodeWriter, SynthOptions};
-use adapt2reward::data::splits::SplitSpec;
 use adapt2reward::init::{init_model, BackboneSource};
-use adapt2reward::train::clustering::purity;
-use adapt2reward::train::eval::{evaluate, EvalConfig};
-use adapt2reward::train::trainer::{train, HumanData, TrainConfig};
+use adapt2reward_train::clustering::purity;
+use adapt2reward_train::data::episodes::{
+    write_synthetic, EpisodeInfo, EpisodeWriter, SynthOptions,
+};
+use adapt2reward_train::data::splits::SplitSpec;
+use adapt2reward_train::eval::{evaluate, EvalConfig};
+use adapt2reward_train::trainer::{train, HumanData, TrainConfig};
 use rand::{Rng, SeedableRng};
 
 const TASKS: [&str; 2] = ["push it right", "go left now"];
@@ -260,7 +263,7 @@ fn trainer_learns_the_synth_dataset() {
         seed: 0,
         ..TrainConfig::default()
     };
-    let log = |l: &adapt2reward::train::trainer::StepLog, _: usize| {
+    let log = |l: &adapt2reward_train::trainer::StepLog, _: usize| {
         if l.step.is_multiple_of(100) {
             eprintln!(
                 "step {} cdc {:.3} vlc {:.3} fvlc {:.3} tau {:.3}",
@@ -330,7 +333,7 @@ fn trainer_learns_clusters_reloads_and_resumes() {
         &std::fs::read_to_string(cfg.out.join("checkpoints/epoch-005/state.json")).expect("state"),
     )
     .expect("json");
-    let data = adapt2reward::data::episodes::EpisodeDataset::open(robot).expect("open");
+    let data = adapt2reward_train::data::episodes::EpisodeDataset::open(robot).expect("open");
     for task in TASKS {
         let keys = state["failure_keys"][task].as_array().expect("keys");
         let assign: Vec<usize> = state["clusters"][task]["assignments"]
@@ -494,7 +497,7 @@ fn cache_listing(dir: &Path, prefix: &str) -> (usize, usize) {
 
 #[test]
 fn ablation_switches_and_shared_caches() {
-    use adapt2reward::train::trainer::LossWeights;
+    use adapt2reward_train::trainer::LossWeights;
     let fx = Fixture::new(4, 8, 3, 2);
     let (t, robot) = (fx.dir(), &fx.robot);
     let shared = t.join("shared-cache");
@@ -611,8 +614,8 @@ fn ablation_switches_and_shared_caches() {
     );
     // Tokens computed in other batches (training's) agree to float rounding: the same AUCs,
     // rewards within 1e-5.
-    let close = |a: &adapt2reward::train::eval::EvalReport,
-                 b: &adapt2reward::train::eval::EvalReport| {
+    let close = |a: &adapt2reward_train::eval::EvalReport,
+                 b: &adapt2reward_train::eval::EvalReport| {
         assert_eq!(a.groups.len(), b.groups.len());
         for (x, y) in a.groups.iter().zip(&b.groups) {
             assert_eq!((&x.task, &x.variant, x.auc), (&y.task, &y.variant, y.auc));

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::*;
-use crate::error::{Error, Result};
-use crate::instruction::normalize;
+use adapt2reward::error::{Error, Result};
+use adapt2reward::instruction::normalize;
 
 /// Per-group episode counts of a [`Summary`].
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -1,12 +1,12 @@
 //! `a2r dataset …`: summarise, checksum and synthesise robot-episode datasets (the format of
-//! `adapt2reward::data::episodes`, documented in docs/datasets.md).
+//! `adapt2reward_train::data::episodes`, documented in docs/datasets.md).
 use std::io::Write;
 use std::path::PathBuf;
 
-use adapt2reward::data::episodes::{
+use adapt2reward_train::data::episodes::{
     write_synthetic, Counts, EpisodeDataset, Summary, SynthOptions,
 };
-use adapt2reward::data::splits;
+use adapt2reward_train::data::splits;
 use anyhow::Context;
 use rayon::prelude::*;
 use serde::Serialize;
@@ -35,7 +35,7 @@ pub enum DatasetCmd {
     },
     /// Write a small synthetic dataset (a square sliding left or right) to a new directory.
     ///
-    /// Deterministic in --seed; see `adapt2reward::data::episodes::write_synthetic`.
+    /// Deterministic in --seed; see `adapt2reward_train::data::episodes::write_synthetic`.
     Synth {
         #[arg(long)]
         out: PathBuf,

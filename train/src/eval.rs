@@ -11,12 +11,12 @@ use serde::{Deserialize, Serialize};
 use super::token_cache;
 use crate::data::episodes::{EpisodeDataset, EpisodeRecord};
 use crate::data::splits::SplitSpec;
-use crate::error::{Error, Result};
-use crate::input::InputBuilder;
-use crate::instruction::normalize;
-use crate::manifest::load_model;
-use crate::model::reward_model::{scores_from_features, TrajectoryScore};
-use crate::preprocess::FrameRef;
+use adapt2reward::error::{Error, Result};
+use adapt2reward::input::InputBuilder;
+use adapt2reward::instruction::normalize;
+use adapt2reward::manifest::load_model;
+use adapt2reward::model::reward_model::{scores_from_features, TrajectoryScore};
+use adapt2reward::preprocess::FrameRef;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -31,7 +31,7 @@ pub struct EvalConfig {
     /// Frame-encoder arithmetic (`None`: the training layers, f32). A token cache is keyed by
     /// the frame encoder, not the precision: give each precision its own cache directory.
     #[serde(default)]
-    pub precision: Option<crate::config::Precision>,
+    pub precision: Option<adapt2reward::config::Precision>,
 }
 
 /// One (task, variant) group.

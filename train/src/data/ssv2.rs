@@ -28,8 +28,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::data::episodes::{validate_id, Frames};
-use crate::error::{Error, Result};
-use crate::instruction::normalize;
+use adapt2reward::error::{Error, Result};
+use adapt2reward::instruction::normalize;
 
 /// Folder under the root that holds one folder of frames per video.
 pub const FRAMES_DIR: &str = "frames";

@@ -2,9 +2,9 @@
 //! evaluator, with a progress bar and the output files.
 use std::path::PathBuf;
 
-use adapt2reward::data::splits::SplitSpec;
-use adapt2reward::train::eval::{evaluate, markdown, EvalConfig};
-use adapt2reward::train::trainer::{train, HumanData, TrainConfig};
+use adapt2reward_train::data::splits::SplitSpec;
+use adapt2reward_train::eval::{evaluate, markdown, EvalConfig};
+use adapt2reward_train::trainer::{train, HumanData, TrainConfig};
 use anyhow::Context;
 use clap::Args;
 
@@ -168,7 +168,7 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
             v.len() == 4,
             "--loss-weights {w:?}: expected cdc,vlc,fvlc,bce"
         );
-        cfg.losses = adapt2reward::train::trainer::LossWeights {
+        cfg.losses = adapt2reward_train::trainer::LossWeights {
             cdc: v[0],
             vlc: v[1],
             fvlc: v[2],
@@ -249,7 +249,7 @@ pub fn run_eval(a: EvalArgs) -> anyhow::Result<()> {
             }
             let groups: Vec<(String, Vec<f32>, Vec<f32>)> =
                 groups.into_iter().map(|(k, (s, f))| (k, s, f)).collect();
-            adapt2reward::plot::histogram_panels(
+            adapt2reward_train::plot::histogram_panels(
                 &dir.join("rewards.png"),
                 &format!("reward of successes vs failures: {}", report.model_id),
                 &groups,

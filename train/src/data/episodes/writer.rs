@@ -9,7 +9,7 @@ use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ExtendedColorType, ImageEncoder};
 
 use super::*;
-use crate::error::{Error, Result};
+use adapt2reward::error::{Error, Result};
 
 /// Appends episodes to a dataset directory (see the module header for the guarantees).
 #[derive(Debug)]
