@@ -1,8 +1,11 @@
 //! Videos from disk for the client: a folder of PNG/JPEG frames (in name order) or a `.npy`
-//! uint8 array of shape (T, H, W, 3); and the server's frame sampling rules.
+//! uint8 array of shape (T, H, W, 3), read with `ndarray-npy`; and the server's frame sampling rules.
 use std::path::Path;
 
 use adapt2reward_proto::v1::{frame, Frame, FrameSampling, PackedFrames, Trajectory};
+use ndarray::ArrayView4;
+use ndarray_npy::npy::header::Header;
+use ndarray_npy::{ViewNpyError, ViewNpyExt};
 
 use crate::ClientError;
 
@@ -174,74 +177,53 @@ fn load_dir(dir: &Path) -> Result<Video, ClientError> {
     Ok(Video::Encoded(frames))
 }
 
-/// Parses a `.npy` uint8 array of shape (T, H, W, 3), C order.
+/// Parses a `.npy` uint8 array of shape (T, H, W, 3) (C or Fortran order) with `ndarray-npy`.
+///
+/// The array is viewed in place (`ViewNpyExt`), never allocated from the header's shape, so a
+/// header that claims more pixels than the file holds costs nothing; the pixels are then copied
+/// out once, row-major.
 pub fn parse_npy(bytes: &[u8]) -> Result<Video, String> {
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return Err("not a .npy file".into());
-    }
-    let major = bytes[6];
-    let (hlen, start) = match major {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
-        2 | 3 if bytes.len() >= 12 => (
-            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
-            12,
-        ),
-        _ => return Err(format!("unsupported .npy version {major}")),
-    };
-    let header = bytes
-        .get(start..start + hlen)
-        .and_then(|h| std::str::from_utf8(h).ok())
-        .ok_or("truncated .npy header")?;
-    let descr = header
-        .split("'descr':")
-        .nth(1)
-        .and_then(|s| s.split('\'').nth(1))
-        .ok_or("no descr in .npy header")?;
-    if !matches!(descr, "|u1" | "<u1" | ">u1" | "u1") {
-        return Err(format!("dtype {descr}, expected uint8 (|u1)"));
-    }
-    if header.contains("'fortran_order': True") {
-        return Err("Fortran-order arrays are not supported".into());
-    }
-    let shape_str = header
-        .split("'shape':")
-        .nth(1)
-        .and_then(|s| s.split('(').nth(1))
-        .and_then(|s| s.split(')').next())
-        .ok_or("no shape in .npy header")?;
-    let shape: Vec<usize> = shape_str
-        .split(',')
-        .map(str::trim)
-        .filter(|s| !s.is_empty())
-        .map(|s| {
-            s.parse::<usize>()
-                .map_err(|e| format!("bad shape {shape_str:?}: {e}"))
-        })
-        .collect::<Result<_, _>>()?;
-    let [t, h, w, c] = shape.as_slice() else {
+    let header =
+        Header::from_reader(&mut &bytes[..]).map_err(|e| format!("not a .npy file: {e}"))?;
+    let shape = header.shape.clone();
+    let [_, _, _, c] = shape.as_slice() else {
         return Err(format!("shape {shape:?}, expected (T, H, W, 3)"));
     };
     if *c != 3 {
         return Err(format!("shape {shape:?}: last dimension must be 3 (RGB)"));
     }
-    let data = &bytes[start + hlen..];
-    // A header can claim any shape: its byte count must not overflow (the fuzzer found one).
-    let need = t
-        .checked_mul(*h)
-        .and_then(|v| v.checked_mul(*w))
-        .and_then(|v| v.checked_mul(3))
-        .ok_or_else(|| format!("shape {shape:?} is too large"))?;
-    if data.len() != need {
-        return Err(format!(
-            "{} data bytes for shape {shape:?}, expected {need}",
-            data.len()
-        ));
-    }
+    let need = || {
+        shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .unwrap_or(usize::MAX)
+    };
+    let view = ArrayView4::<u8>::view_npy(bytes).map_err(|e| match e {
+        ViewNpyError::WrongDescriptor(d) => format!("dtype {d}, expected uint8 (|u1)"),
+        // A header can claim any shape: its byte count must not overflow (the fuzzer found one).
+        ViewNpyError::LengthOverflow => format!("shape {shape:?} is too large"),
+        ViewNpyError::MissingBytes(n) => format!(
+            "{} data bytes for shape {shape:?}, expected {}",
+            need() - n,
+            need()
+        ),
+        ViewNpyError::ExtraBytes(n) => format!(
+            "{} data bytes for shape {shape:?}, expected {}",
+            need() + n,
+            need()
+        ),
+        other => other.to_string(),
+    })?;
+    let (frames, height, width, _) = view.dim();
+    let data = match view.as_slice() {
+        Some(row_major) => row_major.to_vec(),
+        None => view.iter().copied().collect(),
+    };
     Ok(Video::Packed {
-        frames: *t,
-        height: *h,
-        width: *w,
-        data: data.to_vec(),
+        frames,
+        height,
+        width,
+        data,
     })
 }
 
@@ -255,12 +237,20 @@ mod tests {
         let found = include_bytes!("../../tests/fixtures/fuzz/npy-shape-overflow.npy");
         assert!(parse_npy(found).is_err());
         let header =
-            "{'descr': '|u1', 'fortran_order': False, 'shape': (4294967296, 4294967296, 2, 3), }";
+            "{'descr': '|u1', 'fortran_order': False, 'shape': (4294967296, 4294967296, 2, 3), }\n";
         let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
         bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
         bytes.extend_from_slice(header.as_bytes());
         let e = parse_npy(&bytes).unwrap_err();
         assert!(e.contains("too large"), "{e}");
+        // A shape of 3 TB that fits in usize, with no pixels: refused from the view, nothing
+        // allocated (reading it into an owned array first would try to allocate 3 TB).
+        let huge = npy("(100000, 100000, 100, 3)", "|u1", &[1, 2, 3]);
+        let e = parse_npy(&huge).unwrap_err();
+        assert!(
+            e.contains("3 data bytes") && e.contains("expected 3000000000000"),
+            "{e}"
+        );
     }
 
     fn npy(shape: &str, descr: &str, data: &[u8]) -> Vec<u8> {
@@ -299,6 +289,46 @@ mod tests {
         assert!(parse_npy(&npy("(2, 3, 4, 3)", "|u1", &data[..10]))
             .unwrap_err()
             .contains("expected 72"));
+        let mut long = data.clone();
+        long.push(0);
+        assert!(parse_npy(&npy("(2, 3, 4, 3)", "|u1", &long))
+            .unwrap_err()
+            .contains("73 data bytes"));
+        assert!(parse_npy(b"\x93NUMPZ\x01\x00")
+            .unwrap_err()
+            .contains("not a .npy file"));
+    }
+
+    #[test]
+    fn fortran_order_arrays_come_out_row_major() {
+        // numpy.asfortranarray(a).tofile order: the first axis varies fastest.
+        let (t, h, w, c) = (2usize, 3usize, 4usize, 3usize);
+        let value =
+            |i: usize, j: usize, k: usize, l: usize| ((((i * h + j) * w + k) * c) + l) as u8;
+        let mut fortran = Vec::new();
+        for l in 0..c {
+            for k in 0..w {
+                for j in 0..h {
+                    for i in 0..t {
+                        fortran.push(value(i, j, k, l));
+                    }
+                }
+            }
+        }
+        let mut header =
+            "{'descr': '|u1', 'fortran_order': True, 'shape': (2, 3, 4, 3), }".to_string();
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(' ');
+        }
+        header.push('\n');
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(header.as_bytes());
+        bytes.extend_from_slice(&fortran);
+        let Video::Packed { data, .. } = parse_npy(&bytes).expect("parse") else {
+            panic!("packed")
+        };
+        assert_eq!(data, (0..(t * h * w * c) as u8).collect::<Vec<u8>>());
     }
 
     /// The golden cases the engine's `sample_indices` wrote (`tests/fixtures/frame_sampling.json`
