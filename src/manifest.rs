@@ -133,6 +133,53 @@ pub fn resolve(model_dir: &Path, search: &[PathBuf], f: &FileRef) -> Result<Path
         })
 }
 
+/// Finds `f` (see [`resolve`]) and checks its sha256.
+pub fn checked_path(model_dir: &Path, search: &[PathBuf], f: &FileRef) -> Result<PathBuf> {
+    let p = resolve(model_dir, search, f)?;
+    verify_sha256(&p, &f.sha256)?;
+    Ok(p)
+}
+
+/// A model directory's backbone files, found and hash-checked.
+#[derive(Debug, Clone)]
+pub struct BackbonePaths {
+    pub frame_encoder: PathBuf,
+    pub text_encoder: PathBuf,
+    pub tokenizer: PathBuf,
+}
+
+impl BackbonePaths {
+    /// The backbone files of `files` for the model in `dir`, looked up as [`resolve`] does.
+    pub fn find(dir: &Path, search: &[PathBuf], files: &ModelFiles) -> Result<Self> {
+        Ok(BackbonePaths {
+            frame_encoder: checked_path(dir, search, &files.frame_encoder)?,
+            text_encoder: checked_path(dir, search, &files.text_encoder)?,
+            tokenizer: checked_path(dir, search, &files.tokenizer)?,
+        })
+    }
+
+    /// The frame encoder (DINOv2), every key and shape checked.
+    pub fn load_frame_encoder(&self, cfg: &ModelConfig, device: &Device) -> Result<FrameEncoder> {
+        CheckedWeights::open(&self.frame_encoder)?.load(device, &[], |vb| {
+            FrameEncoder::load(&cfg.frame_encoder, cfg.image_height, cfg.image_width, vb)
+        })
+    }
+
+    /// The text encoder (MiniLM) and its tokenizer.
+    pub fn load_text(
+        &self,
+        cfg: &ModelConfig,
+        device: &Device,
+    ) -> Result<(TextEncoder, TextTokenizer)> {
+        let encoder =
+            CheckedWeights::open(&self.text_encoder)?.load(device, IGNORED_KEYS, |vb| {
+                TextEncoder::load(&cfg.text_encoder, vb)
+            })?;
+        let tokenizer = TextTokenizer::from_file(&self.tokenizer, cfg.max_text_tokens)?;
+        Ok((encoder, tokenizer))
+    }
+}
+
 /// A model loaded from its directory.
 pub struct LoadedModel {
     pub manifest: Manifest,
@@ -141,28 +188,15 @@ pub struct LoadedModel {
 }
 
 /// Loads and checks a model directory. `search` lists backbone directories for files that are
-/// not in the model directory itself.
+/// not in the model directory itself. The trainer builds its models from the same
+/// [`BackbonePaths`].
 pub fn load_model(dir: &Path, search: &[PathBuf], device: &Device) -> Result<LoadedModel> {
     let manifest = Manifest::read(dir)?;
     let cfg = manifest.config.clone();
-    let files = &manifest.files;
-    let path_of = |f: &FileRef| -> Result<PathBuf> {
-        let p = resolve(dir, search, f)?;
-        verify_sha256(&p, &f.sha256)?;
-        Ok(p)
-    };
-    let frame_path = path_of(&files.frame_encoder)?;
-    let text_path = path_of(&files.text_encoder)?;
-    let tok_path = path_of(&files.tokenizer)?;
-    let adapter_path = path_of(&files.adapter)?;
-
-    let frame_encoder = CheckedWeights::open(&frame_path)?.load(device, &[], |vb| {
-        FrameEncoder::load(&cfg.frame_encoder, cfg.image_height, cfg.image_width, vb)
-    })?;
-    let text_encoder = CheckedWeights::open(&text_path)?.load(device, IGNORED_KEYS, |vb| {
-        TextEncoder::load(&cfg.text_encoder, vb)
-    })?;
-    let tokenizer = TextTokenizer::from_file(&tok_path, cfg.max_text_tokens)?;
+    let backbones = BackbonePaths::find(dir, search, &manifest.files)?;
+    let adapter_path = checked_path(dir, search, &manifest.files.adapter)?;
+    let frame_encoder = backbones.load_frame_encoder(&cfg, device)?;
+    let (text_encoder, tokenizer) = backbones.load_text(&cfg, device)?;
     let n_tasks = manifest.failure_prompt_tasks.len();
     let adapter = CheckedWeights::open(&adapter_path)?
         .load(device, &[], |vb| Adapter::load(&cfg, n_tasks, vb))?;

@@ -30,13 +30,12 @@ use adapt2reward::config::ModelConfig;
 use adapt2reward::error::{Error, Result};
 use adapt2reward::input::InputBuilder;
 use adapt2reward::instruction::normalize;
-use adapt2reward::manifest::{resolve, FileRef, Manifest, ModelFiles, FORMAT};
+use adapt2reward::manifest::{BackbonePaths, FileRef, Manifest, ModelFiles, FORMAT};
 use adapt2reward::model::frame_encoder::FrameEncoder;
 use adapt2reward::model::layers::l2_normalize;
-use adapt2reward::model::text_encoder::{TextEncoder, TextTokenizer, IGNORED_KEYS};
 use adapt2reward::model::{Adapter, RewardModel};
 use adapt2reward::sampling::segment_random_indices;
-use adapt2reward::weights::{load_tensors, save_tensors, verify_sha256, CheckedWeights};
+use adapt2reward::weights::{load_tensors, save_tensors};
 
 mod batch;
 mod checkpoint;

@@ -55,33 +55,19 @@ impl Run {
             .map(|(i, t)| (t.clone(), i as u32))
             .collect();
 
-        let search = cfg.backbones.clone();
-        let path_of = |f: &FileRef| -> Result<PathBuf> {
-            let p = resolve(&cfg.base_model, &search, f)?;
-            verify_sha256(&p, &f.sha256)?;
-            Ok(p)
-        };
-        let frame_path = path_of(&base.files.frame_encoder)?;
-        let text_path = path_of(&base.files.text_encoder)?;
-        let tok_path = path_of(&base.files.tokenizer)?;
+        let backbones = BackbonePaths::find(&cfg.base_model, &cfg.backbones, &base.files)?;
         let n_layers = mcfg.frame_encoder.num_hidden_layers;
         let train_blocks = cfg.train_frame_blocks.min(n_layers);
         let (frame_encoder, frame_vars) = if train_blocks == 0 {
-            let f = CheckedWeights::open(&frame_path)?.load(&device, &[], |vb| {
-                FrameEncoder::load(&mcfg.frame_encoder, mcfg.image_height, mcfg.image_width, vb)
-            })?;
-            (f, None)
+            (backbones.load_frame_encoder(&mcfg, &device)?, None)
         } else {
-            let vm = varmap_from(load_tensors(&frame_path)?)?;
+            let vm = varmap_from(load_tensors(&backbones.frame_encoder)?)?;
             let vb = VarBuilder::from_varmap(&vm, DType::F32, &device);
             let f =
                 FrameEncoder::load(&mcfg.frame_encoder, mcfg.image_height, mcfg.image_width, vb)?;
             (f, Some(vm))
         };
-        let text_encoder = CheckedWeights::open(&text_path)?.load(&device, IGNORED_KEYS, |vb| {
-            TextEncoder::load(&mcfg.text_encoder, vb)
-        })?;
-        let tokenizer = TextTokenizer::from_file(&tok_path, mcfg.max_text_tokens)?;
+        let (text_encoder, tokenizer) = backbones.load_text(&mcfg, &device)?;
         let adapter_vars = varmap_from(
             adapt2reward::init::seeded_adapter(&mcfg, tasks.len(), cfg.seed)?
                 .into_iter()
