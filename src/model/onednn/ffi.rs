@@ -1,0 +1,360 @@
+//! The oneDNN C API (2.x), loaded at run time with `libloading`: the few types, constants and
+//! functions the bf16 linear layer needs, the library and its CPU engine, per-thread streams,
+//! and owned primitive descriptors and memories that free themselves.
+use std::ffi::{c_char, c_int, c_void, CStr};
+use std::sync::OnceLock;
+
+pub(super) type Status = c_int;
+pub(super) type Handle = *mut c_void;
+
+/// `dnnl_memory_desc_t` of oneDNN 2.x (696 bytes); opaque here, sized with headroom.
+#[repr(C, align(8))]
+pub(super) struct MemDesc([u8; 1024]);
+/// `dnnl_matmul_desc_t` of oneDNN 2.x (2,800 bytes), with headroom.
+#[repr(C, align(8))]
+pub(super) struct MatmulDesc([u8; 4096]);
+
+#[repr(C)]
+pub(super) struct ExecArg {
+    pub(super) arg: c_int,
+    pub(super) memory: Handle,
+}
+
+#[repr(C)]
+pub(super) struct Version {
+    pub(super) major: c_int,
+    pub(super) minor: c_int,
+    pub(super) patch: c_int,
+    pub(super) hash: *const c_char,
+    pub(super) cpu_runtime: u32,
+    pub(super) gpu_runtime: u32,
+}
+
+pub(super) const DNNL_SUCCESS: Status = 0;
+pub(super) const ENGINE_CPU: c_int = 1;
+pub(super) const STREAM_DEFAULT: u32 = 1;
+pub(super) const DT_BF16: c_int = 2;
+pub(super) const DT_F32: c_int = 3;
+pub(super) const TAG_ANY: c_int = 1;
+pub(super) const TAG_AB: c_int = 3;
+pub(super) const TAG_BA: c_int = 22;
+pub(super) const QUERY_IMPL_INFO_STR: c_int = 8;
+pub(super) const QUERY_WEIGHTS_MD: c_int = 131;
+pub(super) const ARG_SRC: c_int = 1;
+pub(super) const ARG_DST: c_int = 17;
+pub(super) const ARG_WEIGHTS: c_int = 33;
+pub(super) const ARG_BIAS: c_int = 41;
+pub(super) const ALG_GELU_ERF: c_int = 48;
+/// `dnnl_cpu_isa_avx512_core_bf16`: the ISA bits that native bf16 needs.
+pub(super) const ISA_AVX512_CORE_BF16: c_int = 0xe7;
+/// `dnnl_cpu_isa_avx512_core_amx`.
+pub(super) const ISA_AVX512_CORE_AMX: c_int = 0x3e7;
+
+macro_rules! api {
+    ($($name:ident : $sym:literal => fn($($arg:ty),*) -> $ret:ty;)*) => {
+        pub(super) struct Api {
+            _lib: libloading::Library,
+            $(pub(super) $name: unsafe extern "C" fn($($arg),*) -> $ret,)*
+        }
+        impl Api {
+            pub(super) fn load(path: &str) -> Result<Self, String> {
+                // SAFETY: loading oneDNN runs its (well-behaved) library constructors only.
+                let lib = unsafe { libloading::Library::new(path) }
+                    .map_err(|e| format!("cannot load {path}: {e}"))?;
+                $(
+                    // SAFETY: the signature is oneDNN 2.x's, checked against its version below.
+                    let $name = unsafe {
+                        *lib.get::<unsafe extern "C" fn($($arg),*) -> $ret>($sym)
+                            .map_err(|e| format!("{path} has no {}: {e}",
+                                String::from_utf8_lossy(&$sym[..$sym.len() - 1])))?
+                    };
+                )*
+                Ok(Self { _lib: lib, $($name,)* })
+            }
+        }
+    };
+}
+
+api! {
+    version: b"dnnl_version\0" => fn() -> *const Version;
+    effective_isa: b"dnnl_get_effective_cpu_isa\0" => fn() -> c_int;
+    engine_create: b"dnnl_engine_create\0" => fn(*mut Handle, c_int, usize) -> Status;
+    stream_create: b"dnnl_stream_create\0" => fn(*mut Handle, Handle, u32) -> Status;
+    stream_wait: b"dnnl_stream_wait\0" => fn(Handle) -> Status;
+    stream_destroy: b"dnnl_stream_destroy\0" => fn(Handle) -> Status;
+    md_init_by_tag: b"dnnl_memory_desc_init_by_tag\0" =>
+        fn(*mut MemDesc, c_int, *const i64, c_int, c_int) -> Status;
+    matmul_desc_init: b"dnnl_matmul_desc_init\0" =>
+        fn(*mut MatmulDesc, *const MemDesc, *const MemDesc, *const MemDesc, *const MemDesc)
+            -> Status;
+    attr_create: b"dnnl_primitive_attr_create\0" => fn(*mut Handle) -> Status;
+    attr_destroy: b"dnnl_primitive_attr_destroy\0" => fn(Handle) -> Status;
+    attr_set_post_ops: b"dnnl_primitive_attr_set_post_ops\0" => fn(Handle, Handle) -> Status;
+    post_ops_create: b"dnnl_post_ops_create\0" => fn(*mut Handle) -> Status;
+    post_ops_destroy: b"dnnl_post_ops_destroy\0" => fn(Handle) -> Status;
+    post_ops_append_eltwise: b"dnnl_post_ops_append_eltwise\0" =>
+        fn(Handle, f32, c_int, f32, f32) -> Status;
+    pd_create: b"dnnl_primitive_desc_create\0" =>
+        fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
+    pd_query_md: b"dnnl_primitive_desc_query_md\0" => fn(Handle, c_int, c_int) -> *const MemDesc;
+    pd_query: b"dnnl_primitive_desc_query\0" => fn(Handle, c_int, c_int, *mut c_void) -> Status;
+    pd_destroy: b"dnnl_primitive_desc_destroy\0" => fn(Handle) -> Status;
+    reorder_pd_create: b"dnnl_reorder_primitive_desc_create\0" =>
+        fn(*mut Handle, *const MemDesc, Handle, *const MemDesc, Handle, Handle) -> Status;
+    primitive_create: b"dnnl_primitive_create\0" => fn(*mut Handle, Handle) -> Status;
+    primitive_execute: b"dnnl_primitive_execute\0" =>
+        fn(Handle, Handle, c_int, *const ExecArg) -> Status;
+    primitive_destroy: b"dnnl_primitive_destroy\0" => fn(Handle) -> Status;
+    memory_create: b"dnnl_memory_create\0" =>
+        fn(*mut Handle, *const MemDesc, Handle, *mut c_void) -> Status;
+    memory_destroy: b"dnnl_memory_destroy\0" => fn(Handle) -> Status;
+}
+
+/// The loaded library and its CPU engine.
+pub(super) struct Dnnl {
+    pub(super) api: Api,
+    pub(super) engine: Handle,
+    pub(super) description: String,
+}
+
+// SAFETY: oneDNN engines and primitives may be used from any thread; every stream here is
+// created, used and destroyed by one call on one thread.
+unsafe impl Send for Dnnl {}
+unsafe impl Sync for Dnnl {}
+
+pub(super) fn check(what: &str, s: Status) -> Result<(), String> {
+    if s == DNNL_SUCCESS {
+        Ok(())
+    } else {
+        Err(format!("oneDNN {what} failed (status {s})"))
+    }
+}
+
+impl Dnnl {
+    pub(super) fn open() -> Result<Self, String> {
+        let path = std::env::var("A2R_DNNL_LIBRARY").unwrap_or_else(|_| "libdnnl.so.2".into());
+        // oneDNN's OpenMP threads otherwise spin after each matmul and take the cores from the
+        // rayon threads that run everything between matmuls. Read when libgomp loads (now).
+        if std::env::var_os("OMP_WAIT_POLICY").is_none() {
+            std::env::set_var("OMP_WAIT_POLICY", "passive");
+        }
+        let api = Api::load(&path)?;
+        // SAFETY: plain calls into the loaded library with valid out-pointers.
+        unsafe {
+            let v = &*(api.version)();
+            if v.major != 2 || v.minor < 5 {
+                return Err(format!(
+                    "{path} is oneDNN {}.{}.{}; the bf16 path needs 2.5–2.x",
+                    v.major, v.minor, v.patch
+                ));
+            }
+            let isa = (api.effective_isa)();
+            if isa & ISA_AVX512_CORE_BF16 != ISA_AVX512_CORE_BF16 {
+                return Err(format!(
+                    "this CPU has no AVX512-BF16 or AMX-BF16 (oneDNN ISA {isa:#x})"
+                ));
+            }
+            let units = if isa & ISA_AVX512_CORE_AMX == ISA_AVX512_CORE_AMX {
+                "AMX-BF16"
+            } else {
+                "AVX512-BF16"
+            };
+            let mut engine: Handle = std::ptr::null_mut();
+            check(
+                "engine_create",
+                (api.engine_create)(&mut engine, ENGINE_CPU, 0),
+            )?;
+            Ok(Self {
+                description: format!("oneDNN {}.{}.{} ({units})", v.major, v.minor, v.patch),
+                api,
+                engine,
+            })
+        }
+    }
+
+    pub(super) fn md(&self, dims: &[i64], dt: c_int, tag: c_int) -> Result<Box<MemDesc>, String> {
+        let mut md = Box::new(MemDesc([0; 1024]));
+        // SAFETY: `md` is larger than oneDNN 2.x's descriptor; `dims` outlives the call.
+        check("memory_desc_init", unsafe {
+            (self.api.md_init_by_tag)(&mut *md, dims.len() as c_int, dims.as_ptr(), dt, tag)
+        })?;
+        Ok(md)
+    }
+
+    /// A matmul primitive descriptor (with an optional GELU post-op).
+    pub(super) fn matmul_pd(
+        &self,
+        src: &MemDesc,
+        weights: &MemDesc,
+        bias: &MemDesc,
+        dst: &MemDesc,
+        gelu: bool,
+    ) -> Result<PrimitiveDesc<'_>, String> {
+        let api = &self.api;
+        let mut desc = Box::new(MatmulDesc([0; 4096]));
+        // SAFETY: descriptors are valid and outlive the calls; handles are destroyed below.
+        unsafe {
+            check(
+                "matmul_desc_init",
+                (api.matmul_desc_init)(&mut *desc, src, weights, bias, dst),
+            )?;
+            let mut attr: Handle = std::ptr::null_mut();
+            check("attr_create", (api.attr_create)(&mut attr))?;
+            let mut post: Handle = std::ptr::null_mut();
+            let made = (|| {
+                if gelu {
+                    check("post_ops_create", (api.post_ops_create)(&mut post))?;
+                    check(
+                        "append_eltwise",
+                        (api.post_ops_append_eltwise)(post, 1.0, ALG_GELU_ERF, 0.0, 0.0),
+                    )?;
+                    check("set_post_ops", (api.attr_set_post_ops)(attr, post))?;
+                }
+                let mut pd: Handle = std::ptr::null_mut();
+                check(
+                    "primitive_desc_create",
+                    (api.pd_create)(
+                        &mut pd,
+                        &*desc as *const MatmulDesc as *const c_void,
+                        attr,
+                        self.engine,
+                        std::ptr::null_mut(),
+                    ),
+                )?;
+                Ok(PrimitiveDesc { dnnl: self, pd })
+            })();
+            if !post.is_null() {
+                (api.post_ops_destroy)(post);
+            }
+            (api.attr_destroy)(attr);
+            made
+        }
+    }
+
+    pub(super) fn memory(&self, md: &MemDesc, data: *mut c_void) -> Result<Memory<'_>, String> {
+        let mut mem: Handle = std::ptr::null_mut();
+        // SAFETY: `md` is valid; `data` is a buffer of at least the descriptor's size (or the
+        // library's own allocation when it is DNNL_MEMORY_ALLOCATE).
+        check("memory_create", unsafe {
+            (self.api.memory_create)(&mut mem, md, self.engine, data)
+        })?;
+        Ok(Memory { dnnl: self, mem })
+    }
+
+    /// Runs `prim` with `args` on this thread's stream and waits for it.
+    pub(super) fn execute(&self, prim: Handle, args: &[ExecArg]) -> Result<(), String> {
+        let api = &self.api;
+        let stream = STREAM.with(|s| s.get(self))?;
+        // SAFETY: the primitive and memories are alive for the duration of the call; the
+        // stream is this thread's own.
+        unsafe {
+            check(
+                "execute",
+                (api.primitive_execute)(prim, stream, args.len() as c_int, args.as_ptr()),
+            )?;
+            check("stream_wait", (api.stream_wait)(stream))
+        }
+    }
+}
+
+/// A oneDNN stream for the thread that owns it, created on first use (a stream must not be
+/// used by two threads at once; creating one per call cost work on every matmul).
+pub(super) struct ThreadStream(std::cell::Cell<Handle>);
+
+impl ThreadStream {
+    pub(super) fn get(&self, d: &Dnnl) -> Result<Handle, String> {
+        if self.0.get().is_null() {
+            let mut stream: Handle = std::ptr::null_mut();
+            // SAFETY: valid engine and out-pointer.
+            check("stream_create", unsafe {
+                (d.api.stream_create)(&mut stream, d.engine, STREAM_DEFAULT)
+            })?;
+            self.0.set(stream);
+        }
+        Ok(self.0.get())
+    }
+}
+
+impl Drop for ThreadStream {
+    fn drop(&mut self) {
+        let stream = self.0.get();
+        if let (false, Ok(d)) = (stream.is_null(), dnnl()) {
+            // SAFETY: created by stream_create on this thread, destroyed once.
+            unsafe {
+                (d.api.stream_destroy)(stream);
+            }
+        }
+    }
+}
+
+thread_local! {
+    static STREAM: ThreadStream = const { ThreadStream(std::cell::Cell::new(std::ptr::null_mut())) };
+}
+
+pub(super) struct PrimitiveDesc<'a> {
+    pub(super) dnnl: &'a Dnnl,
+    pub(super) pd: Handle,
+}
+
+impl PrimitiveDesc<'_> {
+    pub(super) fn weights_md(&self) -> *const MemDesc {
+        // SAFETY: valid pd; the pointer lives as long as it.
+        unsafe { (self.dnnl.api.pd_query_md)(self.pd, QUERY_WEIGHTS_MD, 0) }
+    }
+
+    pub(super) fn implementation(&self) -> String {
+        let mut s: *const c_char = std::ptr::null();
+        // SAFETY: the query writes a pointer to a string owned by the pd.
+        unsafe {
+            if (self.dnnl.api.pd_query)(
+                self.pd,
+                QUERY_IMPL_INFO_STR,
+                0,
+                &mut s as *mut *const c_char as *mut c_void,
+            ) != DNNL_SUCCESS
+                || s.is_null()
+            {
+                return "unknown".into();
+            }
+            CStr::from_ptr(s).to_string_lossy().into_owned()
+        }
+    }
+
+    pub(super) fn primitive(&self) -> Result<Handle, String> {
+        let mut p: Handle = std::ptr::null_mut();
+        // SAFETY: valid pd.
+        check("primitive_create", unsafe {
+            (self.dnnl.api.primitive_create)(&mut p, self.pd)
+        })?;
+        Ok(p)
+    }
+}
+
+impl Drop for PrimitiveDesc<'_> {
+    fn drop(&mut self) {
+        // SAFETY: created by pd_create, destroyed once.
+        unsafe {
+            (self.dnnl.api.pd_destroy)(self.pd);
+        }
+    }
+}
+
+pub(super) struct Memory<'a> {
+    pub(super) dnnl: &'a Dnnl,
+    pub(super) mem: Handle,
+}
+
+impl Drop for Memory<'_> {
+    fn drop(&mut self) {
+        // SAFETY: created by memory_create, destroyed once.
+        unsafe {
+            (self.dnnl.api.memory_destroy)(self.mem);
+        }
+    }
+}
+
+pub(super) static DNNL: OnceLock<Result<Dnnl, String>> = OnceLock::new();
+
+pub(super) fn dnnl() -> Result<&'static Dnnl, String> {
+    DNNL.get_or_init(Dnnl::open).as_ref().map_err(Clone::clone)
+}
