@@ -32,6 +32,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import warnings
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
@@ -55,6 +56,7 @@ __all__ = [
     "EpisodeRecord",
     "EpisodeWriter",
     "frames_sha256",
+    "merge_datasets",
     "normalize_task",
     "validate_id",
 ]
@@ -551,3 +553,40 @@ class EpisodeDataset:
 
     def variants(self) -> list[str]:
         return sorted({r.variant for r in self._records})
+
+
+def merge_datasets(
+    sources: list[str | os.PathLike[str]], out: str | os.PathLike[str]
+) -> dict[str, int]:
+    """Merge dataset directories into ``out`` (e.g. two domains, to train one model on both).
+
+    ``out`` gets every source's episodes in order and hard links to their frames files (a copy
+    where the filesystem cannot link), so nothing is duplicated on disk. Ids must be unique
+    across the sources (:class:`EpisodeFormatError` otherwise, naming both). Rerunning is
+    cheap and picks up episodes added to a source since: files already there are kept and the
+    index is rewritten atomically. Returns the number of episodes taken from each source.
+    """
+    out = Path(out)
+    (out / FRAMES_DIR).mkdir(parents=True, exist_ok=True)
+    lines: list[str] = []
+    origin: dict[str, Path] = {}
+    counts: dict[str, int] = {}
+    for src in map(Path, sources):
+        data = EpisodeDataset.open(src)
+        for r in data:
+            if r.id in origin:
+                raise EpisodeFormatError(f"episode id {r.id!r} is in both {origin[r.id]} and {src}")
+            origin[r.id] = src
+            rel = f"{FRAMES_DIR}/{Path(r.path).name}"
+            dst = out / rel
+            if not dst.exists():
+                try:
+                    os.link(data.frames_path(r), dst)
+                except OSError:
+                    shutil.copy2(data.frames_path(r), dst)
+            lines.append(EpisodeRecord.from_json({**r.to_json(), "path": rel}).to_line())
+        counts[str(src)] = len(data)
+    tmp = out / (INDEX_FILE + ".part")
+    tmp.write_text("".join(line + "\n" for line in lines), encoding="utf-8")
+    os.replace(tmp, out / INDEX_FILE)
+    return counts

@@ -25,6 +25,7 @@ from adapt2reward_client.episodes import (
     EpisodeRecord,
     EpisodeWriter,
     frames_sha256,
+    merge_datasets,
     normalize_task,
 )
 
@@ -355,3 +356,46 @@ def test_rust_names_a_missing_frames_file(tmp_path: Path, rng: np.random.Generat
     )
     assert result.returncode != 0
     assert "cup.2.png" in result.stderr
+
+
+def test_merge_links_every_episode_and_rust_reads_the_result(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    a, b, out = tmp_path / "a", tmp_path / "b", tmp_path / "joint"
+    first = write_sample(a, rng)
+    second: dict[str, np.ndarray] = {}
+    with EpisodeWriter.create(b) as writer:
+        for i in range(3):
+            second[f"c2r-{i}"] = random_frames(rng, 4, 6, 8)
+            writer.write(
+                f"c2r-{i}", second[f"c2r-{i}"], instruction="moving book up", success=i == 0
+            )
+    assert merge_datasets([a, b], out) == {str(a): 4, str(b): 3}
+    ds = EpisodeDataset.open(out)
+    assert [r.id for r in ds] == [*first, *second]
+    for r in ds:
+        src = (a if r.id in first else b) / "frames" / f"{r.id}.png"
+        assert (out / r.path).stat().st_ino == src.stat().st_ino, "not a hard link"
+        np.testing.assert_array_equal(ds.load_frames(r), {**first, **second}[r.id])
+    merged = ds.get("drawer-0")
+    assert merged is not None and merged.metadata == EpisodeDataset.open(a).records[0].metadata
+    # The Rust reader takes the merged directory as it is: every frame decodes to the same bytes.
+    rows = rust_checksums(out)
+    assert {eid: row["sha256"] for eid, row in rows.items()} == {
+        eid: frames_sha256(f) for eid, f in {**first, **second}.items()
+    }
+    # A rerun picks up what a source gained since, and keeps the rest.
+    with EpisodeWriter.append(b) as writer:
+        writer.write(
+            "c2r-3", random_frames(rng, 2, 6, 8), instruction="moving book up", success=False
+        )
+    assert merge_datasets([a, b], out) == {str(a): 4, str(b): 4}
+    assert len(EpisodeDataset.open(out)) == 8
+
+
+def test_merge_refuses_an_id_in_two_sources(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_sample(tmp_path / "a", rng)
+    write_sample(tmp_path / "b", rng)
+    with pytest.raises(EpisodeFormatError, match="'drawer-0' is in both"):
+        merge_datasets([tmp_path / "a", tmp_path / "b"], tmp_path / "joint")
+    assert not (tmp_path / "joint" / INDEX_FILE).exists()
