@@ -12,7 +12,7 @@ cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/c2r}
 RUNS=${RUNS:-runs}
 PY=${PY:-$PWD/.venv/bin/python}
-A2R=./target/release/a2r
+A2R=${A2R:-./target/release/a2r}
 STEPS=${STEPS:-100}
 EPOCHS=${EPOCHS:-4}
 EPISODES=${EPISODES:-384}

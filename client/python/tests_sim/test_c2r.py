@@ -256,3 +256,45 @@ def test_the_metaworld_planner_runs_on_the_c2r_env_unchanged() -> None:
     # Random goal actions pass this task about 40 % of the time: among 12, the oracle's pick does.
     assert 0.0 < res.candidate_success_rate < 1.0
     assert res.success
+
+
+def test_joint_table_means_each_domains_held_out_aucs(tmp_path: Path) -> None:
+    from adapt2reward_sim.c2r import joint_table
+
+    d = tmp_path / "m"
+    (d / "metaworld").mkdir(parents=True)
+    (d / "c2r").mkdir()
+    (d / "sweep").mkdir()
+    mw = [
+        {"task": t, "variant": v, "auc": a}
+        for t, v, a in [
+            ("closing drawer", "train", 1.0),
+            ("pushing cup from left to right", "train", 0.5),
+            ("closing drawer", "test2", 0.25),
+            ("opening drawer", "train", 0.0),  # not a target task: left out
+        ]
+    ]
+    (d / "metaworld" / "report.json").write_text(json.dumps({"groups": mw}))
+    seen, unseen = TASKS[TRAIN_TASKS[0]].instruction, TASKS[HELDOUT_TASKS[0]].instruction
+    c2r = [
+        {"task": seen, "variant": "train", "auc": 0.9},
+        {"task": seen, "variant": "viewpoint", "auc": 0.6},
+        {"task": unseen, "variant": "train", "auc": 0.4},
+    ]
+    (d / "c2r" / "report.json").write_text(json.dumps({"groups": c2r}))
+    summary = {
+        "a": {"camera_mean": 0.8, "band_mean": 0.7, "appearance_mean": 0.9},
+        "b": {"camera_mean": 0.6, "band_mean": 0.5, "appearance_mean": 0.7},
+    }
+    (d / "sweep" / "run.json").write_text(json.dumps({"summary": summary}))
+    row = joint_table.row("m", d)
+    assert row["MetaWorld train"] == 0.75 and row["MetaWorld test2"] == 0.25
+    assert np.isnan(float(row["MetaWorld test1"]))
+    assert row["sweep cameras"] == pytest.approx(0.7)
+    assert row["sweep held-out band"] == pytest.approx(0.6)
+    assert row["C2R seen train"] == 0.9 and row["C2R seen viewpoint"] == 0.6
+    assert row["C2R unseen train"] == 0.4 and np.isnan(float(row["C2R unseen objects"]))
+    joint_table.write([row, joint_table.row("empty", tmp_path / "none")], tmp_path / "out")
+    md = (tmp_path / "out" / "summary.md").read_text()
+    assert "| m | 0.750 | - | 0.250 |" in md
+    assert (tmp_path / "out" / "summary.png").stat().st_size > 1000
