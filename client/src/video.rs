@@ -256,7 +256,7 @@ mod tests {
     fn npy(shape: &str, descr: &str, data: &[u8]) -> Vec<u8> {
         let mut header =
             format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
-        while (10 + header.len() + 1) % 64 != 0 {
+        while !(10 + header.len() + 1).is_multiple_of(64) {
             header.push(' ');
         }
         header.push('\n');
@@ -317,7 +317,7 @@ mod tests {
         }
         let mut header =
             "{'descr': '|u1', 'fortran_order': True, 'shape': (2, 3, 4, 3), }".to_string();
-        while (10 + header.len() + 1) % 64 != 0 {
+        while !(10 + header.len() + 1).is_multiple_of(64) {
             header.push(' ');
         }
         header.push('\n');
