@@ -95,10 +95,20 @@ pub fn line_chart(
         for (k, s) in series.iter().enumerate() {
             let colour = PALETTE[k % PALETTE.len()];
             let mut labelled = false;
+            // Each segment its own 2-px path: plotters joins a wider polyline's segments with
+            // mitres, which spike far past the data at the sharp turns of a noisy curve.
             for run in finite_runs(&s.points) {
-                let drawn = chart
-                    .draw_series(LineSeries::new(run, colour.stroke_width(2)))
-                    .map_err(draw_error)?;
+                let segments: Vec<PathElement<(f64, f64)>> = if run.len() == 1 {
+                    vec![PathElement::new(
+                        vec![run[0], run[0]],
+                        colour.stroke_width(2),
+                    )]
+                } else {
+                    run.windows(2)
+                        .map(|w| PathElement::new(vec![w[0], w[1]], colour.stroke_width(2)))
+                        .collect()
+                };
+                let drawn = chart.draw_series(segments).map_err(draw_error)?;
                 if !labelled {
                     drawn.label(s.name.as_str()).legend(move |(x, y)| {
                         PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(3))
@@ -320,9 +330,10 @@ mod tests {
         let img = load(&path);
         assert_eq!((img.width(), img.height()), LINE_CHART_SIZE);
         for (k, &c) in PALETTE.iter().take(4).enumerate() {
-            // A line across the plot is hundreds of pixels; the legend swatch alone is ~60.
+            // A line across the plot is hundreds of pixels (one per column at least, less what
+            // later series draw over); the legend swatch alone is 54.
             let n = count(&img, exactly(c));
-            assert!(n > 400, "series {k}: {n} pixels of its colour");
+            assert!(n > 300, "series {k}: {n} pixels of its colour");
         }
         assert_eq!(
             count(&img, exactly(PALETTE[4])),
@@ -355,9 +366,43 @@ mod tests {
         ];
         line_chart(&path, "odd", "x", "y", &series).unwrap();
         let img = load(&path);
-        assert!(count(&img, exactly(PALETTE[0])) > 400, "flat line");
-        assert!(count(&img, exactly(PALETTE[1])) > 300, "line with gaps");
+        assert!(count(&img, exactly(PALETTE[0])) > 300, "flat line");
+        let gaps = count(&img, exactly(PALETTE[1]));
+        assert!(gaps > 200, "line with gaps: {gaps}");
         assert_eq!(finite_runs(&series[1].points).len(), 6);
+    }
+
+    #[test]
+    fn a_noisy_curve_stays_inside_its_plot_area() {
+        // A training loss jumping up and down at every step: a mitred 2-px polyline spiked from
+        // such turns into the title and the axis labels.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("noisy.png");
+        let zigzag = Series {
+            name: "loss".into(),
+            points: (0..1200u64)
+                .map(|i| {
+                    // A fixed pseudo-random walk of spikes (an LCG), like a noisy loss.
+                    let r = i
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    (i as f64, ((r >> 33) % 1000) as f64 / 100.0)
+                })
+                .collect(),
+        };
+        line_chart(&path, "noisy", "step", "loss", &[zigzag]).unwrap();
+        let img = load(&path);
+        let (w, h) = (img.width(), img.height());
+        let outside = |y0: u32, y1: u32| {
+            let band = image::imageops::crop_imm(&img, 0, y0, w, y1 - y0).to_image();
+            count(&band, exactly(PALETTE[0]))
+        };
+        assert!(
+            count(&img, exactly(PALETTE[0])) > 1000,
+            "the curve is drawn"
+        );
+        assert_eq!(outside(0, 40), 0, "curve pixels in the title band");
+        assert_eq!(outside(h - 44, h), 0, "curve pixels in the x-axis labels");
     }
 
     #[test]
