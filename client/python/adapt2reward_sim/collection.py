@@ -6,9 +6,11 @@ the kept ones are replayed with frames (and must give the same outcome) and writ
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Protocol, TypeVar
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
 
 from adapt2reward_client.episodes import INDEX_FILE, EpisodeWriter
 
@@ -18,12 +20,52 @@ class Attempt(Protocol):
     success: bool
 
 
+class PlayedAttempt(Attempt, Protocol):
+    """An attempt replayed with frames, as the collectors write it (read-only members, so
+    each collector's dataclass fits with its own, narrower types)."""
+
+    @property
+    def kind(self) -> str: ...
+    @property
+    def seed(self) -> int: ...
+    @property
+    def frames(self) -> np.ndarray | None: ...
+    @property
+    def values(self) -> Mapping[str, Any]: ...
+
+
 A = TypeVar("A", bound=Attempt)
 
 
 def open_writer(out: Path) -> EpisodeWriter:
     """A writer appending to the dataset at ``out``, created if it is not there."""
     return EpisodeWriter.append(out) if (out / INDEX_FILE).is_file() else EpisodeWriter.create(out)
+
+
+def write_attempt(
+    writer: EpisodeWriter,
+    episode_id: str,
+    a: PlayedAttempt,
+    *,
+    instruction: str,
+    source: str,
+    variant: str,
+    metadata: dict[str, Any],
+) -> None:
+    """Writes attempt ``a`` as episode ``episode_id``: its frames and outcome, and metadata
+    starting with the attempt index, its generator (``a.kind``) and the criterion's values."""
+    if a.frames is None:
+        raise RuntimeError(f"{episode_id}: attempt {a.index} replayed without frames")
+    writer.write(
+        episode_id,
+        a.frames,
+        instruction=instruction,
+        success=a.success,
+        source=source,
+        variant=variant,
+        seed=a.seed,
+        metadata={"attempt": a.index, "generator": a.kind, "criterion": a.values, **metadata},
+    )
 
 
 def resume(writer: EpisodeWriter, prefix: str) -> tuple[dict[bool, int], int]:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..collection import collect_balanced, open_writer, resume
+from ..collection import collect_balanced, open_writer, resume, write_attempt
 from .env import FRAMES, C2REnv
 from .tasks import HELDOUT_TASKS, TASKS, TRAIN_TASKS, get_task
 from .variants import VARIANTS
@@ -137,20 +137,14 @@ def collect_task(
     limit = max_attempts or 50 * (successes + failures)
 
     def record(a: Attempt) -> None:
-        if a.frames is None:
-            raise RuntimeError(f"{prefix}: attempt {a.index} replayed without frames")
-        writer.write(
+        write_attempt(
+            writer,
             f"{prefix}-{a.index:06d}",
-            a.frames,
+            a,
             instruction=spec.instruction,
-            success=a.success,
             source=SOURCE[a.kind],
             variant=variant,
-            seed=a.seed,
             metadata={
-                "attempt": a.index,
-                "generator": a.kind,
-                "criterion": a.values,
                 "task_key": spec.key,
                 "domain": "c2r",
                 "split": spec.split,

@@ -29,6 +29,7 @@ import numpy as np
 
 from adapt2reward_client.episodes import EpisodeWriter
 
+from .. import collection
 from ..collection import collect_balanced, open_writer, resume
 from .appearance import Lighting, oriented_task, random_scene
 from .env import MetaWorldTaskEnv
@@ -262,23 +263,14 @@ def write_attempt(
 ) -> None:
     """Writes attempt ``a`` as episode ``episode_id``, with its generator, the criterion's
     values, the stored env frames and ``metadata``."""
-    writer.write(
+    collection.write_attempt(
+        writer,
         episode_id,
-        a.frames,
+        a,
         instruction=spec.instruction,
-        success=a.success,
         source=SOURCE[a.kind],
         variant=variant,
-        seed=a.seed,
-        metadata={
-            "attempt": a.index,
-            "generator": a.kind,
-            "criterion": a.values,
-            **metadata,
-            "task_key": spec.key,
-            "frames_after_action": list(ids),
-            **a.extra,
-        },
+        metadata={**metadata, "task_key": spec.key, "frames_after_action": list(ids), **a.extra},
     )
 
 
