@@ -124,15 +124,20 @@ pub fn check_frame(frame: FrameRef<'_>, limits: &FrameLimits) -> Result<()> {
             }
             Ok(())
         }
-        FrameRef::Encoded(bytes) => {
-            if bytes.is_empty() {
-                return Err(Error::InvalidInput("encoded frame is empty".into()));
-            }
-            let (format, w, h) = probe_encoded(bytes)?;
-            limits.check(w, h)?;
-            check_complete(format, bytes)
-        }
+        FrameRef::Encoded(bytes) => check_encoded(bytes, limits).map(|_| ()),
     }
+}
+
+/// The format of encoded bytes whose header parses, within `limits`, and whole; what
+/// [`check_frame`] checks of an encoded frame and [`decode_within`] before it decodes.
+fn check_encoded(bytes: &[u8], limits: &FrameLimits) -> Result<ImageFormat> {
+    if bytes.is_empty() {
+        return Err(Error::InvalidInput("encoded frame is empty".into()));
+    }
+    let (format, w, h) = probe_encoded(bytes)?;
+    limits.check(w, h)?;
+    check_complete(format, bytes)?;
+    Ok(format)
 }
 
 /// The largest image any decode here will allocate for: 64 Mpx (192 MiB of RGB8), 16384 px a
@@ -152,9 +157,7 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage> {
 /// Decodes PNG/JPEG bytes to RGB8, refusing (before allocating) an image whose header
 /// announces more than `limits`, and one that is cut off.
 pub fn decode_within(bytes: &[u8], limits: &FrameLimits) -> Result<RgbImage> {
-    let (format, w, h) = probe_encoded(bytes)?;
-    limits.check(w, h)?;
-    check_complete(format, bytes)?;
+    let format = check_encoded(bytes, limits)?;
     let img = image::load_from_memory_with_format(bytes, format)
         .map_err(|e| Error::InvalidInput(format!("undecodable image: {e}")))?;
     Ok(img.to_rgb8())

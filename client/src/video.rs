@@ -183,9 +183,9 @@ fn load_dir(dir: &Path) -> Result<Video, ClientError> {
 /// header that claims more pixels than the file holds costs nothing; the pixels are then copied
 /// out once, row-major.
 pub fn parse_npy(bytes: &[u8]) -> Result<Video, String> {
-    let header =
-        Header::from_reader(&mut &bytes[..]).map_err(|e| format!("not a .npy file: {e}"))?;
-    let shape = header.shape.clone();
+    let shape = Header::from_reader(&mut &bytes[..])
+        .map_err(|e| format!("not a .npy file: {e}"))?
+        .shape;
     let [_, _, _, c] = shape.as_slice() else {
         return Err(format!("shape {shape:?}, expected (T, H, W, 3)"));
     };
