@@ -13,8 +13,9 @@
 #   2. train  runs/joint-a2r-112x84
 #   3. eval   a2r eval on data/metaworld/heldout (robust.sh) and data/c2r/heldout, and the
 #             MetaWorld camera sweep (data/sweep), for joint, c2r-only and default
-#   4. table  docs/results/joint/{summary.md,summary.csv}
-# usage: scripts/experiments/joint.sh [merge|train|eval|table ...]   (default: all); resumable.
+#   4. table  docs/results/joint/{summary.md,summary.csv,summary.png}
+#   5. rl     the RL client with the joint model's reward on three C2R cells ($RUNS/c2r-rl-joint)
+# usage: scripts/experiments/joint.sh [merge|train|eval|table|rl ...]   (default: all); resumable.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY=${PY:-$PWD/.venv/bin/python}
@@ -26,8 +27,9 @@ STEPS=${STEPS:-150}
 AUG=${AUG:-0}
 PORT=${PORT:-50193}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
+. scripts/experiments/sweep_score.sh
 JOINT=$RUNS/joint-a2r-112x84
-stages=("${@:-merge train eval table}")
+stages=("${@:-merge train eval table rl}")
 has() { [[ " ${stages[*]} " == *" $1 "* ]]; }
 
 if has merge; then
@@ -67,22 +69,32 @@ if has eval; then
       --cache-dir "$RUNS/cache-heldout$r" > "$out/metaworld.log" 2>&1
     [ -f "$out/c2r/report.json" ] || "$A2R" eval --model-dir "$dir" --data data/c2r/heldout \
       --out "$out/c2r" --cache-dir "$RUNS/cache-c2r-heldout$r" > "$out/c2r.log" 2>&1
-    if [ ! -f "$out/sweep/run.json" ]; then
-      rm -f "$out/addr"
-      A2R_METRICS_ADDR=off "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$dir" \
-        > "$out/server.log" 2>&1 &
-      pid=$!
-      "$PY" -m adapt2reward_sim.metaworld.sweep score --data data/sweep --addr "127.0.0.1:$PORT" \
-        --out "$out/sweep" --label "$name" > "$out/sweep.log" 2>&1 \
-        || { kill "$pid"; wait "$pid" || true; tail -5 "$out/sweep.log"; exit 1; }
-      kill "$pid"; wait "$pid" || true
-    fi
+    [ -f "$out/sweep/run.json" ] || sweep_score "$dir" data/sweep "$out/sweep" "$name" \
+      "$out/sweep" || exit 1
     echo "evaluated $name"
   done
 fi
 
 if has table; then
   margs=(); for m in "${models[@]}"; do margs+=("${m%%=*}=$RUNS/joint-eval/${m%%=*}"); done
-  (cd client/python && "$PY" -m adapt2reward_sim.c2r.joint_table --out ../../docs/results/joint \
-    "${margs[@]/=/=../../}")
+  "$PY" -m adapt2reward_sim.c2r.joint_table --out docs/results/joint "${margs[@]}"
+fi
+
+# The DDPG + CEM client with the joint model's reward on the C2R cells where the C2R-only
+# model's reward taught nothing (README, the RL table): one training seed each.
+if has rl; then
+  out=$RUNS/c2r-rl-joint; mkdir -p "$out"
+  "$BIN/a2r-server" --model-dir "$JOINT/model" --addr "127.0.0.1:$PORT" --metrics-addr off \
+    > "$out/server.log" 2>&1 &
+  srv=$!; trap 'kill $srv 2>/dev/null || true' EXIT
+  for cell in "viewpoint push_box_left_to_right" "objects push_cup_left_to_right" \
+      "distractors move_box_away_from_box"; do
+    read -r variant task <<< "$cell"
+    run=$out/$task-$variant-server
+    [ -f "$run/eval.json" ] && continue
+    (cd client/python && "$PY" -m adapt2reward_sim.c2r.rl --task "$task" --variant "$variant" \
+      --reward server --server "127.0.0.1:$PORT" --episodes 384 --eval-trials 50 \
+      --out "../../$run" --resume) 2> "$run.log"
+    echo "done $run: $(tail -1 "$run.log")"
+  done
 fi

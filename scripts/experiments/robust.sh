@@ -25,6 +25,7 @@ PORT=${PORT:-50191}
 BIN=${BIN:-./target/release}
 A2R=$BIN/a2r
 export MUJOCO_GL=${MUJOCO_GL:-egl}
+. scripts/experiments/sweep_score.sh
 TASKS=(close_drawer move_faucet_handle push_cup_away push_cup_left_to_right)
 INSTR=("closing drawer" "moving the handle of the faucet" "moving cup away from the camera" "pushing cup from left to right")
 mkdir -p "$RUNS/sweep"
@@ -83,13 +84,7 @@ for m in "${models[@]}"; do
     echo "evaluated $name"
   fi
   if [ ! -f "$RUNS/sweep/$name/run.json" ] || [ -n "${RESCORE:-}" ]; then
-    A2R_METRICS_ADDR=off "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$dir" \
-      > "$RUNS/sweep-$name.server.log" 2>&1 &
-    pid=$!
-    "$PY" -m adapt2reward_sim.metaworld.sweep score --data "$SWEEP" --addr "127.0.0.1:$PORT" \
-      --out "$RUNS/sweep/$name" --label "$name" > "$RUNS/sweep-$name.log" 2>&1 \
-      || { kill "$pid"; wait "$pid" || true; tail -5 "$RUNS/sweep-$name.log"; exit 1; }
-    kill "$pid"; wait "$pid" || true
+    sweep_score "$dir" "$SWEEP" "$RUNS/sweep/$name" "$name" "$RUNS/sweep-$name" || exit 1
     tail -n 1 "$RUNS/sweep-$name.log"
   fi
 done

@@ -36,7 +36,7 @@ import shutil
 import warnings
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
@@ -584,7 +584,7 @@ def merge_datasets(
                     os.link(data.frames_path(r), dst)
                 except OSError:
                     shutil.copy2(data.frames_path(r), dst)
-            lines.append(EpisodeRecord.from_json({**r.to_json(), "path": rel}).to_line())
+            lines.append(replace(r, path=rel).to_line())
         counts[str(src)] = len(data)
     tmp = out / (INDEX_FILE + ".part")
     tmp.write_text("".join(line + "\n" for line in lines), encoding="utf-8")

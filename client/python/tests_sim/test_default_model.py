@@ -9,7 +9,6 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from adapt2reward_client import RewardClient
@@ -20,6 +19,7 @@ from adapt2reward_sim.metaworld.tasks import get_task
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
 from helpers import DEFAULT_MODEL, ServerProcess, start_server, stop_server  # noqa: E402
+from served import served_auc  # noqa: E402
 
 # (task, variant, minimum AUC on 8 + 8 fresh episodes; the offline tables report 48 per cell).
 # The episodes are seeded, so the figures are fixed. Measured with the committed default (the
@@ -47,16 +47,7 @@ def test_committed_model_separates_fresh_successes_and_failures(
     args = ["--task", task, "--variant", variant, "--scene-seed", "7", "--seed", "900"]
     args += ["--successes", "8", "--failures", "8", "--frames-per-segment", "1"]
     assert collect.main([*args, "--out", str(out), "--workers", "2"]) == 0
-    data = EpisodeDataset.open(out)
-    with RewardClient(server.address) as c:
-        info = c.info()
-        assert info.adapter_trained
-        videos = [data.load_frames(r) for r in data.records]
-        scores = c.score(get_task(task).instruction, videos)
-    rewards = np.array([s.reward for s in scores])
-    labels = np.array([r.success for r in data.records])
-    assert labels.sum() == 8 and (~labels).sum() == 8
-    a = sweep.roc_auc(list(rewards[labels]), list(rewards[~labels]))
+    a = served_auc(server.address, get_task(task).instruction, EpisodeDataset.open(out))
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"
 
 

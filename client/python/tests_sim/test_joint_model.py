@@ -12,22 +12,21 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from adapt2reward_client import RewardClient
 from adapt2reward_client.episodes import EpisodeDataset
 from adapt2reward_sim.c2r import TASKS
 from adapt2reward_sim.c2r import collect as c2r_collect
 from adapt2reward_sim.metaworld import collect as mw_collect
-from adapt2reward_sim.metaworld import sweep
 from adapt2reward_sim.metaworld.tasks import get_task
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
 from helpers import REPO_ROOT, ServerProcess, start_server, stop_server  # noqa: E402
+from served import served_auc  # noqa: E402
 
 JOINT_MODEL = REPO_ROOT / "models" / "adapt2reward-joint"
+MODEL_ID = "a2r-joint-112x84"
 
 # (task, variant, minimum AUC of the success probability on 8 + 8 fresh episodes, seed 77).
 # The episodes are seeded, so the figures are fixed; measured: 0.812, 1.000, 0.844, 1.000.
@@ -51,17 +50,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     stop_server(s)
 
 
-def _auc(data: EpisodeDataset, instruction: str, address: str, field: str) -> float:
-    with RewardClient(address) as c:
-        info = c.info()
-        assert info.adapter_trained and info.model_id == "a2r-joint-112x84"
-        scores = c.score(instruction, [data.load_frames(r) for r in data.records])
-    values = np.array([getattr(s, field) for s in scores], dtype=float)
-    labels = np.array([r.success for r in data.records], dtype=bool)
-    assert labels.sum() == 8 and (~labels).sum() == 8
-    return sweep.roc_auc(list(values[labels]), list(values[~labels]))
-
-
 @pytest.mark.parametrize(("task", "variant", "minimum"), C2R_CASES)
 def test_joint_model_separates_fresh_c2r_episodes(
     server: ServerProcess, tmp_path: Path, task: str, variant: str, minimum: float
@@ -69,9 +57,8 @@ def test_joint_model_separates_fresh_c2r_episodes(
     out = tmp_path / "c2r"
     args = ["--tasks", task, "--variants", variant, "--successes", "8", "--failures", "8"]
     assert c2r_collect.main([*args, "--seed", "77", "--out", str(out), "--workers", "2"]) == 0
-    a = _auc(
-        EpisodeDataset.open(out), TASKS[task].instruction, server.address, "success_probability"
-    )
+    data = EpisodeDataset.open(out)
+    a = served_auc(server.address, TASKS[task].instruction, data, "success_probability", MODEL_ID)
     print(f"{task} [{variant}]: AUC {a:.3f}")
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"
 
@@ -84,6 +71,8 @@ def test_joint_model_separates_fresh_metaworld_episodes(
     args = ["--task", task, "--variant", variant, "--scene-seed", "7", "--seed", "900"]
     args += ["--successes", "8", "--failures", "8", "--frames-per-segment", "1"]
     assert mw_collect.main([*args, "--out", str(out), "--workers", "2"]) == 0
-    a = _auc(EpisodeDataset.open(out), get_task(task).instruction, server.address, "reward")
+    a = served_auc(
+        server.address, get_task(task).instruction, EpisodeDataset.open(out), model_id=MODEL_ID
+    )
     print(f"{task} [{variant}]: AUC {a:.3f}")
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"
