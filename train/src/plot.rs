@@ -330,10 +330,9 @@ mod tests {
         let img = load(&path);
         assert_eq!((img.width(), img.height()), LINE_CHART_SIZE);
         for (k, &c) in PALETTE.iter().take(4).enumerate() {
-            // A line across the plot is hundreds of pixels (one per column at least, less what
-            // later series draw over); the legend swatch alone is 54.
+            // A line across the plot is hundreds of pixels; the legend swatch alone is 54.
             let n = count(&img, exactly(c));
-            assert!(n > 300, "series {k}: {n} pixels of its colour");
+            assert!(n > 400, "series {k}: {n} pixels of its colour");
         }
         assert_eq!(
             count(&img, exactly(PALETTE[4])),
@@ -366,9 +365,9 @@ mod tests {
         ];
         line_chart(&path, "odd", "x", "y", &series).unwrap();
         let img = load(&path);
-        assert!(count(&img, exactly(PALETTE[0])) > 300, "flat line");
+        assert!(count(&img, exactly(PALETTE[0])) > 400, "flat line");
         let gaps = count(&img, exactly(PALETTE[1]));
-        assert!(gaps > 200, "line with gaps: {gaps}");
+        assert!(gaps > 300, "line with gaps: {gaps}");
         assert_eq!(finite_runs(&series[1].points).len(), 6);
     }
 
