@@ -779,6 +779,11 @@ fn without_onednn_the_server_serves_in_f32_and_says_why() {
         log.contains("bf16 unavailable") && log.contains(missing),
         "no reason logged:\n{log}"
     );
+    // Without the library the f32 layers run on candle's ops, and the log says so.
+    assert!(
+        log.contains("backend=\"candle\"") || log.contains("backend=candle"),
+        "{log}"
+    );
 }
 
 #[test]

@@ -71,6 +71,12 @@ fn fused_f32_layers_give_the_training_layers_scores() {
     fused.prepare_inference(Precision::F32).expect("f32");
     assert_eq!(fused.frame_encoder.precision(), Some(Precision::F32));
     assert_eq!(reference.frame_encoder.precision(), None);
+    // With oneDNN here (CI installs libdnnl2) f32 runs on its matmuls, else on candle's.
+    let backend = fused.frame_encoder.inference_backend().expect("backend");
+    match adapt2reward::model::onednn::f32_support() {
+        Ok(_) => assert!(backend.starts_with("oneDNN"), "{backend}"),
+        Err(_) => assert_eq!(backend, "candle"),
+    }
     let t = reference.config.frames;
     let data = frames(&reference, 6 * t, 1);
     let a = rewards(&mut reference, data.clone());

@@ -9,18 +9,22 @@
 # TRAIN_CAMERA=M also writes M successes + M failures per task from the training scene (the
 # training camera, MetaWorld's colours; variant `train`, attempt seed 0) into the same directory,
 # so that one run can train on both (`--variant randomized --variant train`).
+# SEED=S (default 0) seeds the randomised episodes (ids `<task>-randomized-s<S>-…`): another
+# seed gives other scenes, e.g. `DATA=data/metaworld-extra SEED=1` for more training data
+# (robust.sh merges it).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/metaworld}
 PY=${PY:-.venv/bin/python}
 N=${N:-200}
+SEED=${SEED:-0}
 TRAIN_CAMERA=${TRAIN_CAMERA:-0}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 TASKS=(close_drawer move_faucet_handle push_cup_away push_cup_left_to_right)
 for t in "${TASKS[@]}"; do
   s=$SECONDS
   "$PY" -m adapt2reward_sim.metaworld.collect --task "$t" --randomize --segment-frames 3,8,15 \
-    --successes "$N" --failures "$N" --seed 0 --out "$DATA/randomized" 2>&1 | tail -n 1
+    --successes "$N" --failures "$N" --seed "$SEED" --out "$DATA/randomized" 2>&1 | tail -n 1
   echo "randomized $t: $((SECONDS - s)) s"
 done
 if [ "$TRAIN_CAMERA" -gt 0 ]; then

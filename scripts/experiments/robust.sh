@@ -46,13 +46,15 @@ w=${SIZE%x*}; h=${SIZE#*x}
 targs=(); for t in "${INSTR[@]}"; do targs+=(--task "$t"); done
 models=("paper=models/adapt2reward-metaworld-paper")
 models+=("default=models/adapt2reward-metaworld")
-# train NAME RULE AUG EPOCHS [GRID] [VARIANTS]: a model on the randomised scenes, AUG cached
+# train NAME RULE AUG EPOCHS [GRID] [VARIANTS] [DATA_DIR]: a model on the randomised scenes
+# ($DATA/randomized, or DATA_DIR), AUG cached
 # augmented copies, EPOCHS x STEPS steps; GRID (e.g. 4x3) adds region tokens
 # (temporal.region_grid); VARIANTS (default "randomized") are the variants of $DATA/randomized
 # it trains on ("randomized train" adds the training-camera episodes of TRAIN_CAMERA=M).
 # Region models keep their frame tokens in their own caches (more positions per frame).
 train() {
   local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-} variants=${6:-randomized}
+  local data=${7:-$DATA/randomized}
   case " ${MODELS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
   local vargs=(); for v in $variants; do vargs+=(--variant "$v"); done
   local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}" cache="$RUNS/cache-rand${grid:+-regions}"
@@ -61,7 +63,7 @@ train() {
   local run="$RUNS/$name"
   if [ ! -f "$run/model/model.json" ]; then
     s=$SECONDS
-    "$A2R" train --base-model "$base" --robot-data "$DATA/randomized" "${targs[@]}" \
+    "$A2R" train --base-model "$base" --robot-data "$data" "${targs[@]}" \
       "${vargs[@]}" --out "$run" --cache-dir "$cache" --no-temporal-jitter \
       --epochs "$epochs" --steps-per-epoch "$STEPS" --seed 0 --cached-augmentations "$aug" \
       --model-id "a2r-metaworld-$name" --resume > "$run.train.log" 2>&1
@@ -72,6 +74,14 @@ train() {
 train rand-a2r-112x84-aug2-segment-middle segment-middle 2 8
 train rand-a2r-112x84-aug0-regions segment-middle 0 4 4x3
 train mix-a2r-112x84-aug2-regions segment-middle 2 8 4x3 "randomized train"
+# Twice the randomised scenes: $DATA/randomized and a second seed's 1,600 episodes
+# (`DATA=data/metaworld-extra SEED=1 scripts/experiments/collect_randomized.sh`), merged.
+EXTRA=${EXTRA:-data/metaworld-extra}
+if [ -d "$EXTRA/randomized" ]; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-2x" "$DATA/randomized" \
+    "$EXTRA/randomized" | tail -n 1
+  train mix2x-a2r-112x84-aug2-regions segment-middle 2 8 4x3 "randomized train" "$DATA/randomized-2x"
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

@@ -131,6 +131,12 @@ fn load(
         .model
         .prepare_inference(precision)
         .map_err(|e| format!("cannot prepare the frame encoder in {precision}: {e}"))?;
+    tracing::info!(
+        worker = index,
+        %precision,
+        backend = loaded.model.frame_encoder.inference_backend().unwrap_or_default(),
+        "frame encoder prepared"
+    );
     if let Some(c) = settings.frame_chunk {
         loaded.model.config.max_batch_frames = c.max(1);
     }

@@ -2,9 +2,12 @@
 //! [B, L, 3, H, d] straight to the context [B, L, H·d], one frame per task and its heads in
 //! turn, with each head's queries, keys, values and scores in a scratch buffer that stays in
 //! cache: no per-head tensors, no score tensor, no separate scale or softmax pass. The query must already be
-//! scaled by 1/√d (the inference layers fold it into the weights). AVX-512 or AVX2+FMA code is
-//! chosen at run time.
+//! scaled by 1/√d (the inference layers fold it into the weights). The context is written in
+//! the next matmul's input type (f32 or bf16). AVX-512 or AVX2+FMA code is chosen at run time;
+//! head sizes that are not a multiple of [`LB`] take a plain loop.
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+
+use super::kernels::Elem;
 
 /// Fused attention over `qkv` [B, L, 3·H·d] (q, k, v, each head-major) → [B, L, H·d].
 pub fn fused_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
@@ -36,6 +39,17 @@ fn exp_nonpositive(x: f32) -> f32 {
         0.0
     } else {
         y
+    }
+}
+
+/// `a·b + c`, fused (one rounding, one instruction) where the caller's code has FMA units
+/// (`F`); without them `mul_add` would be a library call, so the two operations stay apart.
+#[inline(always)]
+fn fmadd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if F {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
     }
 }
 
@@ -86,9 +100,9 @@ fn padded(l: usize, d: usize) -> (usize, usize, usize) {
 /// Register-blocked: QB queries × LB keys of scores, and QB queries × LB dimensions of context,
 /// stay in registers across their inner loops. `d` must be a multiple of LB.
 #[inline(always)]
-fn head_body(
+fn head_body<T: Elem, const F: bool, const A512: bool>(
     src: &[f32],
-    dst: &mut [f32],
+    dst: &mut [T],
     scratch: &mut [f32],
     l: usize,
     heads: usize,
@@ -114,24 +128,15 @@ fn head_body(
         v[j * d..(j + 1) * d].copy_from_slice(&src[base + 2 * heads * d..][..d]);
     }
     // Scores.
-    for i0 in (0..lq).step_by(QB) {
-        let qb = &q[i0 * d..(i0 + QB) * d];
-        for j0 in (0..lk).step_by(LB) {
-            let mut acc = [[0f32; LB]; QB];
-            for (c, kcol) in kt.chunks_exact(lk).enumerate() {
-                let kr = &kcol[j0..j0 + LB];
-                for (r, a) in acc.iter_mut().enumerate() {
-                    let qv = qb[r * d + c];
-                    for (x, &k) in a.iter_mut().zip(kr) {
-                        *x += qv * k;
-                    }
-                }
-            }
-            for (r, a) in acc.iter().enumerate() {
-                p[(i0 + r) * lk + j0..][..LB].copy_from_slice(a);
-            }
-        }
+    #[cfg(target_arch = "x86_64")]
+    if A512 {
+        // SAFETY: A512 is set only by `frame_avx512`, which runs where AVX-512F was detected.
+        unsafe { scores_avx512(q, kt, p, lq, lk, d) };
+    } else {
+        scores_plain::<F>(q, kt, p, lq, lk, d);
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    scores_plain::<F>(q, kt, p, lq, lk, d);
     // Softmax over the L real keys of each row (padding columns get probability 0).
     for prow in p.chunks_exact_mut(lk) {
         let (real, pad) = prow.split_at_mut(l);
@@ -144,6 +149,75 @@ fn head_body(
         pad.iter_mut().for_each(|s| *s = 0.0);
     }
     // Context.
+    let at = Head {
+        l,
+        lq,
+        lk,
+        heads,
+        d,
+        h,
+    };
+    #[cfg(target_arch = "x86_64")]
+    if A512 {
+        // SAFETY: as for the scores.
+        unsafe { context_avx512(p, v, dst, at) };
+        return;
+    }
+    context_plain::<T, F>(p, v, dst, at);
+}
+
+/// Where a head's context goes: L tokens (Lq, Lk padded), head `h` of `heads` of size d.
+#[derive(Clone, Copy)]
+struct Head {
+    l: usize,
+    lq: usize,
+    lk: usize,
+    heads: usize,
+    d: usize,
+    h: usize,
+}
+
+/// Scores `p` [Lq, Lk] = `q` [Lq, d] · `kt` [d, Lk], QB × LB blocks in registers.
+#[inline(always)]
+fn scores_plain<const F: bool>(
+    q: &[f32],
+    kt: &[f32],
+    p: &mut [f32],
+    lq: usize,
+    lk: usize,
+    d: usize,
+) {
+    for i0 in (0..lq).step_by(QB) {
+        let qb = &q[i0 * d..(i0 + QB) * d];
+        for j0 in (0..lk).step_by(LB) {
+            let mut acc = [[0f32; LB]; QB];
+            for (c, kcol) in kt.chunks_exact(lk).enumerate() {
+                let kr = &kcol[j0..j0 + LB];
+                for (r, a) in acc.iter_mut().enumerate() {
+                    let qv = qb[r * d + c];
+                    for (x, &k) in a.iter_mut().zip(kr) {
+                        *x = fmadd::<F>(qv, k, *x);
+                    }
+                }
+            }
+            for (r, a) in acc.iter().enumerate() {
+                p[(i0 + r) * lk + j0..][..LB].copy_from_slice(a);
+            }
+        }
+    }
+}
+
+/// Context rows of `dst` (head `h`) = `p` [Lq, Lk] · `v` [L, d], QB × LB blocks in registers.
+#[inline(always)]
+fn context_plain<T: Elem, const F: bool>(p: &[f32], v: &[f32], dst: &mut [T], at: Head) {
+    let Head {
+        l,
+        lq,
+        lk,
+        heads,
+        d,
+        h,
+    } = at;
     for i0 in (0..lq).step_by(QB) {
         for c0 in (0..d).step_by(LB) {
             let mut acc = [[0f32; LB]; QB];
@@ -153,26 +227,145 @@ fn head_body(
                 for (r, a) in acc.iter_mut().enumerate() {
                     let pv = pb[r * lk + j];
                     for (x, &w) in a.iter_mut().zip(vr) {
-                        *x += pv * w;
+                        *x = fmadd::<F>(pv, w, *x);
                     }
                 }
             }
             for (r, a) in acc.iter().enumerate() {
                 let i = i0 + r;
                 if i < l {
-                    dst[i * heads * d + h * d + c0..][..LB].copy_from_slice(a);
+                    let o = &mut dst[i * heads * d + h * d + c0..][..LB];
+                    for (o, &x) in o.iter_mut().zip(a) {
+                        *o = T::from_f32(x);
+                    }
                 }
             }
         }
     }
 }
 
+/// [`scores_plain`] in AVX-512 registers: 4 queries × 32 keys in 8 accumulators.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn scores_avx512(q: &[f32], kt: &[f32], p: &mut [f32], lq: usize, lk: usize, d: usize) {
+    use std::arch::x86_64::*;
+    assert!(q.len() >= lq * d && kt.len() >= d * lk && p.len() >= lq * lk);
+    let (q, kt, p) = (q.as_ptr(), kt.as_ptr(), p.as_mut_ptr());
+    for i0 in (0..lq).step_by(QB) {
+        for j0 in (0..lk).step_by(LB) {
+            let mut a = [_mm512_setzero_ps(); 2 * QB];
+            for c in 0..d {
+                let k0 = _mm512_loadu_ps(kt.add(c * lk + j0));
+                let k1 = _mm512_loadu_ps(kt.add(c * lk + j0 + 16));
+                for r in 0..QB {
+                    let qv = _mm512_set1_ps(*q.add((i0 + r) * d + c));
+                    a[2 * r] = _mm512_fmadd_ps(qv, k0, a[2 * r]);
+                    a[2 * r + 1] = _mm512_fmadd_ps(qv, k1, a[2 * r + 1]);
+                }
+            }
+            for r in 0..QB {
+                let o = p.add((i0 + r) * lk + j0);
+                _mm512_storeu_ps(o, a[2 * r]);
+                _mm512_storeu_ps(o.add(16), a[2 * r + 1]);
+            }
+        }
+    }
+}
+
+/// [`context_plain`] in AVX-512 registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn context_avx512<T: Elem>(p: &[f32], v: &[f32], dst: &mut [T], at: Head) {
+    let Head {
+        l,
+        lq,
+        lk,
+        heads,
+        d,
+        h,
+    } = at;
+    use std::arch::x86_64::*;
+    assert!(p.len() >= lq * lk && v.len() >= l * d && dst.len() >= l * heads * d);
+    let (pp, vp) = (p.as_ptr(), v.as_ptr());
+    for i0 in (0..lq).step_by(QB) {
+        for c0 in (0..d).step_by(LB) {
+            let mut a = [_mm512_setzero_ps(); 2 * QB];
+            for j in 0..l {
+                let v0 = _mm512_loadu_ps(vp.add(j * d + c0));
+                let v1 = _mm512_loadu_ps(vp.add(j * d + c0 + 16));
+                for r in 0..QB {
+                    let pv = _mm512_set1_ps(*pp.add((i0 + r) * lk + j));
+                    a[2 * r] = _mm512_fmadd_ps(pv, v0, a[2 * r]);
+                    a[2 * r + 1] = _mm512_fmadd_ps(pv, v1, a[2 * r + 1]);
+                }
+            }
+            for r in 0..QB {
+                let i = i0 + r;
+                if i < l {
+                    let mut tmp = [0f32; LB];
+                    _mm512_storeu_ps(tmp.as_mut_ptr(), a[2 * r]);
+                    _mm512_storeu_ps(tmp.as_mut_ptr().add(16), a[2 * r + 1]);
+                    let o = &mut dst[i * heads * d + h * d + c0..][..LB];
+                    for (o, &x) in o.iter_mut().zip(&tmp) {
+                        *o = T::from_f32(x);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One frame × head for any head size: scores, softmax and context row by row.
+fn head_plain<T: Elem, const F: bool>(
+    src: &[f32],
+    dst: &mut [T],
+    scores: &mut [f32],
+    shape: Shape3,
+    h: usize,
+) {
+    let (l, heads, d) = shape;
+    let row = 3 * heads * d;
+    let scores = &mut scores[..l];
+    for i in 0..l {
+        let q = &src[i * row + h * d..][..d];
+        for (j, s) in scores.iter_mut().enumerate() {
+            let k = &src[j * row + heads * d + h * d..][..d];
+            *s = q
+                .iter()
+                .zip(k)
+                .fold(0.0, |acc, (a, b)| fmadd::<F>(*a, *b, acc));
+        }
+        let max = max16(scores);
+        for s in scores.iter_mut() {
+            *s = exp_nonpositive(*s - max);
+        }
+        let inv = 1.0 / sum16(scores);
+        let o = &mut dst[i * heads * d + h * d..][..d];
+        for (c, o) in o.iter_mut().enumerate() {
+            let mut acc = 0f32;
+            for (j, &p) in scores.iter().enumerate() {
+                acc = fmadd::<F>(p, src[j * row + 2 * heads * d + h * d + c], acc);
+            }
+            *o = T::from_f32(acc * inv);
+        }
+    }
+}
+
 /// One frame: its heads in turn, through `scratch` (at least `padded(l, d).2` values).
 #[inline(always)]
-fn frame_body(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
+fn frame_body<T: Elem, const F: bool, const A512: bool>(
+    src: &[f32],
+    dst: &mut [T],
+    scratch: &mut [f32],
+    shape: Shape3,
+) {
     let (l, heads, d) = shape;
     for h in 0..heads {
-        head_body(src, dst, scratch, l, heads, d, h);
+        if d.is_multiple_of(LB) {
+            head_body::<T, F, A512>(src, dst, scratch, l, heads, d, h);
+        } else {
+            head_plain::<T, F>(src, dst, scratch, shape, h);
+        }
     }
 }
 
@@ -181,18 +374,18 @@ type Shape3 = (usize, usize, usize);
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn frame_avx512(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
-    frame_body(src, dst, scratch, shape)
+unsafe fn frame_avx512<T: Elem>(src: &[f32], dst: &mut [T], scratch: &mut [f32], shape: Shape3) {
+    frame_body::<T, true, true>(src, dst, scratch, shape)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn frame_avx2(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
-    frame_body(src, dst, scratch, shape)
+unsafe fn frame_avx2<T: Elem>(src: &[f32], dst: &mut [T], scratch: &mut [f32], shape: Shape3) {
+    frame_body::<T, true, false>(src, dst, scratch, shape)
 }
 
-fn frame_plain(src: &[f32], dst: &mut [f32], scratch: &mut [f32], shape: Shape3) {
-    frame_body(src, dst, scratch, shape)
+fn frame_plain<T: Elem>(src: &[f32], dst: &mut [T], scratch: &mut [f32], shape: Shape3) {
+    frame_body::<T, false, false>(src, dst, scratch, shape)
 }
 
 #[derive(Clone, Copy)]
@@ -221,7 +414,6 @@ impl CustomOp1 for FusedAttention {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        use rayon::prelude::*;
         let CpuStorage::F32(all) = storage else {
             candle_core::bail!("fused attention: f32 only");
         };
@@ -234,28 +426,39 @@ impl CustomOp1 for FusedAttention {
             candle_core::bail!("fused attention: {three_hd} features for {heads} heads");
         }
         let d = three_hd / (3 * heads);
-        if d == 0 || !d.is_multiple_of(LB) {
-            candle_core::bail!("fused attention: head size {d} is not a multiple of {LB}");
+        if d == 0 {
+            candle_core::bail!("fused attention: head size 0");
         }
         let src = &all[start..end];
         let mut out = vec![0f32; b * l * heads * d];
-        let (isa, shape) = (isa(), (l, heads, d));
-        let scratch_len = padded(l, d).2;
-        out.par_chunks_mut(l * heads * d)
-            .zip(src.par_chunks(l * three_hd))
-            .for_each_init(
-                || vec![0f32; scratch_len],
-                |scratch, (dst, src)| match isa {
-                    // SAFETY: the features were detected at run time.
-                    #[cfg(target_arch = "x86_64")]
-                    Isa::Avx512 => unsafe { frame_avx512(src, dst, scratch, shape) },
-                    #[cfg(target_arch = "x86_64")]
-                    Isa::Avx2 => unsafe { frame_avx2(src, dst, scratch, shape) },
-                    _ => frame_plain(src, dst, scratch, shape),
-                },
-            );
+        attention_into(src, &mut out, b, l, heads);
         Ok((CpuStorage::F32(out), Shape::from((b, l, heads * d))))
     }
+}
+
+/// Attention over `src` [B·L, 3·H·d] (q, k, v, each head-major; q scaled) into `dst`
+/// [B·L, H·d], frames in parallel.
+pub fn attention_into<T: Elem>(src: &[f32], dst: &mut [T], b: usize, l: usize, heads: usize) {
+    use rayon::prelude::*;
+    let three_hd = src.len() / (b * l).max(1);
+    let d = three_hd / (3 * heads);
+    assert_eq!(src.len(), b * l * 3 * heads * d, "attention input");
+    assert_eq!(dst.len(), b * l * heads * d, "attention output");
+    let (isa, shape) = (isa(), (l, heads, d));
+    let scratch_len = padded(l, d).2.max(l);
+    dst.par_chunks_mut(l * heads * d)
+        .zip(src.par_chunks(l * three_hd))
+        .for_each_init(
+            || vec![0f32; scratch_len],
+            |scratch, (dst, src)| match isa {
+                // SAFETY: the features were detected at run time.
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx512 => unsafe { frame_avx512(src, dst, scratch, shape) },
+                #[cfg(target_arch = "x86_64")]
+                Isa::Avx2 => unsafe { frame_avx2(src, dst, scratch, shape) },
+                _ => frame_plain(src, dst, scratch, shape),
+            },
+        );
 }
 
 #[cfg(test)]
@@ -276,10 +479,9 @@ mod tests {
         assert_eq!(exp_nonpositive(f32::NEG_INFINITY), 0.0);
     }
 
-    #[test]
-    fn matches_the_unfused_composition() {
+    fn matches_unfused(d: usize) {
         let dev = Device::Cpu;
-        let (b, l, h, d) = (3usize, 13usize, 2usize, 64usize);
+        let (b, l, h) = (3usize, 13usize, 2usize);
         let qkv = Tensor::randn(0f32, 1.0, (b, l, 3 * h * d), &dev).expect("qkv");
         let ours = fused_attention(&qkv, h).expect("fused");
         let p = qkv
@@ -308,8 +510,13 @@ mod tests {
             .and_then(|t| t.to_scalar::<f32>())
             .expect("diff");
         assert!(diff < 1e-5, "max diff {diff}");
-        // A head size the register blocks do not divide is refused, not miscomputed.
-        let odd = Tensor::randn(0f32, 1.0, (1, 5, 3 * 2 * 24), &dev).expect("odd");
-        assert!(fused_attention(&odd, 2).is_err());
+    }
+
+    /// Head sizes of 64 (register-blocked) and 24 (the plain loop) give the unfused result.
+    #[test]
+    fn matches_the_unfused_composition() {
+        for d in [64usize, 24] {
+            matches_unfused(d);
+        }
     }
 }

@@ -6,9 +6,9 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
-use super::attention::{fused_attention, LB};
-use super::layers::{attend, gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
-use super::onednn::{Bf16Linear, Output};
+use super::attention::fused_attention;
+use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
+use super::onednn::{LayerWeights, MatmulType, OnednnLayer, Scratch};
 use crate::config::{FrameEncoderConfig, Precision};
 
 #[derive(Debug, Clone)]
@@ -51,110 +51,81 @@ impl Layer {
     }
 }
 
-/// A projection of an inference layer: candle's f32 matmul, or oneDNN's bf16 one.
-#[derive(Debug, Clone)]
-enum Proj {
-    F32(Linear),
-    Bf16(Arc<Bf16Linear>),
+/// A layer's weights rewritten for inference (the same output as [`Layer`]): one QKV matmul
+/// instead of three, the 1/√d score scale folded into the query weights, the layer scales folded
+/// into the output and fc2 weights.
+fn inference_weights(layer: &Layer) -> Result<LayerWeights> {
+    let bias = |l: &Linear| -> Result<Tensor> {
+        l.bias()
+            .cloned()
+            .ok_or_else(|| candle_core::Error::Msg("frame encoder linear without bias".into()))
+    };
+    let scaled = |l: &Linear, s: &Tensor| -> Result<(Tensor, Tensor)> {
+        Ok((l.weight().broadcast_mul(&s.unsqueeze(1)?)?, (bias(l)? * s)?))
+    };
+    Ok(LayerWeights {
+        norm1: layer.norm1.params_owned(),
+        qkv: layer.attention.fused_qkv()?,
+        out: scaled(layer.attention.output(), &layer.layer_scale1)?,
+        norm2: layer.norm2.params_owned(),
+        fc1: (layer.fc1.weight().clone(), bias(&layer.fc1)?),
+        fc2: scaled(&layer.fc2, &layer.layer_scale2)?,
+        eps: layer.norm1.params().2,
+        heads: layer.attention.heads().0,
+    })
 }
 
-impl Proj {
-    fn new(w: Tensor, b: Tensor, precision: Precision, gelu: bool, out: Output) -> Result<Self> {
-        Ok(match precision {
-            Precision::F32 => Proj::F32(Linear::new(w, Some(b))),
-            Precision::Bf16 => Proj::Bf16(Arc::new(
-                Bf16Linear::new(&w, &b, gelu, out).map_err(candle_core::Error::Msg)?,
-            )),
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match self {
-            Proj::F32(l) => l.forward(x),
-            Proj::Bf16(l) => l.forward(x),
-        }
-    }
-}
-
-/// A layer rewritten for inference (no gradients), with the same output as [`Layer`]:
-/// one QKV matmul instead of three, the 1/√d score scale folded into the query weights, the
-/// layer scales folded into the output and fc2 weights, and in bf16 the GELU in fc1's epilogue.
+/// A layer rewritten for inference on candle's f32 ops (where oneDNN is missing), with the
+/// same output as [`Layer`]: [`inference_weights`] and the fused attention kernel.
 #[derive(Debug, Clone)]
 struct InferenceLayer {
     norm1: LayerNorm,
-    qkv: Proj,
-    out: Proj,
+    qkv: Linear,
+    out: Linear,
     norm2: LayerNorm,
-    fc1: Proj,
-    fc2: Proj,
+    fc1: Linear,
+    fc2: Linear,
     heads: usize,
-    head_dim: usize,
 }
 
 impl InferenceLayer {
-    fn new(layer: &Layer, precision: Precision) -> Result<Self> {
-        let [q, k, v, o] = layer.attention.projections();
-        let (heads, head_dim) = layer.attention.heads();
-        let scale = 1.0 / (head_dim as f64).sqrt();
-        let bias = |l: &Linear| -> Result<Tensor> {
-            l.bias()
-                .cloned()
-                .ok_or_else(|| candle_core::Error::Msg("frame encoder linear without bias".into()))
-        };
-        let qkv_w = Tensor::cat(&[&(q.weight() * scale)?, k.weight(), v.weight()], 0)?;
-        let qkv_b = Tensor::cat(&[&(bias(q)? * scale)?, &bias(k)?, &bias(v)?], 0)?;
-        let scaled = |l: &Linear, s: &Tensor| -> Result<(Tensor, Tensor)> {
-            Ok((l.weight().broadcast_mul(&s.unsqueeze(1)?)?, (bias(l)? * s)?))
-        };
-        let (ow, ob) = scaled(o, &layer.layer_scale1)?;
-        let (f2w, f2b) = scaled(&layer.fc2, &layer.layer_scale2)?;
-        let gelu = precision == Precision::Bf16;
-        let fc1_out = if gelu { Output::Bf16 } else { Output::F32 };
+    fn new(layer: &Layer) -> Result<Self> {
+        let w = inference_weights(layer)?;
+        let lin = |(w, b): (Tensor, Tensor)| Linear::new(w, Some(b));
         Ok(Self {
             norm1: layer.norm1.clone(),
-            qkv: Proj::new(qkv_w, qkv_b, precision, false, Output::F32)?,
-            out: Proj::new(ow, ob, precision, false, Output::F32)?,
+            qkv: lin(w.qkv),
+            out: lin(w.out),
             norm2: layer.norm2.clone(),
-            fc1: Proj::new(
-                layer.fc1.weight().clone(),
-                bias(&layer.fc1)?,
-                precision,
-                gelu,
-                fc1_out,
-            )?,
-            fc2: Proj::new(f2w, f2b, precision, false, Output::F32)?,
-            heads,
-            head_dim,
+            fc1: lin(w.fc1),
+            fc2: lin(w.fc2),
+            heads: w.heads,
         })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, l, _) = x.dims3()?;
         let qkv = self.qkv.forward(&self.norm1.forward(x)?)?;
-        let ctx = if x.device().is_cpu() && self.head_dim.is_multiple_of(LB) {
-            fused_attention(&qkv, self.heads)?
-        } else {
-            let qkv = qkv
-                .reshape((b, l, 3, self.heads, self.head_dim))?
-                .permute((2, 0, 3, 1, 4))?
-                .contiguous()?;
-            attend(&qkv.get(0)?, &qkv.get(1)?, &qkv.get(2)?, None, None)?
-        };
+        let ctx = fused_attention(&qkv, self.heads)?;
         let x = (x + self.out.forward(&ctx)?)?;
-        let h = self.fc1.forward(&self.norm2.forward(&x)?)?;
-        let h = match self.fc1 {
-            Proj::F32(_) => gelu_erf(&h)?,
-            Proj::Bf16(_) => h,
-        };
+        let h = gelu_erf(&self.fc1.forward(&self.norm2.forward(&x)?)?)?;
         x + self.fc2.forward(&h)?
     }
+}
+
+/// The layers every forward uses after [`FrameEncoder::prepare_inference`].
+#[derive(Debug, Clone)]
+enum Inference {
+    /// candle's f32 ops (no oneDNN here).
+    Candle(Vec<InferenceLayer>),
+    /// oneDNN matmuls with fused epilogues on raw buffers, in f32 or bf16.
+    Onednn(Arc<Vec<OnednnLayer>>),
 }
 
 /// The frame encoder: images [B, 3, H, W] (normalised) → tokens [B, 1 + P, D] (CLS first).
 #[derive(Debug, Clone)]
 pub struct FrameEncoder {
     /// Set by [`FrameEncoder::prepare_inference`]: the layers used by every forward from then on.
-    inference: Option<(Precision, Vec<InferenceLayer>)>,
+    inference: Option<(Precision, Inference)>,
     patch_weight: Tensor,
     patch_bias: Tensor,
     cls_token: Tensor,
@@ -251,15 +222,35 @@ impl FrameEncoder {
     }
 
     /// Switches every later forward to layers rewritten for inference at `precision` (no
-    /// gradients reach the weights from then on: never call it on a model being trained).
-    /// Fails if `precision` cannot run on this machine (see [`super::onednn::bf16_support`]).
+    /// gradients reach the weights from then on: never call it on a model being trained):
+    /// oneDNN's matmuls with fused epilogues where the library is here (bf16 needs it and the
+    /// CPU's bf16 units: see [`super::onednn::bf16_support`]), candle's f32 ops otherwise.
+    /// Fails if `precision` cannot run on this machine.
     pub fn prepare_inference(&mut self, precision: Precision) -> Result<()> {
-        let layers = self
-            .layers
-            .iter()
-            .map(|l| InferenceLayer::new(l, precision))
-            .collect::<Result<Vec<_>>>()?;
-        self.inference = Some((precision, layers));
+        let onednn = |ty: MatmulType| -> Result<Inference> {
+            let layers = self
+                .layers
+                .iter()
+                .map(|l| {
+                    OnednnLayer::new(&inference_weights(l)?, ty).map_err(candle_core::Error::Msg)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            Ok(Inference::Onednn(Arc::new(layers)))
+        };
+        let inference = match precision {
+            Precision::Bf16 => {
+                super::onednn::bf16_support().map_err(candle_core::Error::Msg)?;
+                onednn(MatmulType::Bf16)?
+            }
+            Precision::F32 if super::onednn::f32_support().is_ok() => onednn(MatmulType::F32)?,
+            Precision::F32 => Inference::Candle(
+                self.layers
+                    .iter()
+                    .map(InferenceLayer::new)
+                    .collect::<Result<Vec<_>>>()?,
+            ),
+        };
+        self.inference = Some((precision, inference));
         Ok(())
     }
 
@@ -268,9 +259,32 @@ impl FrameEncoder {
         self.inference.as_ref().map(|(p, _)| *p)
     }
 
+    /// What runs the inference layers: `oneDNN <kernel>` or `candle`; None before
+    /// [`Self::prepare_inference`].
+    pub fn inference_backend(&self) -> Option<String> {
+        self.inference.as_ref().map(|(_, i)| match i {
+            Inference::Candle(_) => "candle".to_string(),
+            Inference::Onednn(l) => format!(
+                "oneDNN {}",
+                l.first().map_or("(no layers)", |l| l.implementation())
+            ),
+        })
+    }
+
     fn run_layers(&self, mut x: Tensor, range: std::ops::Range<usize>) -> Result<Tensor> {
         match &self.inference {
-            Some((_, layers)) => {
+            Some((_, Inference::Onednn(layers))) => {
+                let (b, l, d) = x.dims3()?;
+                let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
+                let mut scratch = Scratch::default();
+                for layer in &layers[range] {
+                    layer
+                        .forward(&mut v, b, l, &mut scratch)
+                        .map_err(candle_core::Error::Msg)?;
+                }
+                x = Tensor::from_vec(v, (b, l, d), x.device())?;
+            }
+            Some((_, Inference::Candle(layers))) => {
                 for layer in &layers[range] {
                     x = layer.forward(&x)?;
                 }

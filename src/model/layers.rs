@@ -29,6 +29,18 @@ impl Module for LayerNorm {
     }
 }
 
+impl LayerNorm {
+    /// (weight, bias, epsilon).
+    pub fn params(&self) -> (&Tensor, &Tensor, f64) {
+        (&self.weight, &self.bias, self.eps)
+    }
+
+    /// (weight, bias), cloned (tensors share their storage).
+    pub fn params_owned(&self) -> (Tensor, Tensor) {
+        (self.weight.clone(), self.bias.clone())
+    }
+}
+
 /// LayerNorm on HF names (`weight`, `bias`).
 pub fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
     Ok(LayerNorm {
@@ -71,14 +83,29 @@ impl SelfAttention {
         })
     }
 
-    /// The query, key, value and output projections.
-    pub fn projections(&self) -> [&Linear; 4] {
-        [&self.query, &self.key, &self.value, &self.out]
-    }
-
     /// (heads, head size).
     pub fn heads(&self) -> (usize, usize) {
         (self.heads, self.head_dim)
+    }
+
+    /// The query, key and value projections as one (weight [3D, D], bias [3D]), the query's
+    /// scaled by 1/√d so that the scores need no scaling (for inference).
+    pub fn fused_qkv(&self) -> Result<(Tensor, Tensor)> {
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let bias = |l: &Linear| -> Result<Tensor> {
+            l.bias()
+                .cloned()
+                .ok_or_else(|| candle_core::Error::Msg("attention projection without bias".into()))
+        };
+        let (q, k, v) = (&self.query, &self.key, &self.value);
+        let w = Tensor::cat(&[&(q.weight() * scale)?, k.weight(), v.weight()], 0)?;
+        let b = Tensor::cat(&[&(bias(q)? * scale)?, &bias(k)?, &bias(v)?], 0)?;
+        Ok((w, b))
+    }
+
+    /// The output projection (weight, bias).
+    pub fn output(&self) -> &Linear {
+        &self.out
     }
 
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {

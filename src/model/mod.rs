@@ -3,6 +3,7 @@
 pub mod attention;
 pub mod batch;
 pub mod frame_encoder;
+pub mod kernels;
 pub mod layers;
 pub mod onednn;
 pub mod reward_model;

@@ -119,9 +119,17 @@ impl RewardModel {
     }
 
     /// Rewrites the frame encoder for inference at `precision` (fused projections; see
-    /// [`FrameEncoder::prepare_inference`]). Never on a model being trained.
+    /// [`FrameEncoder::prepare_inference`]), and, where oneDNN is here, the temporal encoder
+    /// onto its f32 matmuls (f32 whatever `precision`: it is a few percent of the work, and its
+    /// output is the video feature itself). Never on a model being trained.
     pub fn prepare_inference(&mut self, precision: crate::config::Precision) -> Result<()> {
-        self.frame_encoder.prepare_inference(precision)
+        self.frame_encoder.prepare_inference(precision)?;
+        if super::onednn::f32_support().is_ok() {
+            self.adapter
+                .temporal
+                .prepare_inference(super::onednn::MatmulType::F32)?;
+        }
+        Ok(())
     }
 
     pub fn device(&self) -> &Device {

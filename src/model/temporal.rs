@@ -7,8 +7,12 @@
 //! displacement barely changes the input. The video feature is the concatenation of every
 //! frame's outputs in time order, so it depends on the order of the frames from the start
 //! (success and failure often differ only in it).
+use std::sync::Arc;
+
 use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
+
+use super::onednn::{LayerWeights, MatmulType, OnednnLayer, Scratch};
 
 use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
 use crate::config::TemporalConfig;
@@ -49,6 +53,8 @@ impl Layer {
 /// P = `TemporalConfig::positions_per_frame`.
 #[derive(Debug, Clone)]
 pub struct TemporalEncoder {
+    /// Set by [`TemporalEncoder::prepare_inference`]: the layers on oneDNN used from then on.
+    inference: Option<Arc<Vec<OnednnLayer>>>,
     time_embeddings: Tensor,
     layers: Vec<Layer>,
     norm: LayerNorm,
@@ -60,6 +66,7 @@ pub struct TemporalEncoder {
 impl TemporalEncoder {
     pub fn load(frames: usize, d: usize, cfg: &TemporalConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
+            inference: None,
             time_embeddings: vb.get((frames, d), "time_embeddings")?,
             layers: (0..cfg.num_layers)
                 .map(|i| Layer::load(d, cfg, vb.pp("layer").pp(i)))
@@ -69,6 +76,37 @@ impl TemporalEncoder {
             positions: cfg.positions_per_frame(),
             hidden: d,
         })
+    }
+
+    /// Switches every later forward to the layers on oneDNN's matmuls (fused QKV, bias, GELU
+    /// and the residual adds in the epilogues) in `ty`. No gradients reach the weights from then
+    /// on: never call it on a model being trained.
+    pub fn prepare_inference(&mut self, ty: MatmulType) -> Result<()> {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| {
+                let bias = |lin: &Linear| -> Result<(Tensor, Tensor)> {
+                    let b = lin.bias().cloned().ok_or_else(|| {
+                        candle_core::Error::Msg("temporal encoder linear without bias".into())
+                    })?;
+                    Ok((lin.weight().clone(), b))
+                };
+                let w = LayerWeights {
+                    norm1: l.norm1.params_owned(),
+                    qkv: l.attention.fused_qkv()?,
+                    out: bias(l.attention.output())?,
+                    norm2: l.norm2.params_owned(),
+                    fc1: bias(&l.fc1)?,
+                    fc2: bias(&l.fc2)?,
+                    eps: l.norm1.params().2,
+                    heads: l.attention.heads().0,
+                };
+                OnednnLayer::new(&w, ty).map_err(candle_core::Error::Msg)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        self.inference = Some(Arc::new(layers));
+        Ok(())
     }
 
     /// Width of the output feature.
@@ -102,8 +140,22 @@ impl TemporalEncoder {
             .permute((0, 2, 1, 3))?
             .contiguous()?
             .reshape((n * p, t, d))?;
-        for layer in &self.layers {
-            x = layer.forward(&x)?;
+        match &self.inference {
+            Some(layers) if x.device().is_cpu() => {
+                let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
+                let mut scratch = Scratch::default();
+                for layer in layers.iter() {
+                    layer
+                        .forward(&mut v, n * p, t, &mut scratch)
+                        .map_err(candle_core::Error::Msg)?;
+                }
+                x = Tensor::from_vec(v, (n * p, t, d), x.device())?;
+            }
+            _ => {
+                for layer in &self.layers {
+                    x = layer.forward(&x)?;
+                }
+            }
         }
         // [N·P, T, D] → [N, P, T, D] → [N, T, P, D] → [N, T·P·D].
         let x = self

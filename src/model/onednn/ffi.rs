@@ -1,5 +1,5 @@
 //! The oneDNN C API (2.x), loaded at run time with `libloading`: the few types, constants and
-//! functions the bf16 linear layer needs, the library and its CPU engine, per-thread streams,
+//! functions the linear layers need, the library and its CPU engine, per-thread streams,
 //! and owned primitive descriptors and memories that free themselves.
 use std::ffi::{c_char, c_int, c_void, CStr};
 use std::sync::OnceLock;
@@ -94,6 +94,7 @@ api! {
     post_ops_destroy: b"dnnl_post_ops_destroy\0" => fn(Handle) -> Status;
     post_ops_append_eltwise: b"dnnl_post_ops_append_eltwise\0" =>
         fn(Handle, f32, c_int, f32, f32) -> Status;
+    post_ops_append_sum: b"dnnl_post_ops_append_sum\0" => fn(Handle, f32) -> Status;
     pd_create: b"dnnl_primitive_desc_create\0" =>
         fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
     pd_query_md: b"dnnl_primitive_desc_query_md\0" => fn(Handle, c_int, c_int) -> *const MemDesc;
@@ -114,7 +115,10 @@ api! {
 pub(super) struct Dnnl {
     pub(super) api: Api,
     pub(super) engine: Handle,
-    pub(super) description: String,
+    /// e.g. `oneDNN 2.7.3`.
+    pub(super) version: String,
+    /// The matrix units for bf16 (`AMX-BF16`, `AVX512-BF16`), or why there are none.
+    pub(super) bf16_units: Result<&'static str, String>,
 }
 
 // SAFETY: oneDNN engines and primitives may be used from any thread; every stream here is
@@ -144,20 +148,19 @@ impl Dnnl {
             let v = &*(api.version)();
             if v.major != 2 || v.minor < 5 {
                 return Err(format!(
-                    "{path} is oneDNN {}.{}.{}; the bf16 path needs 2.5–2.x",
+                    "{path} is oneDNN {}.{}.{}; the oneDNN path needs 2.5–2.x",
                     v.major, v.minor, v.patch
                 ));
             }
             let isa = (api.effective_isa)();
-            if isa & ISA_AVX512_CORE_BF16 != ISA_AVX512_CORE_BF16 {
-                return Err(format!(
-                    "this CPU has no AVX512-BF16 or AMX-BF16 (oneDNN ISA {isa:#x})"
-                ));
-            }
-            let units = if isa & ISA_AVX512_CORE_AMX == ISA_AVX512_CORE_AMX {
-                "AMX-BF16"
+            let bf16_units = if isa & ISA_AVX512_CORE_AMX == ISA_AVX512_CORE_AMX {
+                Ok("AMX-BF16")
+            } else if isa & ISA_AVX512_CORE_BF16 == ISA_AVX512_CORE_BF16 {
+                Ok("AVX512-BF16")
             } else {
-                "AVX512-BF16"
+                Err(format!(
+                    "this CPU has no AVX512-BF16 or AMX-BF16 (oneDNN ISA {isa:#x})"
+                ))
             };
             let mut engine: Handle = std::ptr::null_mut();
             check(
@@ -165,7 +168,8 @@ impl Dnnl {
                 (api.engine_create)(&mut engine, ENGINE_CPU, 0),
             )?;
             Ok(Self {
-                description: format!("oneDNN {}.{}.{} ({units})", v.major, v.minor, v.patch),
+                version: format!("oneDNN {}.{}.{}", v.major, v.minor, v.patch),
+                bf16_units,
                 api,
                 engine,
             })
@@ -181,7 +185,8 @@ impl Dnnl {
         Ok(md)
     }
 
-    /// A matmul primitive descriptor (with an optional GELU post-op).
+    /// A matmul primitive descriptor with its epilogue: GELU (erf) when `gelu`, then, when
+    /// `accumulate`, the sum post-op (the result is added to what the destination holds).
     pub(super) fn matmul_pd(
         &self,
         src: &MemDesc,
@@ -189,6 +194,7 @@ impl Dnnl {
         bias: &MemDesc,
         dst: &MemDesc,
         gelu: bool,
+        accumulate: bool,
     ) -> Result<PrimitiveDesc<'_>, String> {
         let api = &self.api;
         let mut desc = Box::new(MatmulDesc([0; 4096]));
@@ -202,12 +208,17 @@ impl Dnnl {
             check("attr_create", (api.attr_create)(&mut attr))?;
             let mut post: Handle = std::ptr::null_mut();
             let made = (|| {
-                if gelu {
+                if gelu || accumulate {
                     check("post_ops_create", (api.post_ops_create)(&mut post))?;
-                    check(
-                        "append_eltwise",
-                        (api.post_ops_append_eltwise)(post, 1.0, ALG_GELU_ERF, 0.0, 0.0),
-                    )?;
+                    if gelu {
+                        check(
+                            "append_eltwise",
+                            (api.post_ops_append_eltwise)(post, 1.0, ALG_GELU_ERF, 0.0, 0.0),
+                        )?;
+                    }
+                    if accumulate {
+                        check("append_sum", (api.post_ops_append_sum)(post, 1.0))?;
+                    }
                     check("set_post_ops", (api.attr_set_post_ops)(attr, post))?;
                 }
                 let mut pd: Handle = std::ptr::null_mut();

@@ -1,0 +1,174 @@
+//! Row kernels of the inference layers on raw buffers: LayerNorm written straight into the next
+//! matmul's input type (f32 or bf16), and f32 → bf16 rounding. Rows run in parallel (rayon);
+//! AVX-512 code is chosen at run time where the CPU has it.
+use half::bf16;
+use rayon::prelude::*;
+
+/// A matmul input element: f32, or bf16 rounded to nearest even.
+pub trait Elem: Copy + Default + Send + Sync + 'static {
+    fn from_f32(x: f32) -> Self;
+}
+
+impl Elem for f32 {
+    #[inline(always)]
+    fn from_f32(x: f32) -> Self {
+        x
+    }
+}
+
+impl Elem for bf16 {
+    #[inline(always)]
+    fn from_f32(x: f32) -> Self {
+        to_bf16(x)
+    }
+}
+
+/// Round to nearest even, as the hardware conversions do (NaN stays NaN).
+#[inline(always)]
+pub fn to_bf16(x: f32) -> bf16 {
+    let b = x.to_bits();
+    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    let nan = ((b >> 16) as u16) | 0x40;
+    bf16::from_bits(if x.is_nan() { nan } else { rounded })
+}
+
+/// Rows per parallel task.
+const ROWS_PER_TASK: usize = 16;
+
+#[inline(always)]
+fn norm_row<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, dst: &mut [T]) {
+    let d = x.len() as f32;
+    let mut acc = [0f32; 16];
+    let chunks = x.chunks_exact(16);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += v;
+        }
+    }
+    let mean = (acc.iter().sum::<f32>() + tail) / d;
+    let mut acc = [0f32; 16];
+    let chunks = x.chunks_exact(16);
+    let tail: f32 = chunks
+        .remainder()
+        .iter()
+        .map(|v| (v - mean) * (v - mean))
+        .sum();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += (v - mean) * (v - mean);
+        }
+    }
+    let var = (acc.iter().sum::<f32>() + tail) / d;
+    let inv = 1.0 / (var + eps).sqrt();
+    for (((o, &v), &g), &b) in dst.iter_mut().zip(x).zip(gamma).zip(beta) {
+        *o = T::from_f32((v - mean) * inv * g + b);
+    }
+}
+
+#[inline(always)]
+fn norm_rows<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, dst: &mut [T]) {
+    let d = gamma.len();
+    for (x, o) in x.chunks_exact(d).zip(dst.chunks_exact_mut(d)) {
+        norm_row(x, gamma, beta, eps, o);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+unsafe fn norm_rows_avx512<T: Elem>(x: &[f32], g: &[f32], b: &[f32], eps: f32, dst: &mut [T]) {
+    norm_rows(x, g, b, eps, dst)
+}
+
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// LayerNorm of each row of `x` [M, D] (D = `gamma.len()`) into `dst` [M, D].
+pub fn layer_norm_into<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, dst: &mut [T]) {
+    let d = gamma.len();
+    assert_eq!(beta.len(), d, "LayerNorm bias");
+    assert_eq!(x.len(), dst.len(), "LayerNorm destination");
+    let avx512 = has_avx512();
+    dst.par_chunks_mut(ROWS_PER_TASK * d)
+        .zip(x.par_chunks(ROWS_PER_TASK * d))
+        .for_each(|(o, x)| {
+            #[cfg(target_arch = "x86_64")]
+            if avx512 {
+                // SAFETY: the features were detected at run time.
+                unsafe { norm_rows_avx512(x, gamma, beta, eps, o) };
+                return;
+            }
+            let _ = avx512;
+            norm_rows(x, gamma, beta, eps, o)
+        });
+}
+
+/// `src` rounded into `dst` (same length), in parallel.
+pub fn round_into(src: &[f32], dst: &mut [bf16]) {
+    assert_eq!(src.len(), dst.len(), "rounding destination");
+    dst.par_chunks_mut(1 << 15)
+        .zip(src.par_chunks(1 << 15))
+        .for_each(|(o, i)| {
+            for (o, &x) in o.iter_mut().zip(i) {
+                *o = to_bf16(x);
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rounding_to_bf16_is_to_nearest_even() {
+        let cases = [
+            1.0f32,
+            -2.5,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            3.0e38,
+            1e-40,
+        ];
+        for x in cases {
+            assert_eq!(to_bf16(x), bf16::from_f32(x), "{x}");
+        }
+        assert!(to_bf16(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn layer_norm_matches_candles() {
+        use candle_core::{Device, Tensor};
+        let dev = Device::Cpu;
+        // 37 rows: more than one task, the last one partial; D = 40 leaves a 16-lane tail.
+        let (m, d) = (37usize, 40usize);
+        let x = Tensor::randn(1f32, 3.0, (m, d), &dev).expect("x");
+        let g = Tensor::randn(1f32, 0.5, d, &dev).expect("g");
+        let b = Tensor::randn(0f32, 0.5, d, &dev).expect("b");
+        let want: Vec<f32> = candle_nn::ops::layer_norm(&x, &g, &b, 1e-6)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1())
+            .expect("candle");
+        let xs: Vec<f32> = x.flatten_all().and_then(|t| t.to_vec1()).expect("xs");
+        let gs: Vec<f32> = g.to_vec1().expect("gs");
+        let bs: Vec<f32> = b.to_vec1().expect("bs");
+        let mut ours = vec![0f32; m * d];
+        layer_norm_into(&xs, &gs, &bs, 1e-6, &mut ours);
+        let diff = ours
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(diff < 1e-5, "f32 LayerNorm differs by {diff}");
+        let mut half = vec![bf16::ZERO; m * d];
+        layer_norm_into(&xs, &gs, &bs, 1e-6, &mut half);
+        for (h, f) in half.iter().zip(&ours) {
+            assert_eq!(*h, to_bf16(*f));
+        }
+    }
+}

@@ -1,0 +1,180 @@
+//! One DINOv2 layer at inference on raw buffers, its four projections on oneDNN: the hidden
+//! state x [M, D] (f32) is updated in place, and every intermediate lives in a [`Scratch`]
+//! reused across layers and chunks.
+//!
+//! ```text
+//! h   = LN1(x)                       (written in the matmul's input type)
+//! qkv = h Wqkvᵀ + b                  (1/√d folded into the query weights)
+//! h   = attention(qkv)               (fused kernel, written in the input type)
+//! x  += h Woᵀ + b                    (LayerScale folded; the add is the matmul's sum post-op)
+//! h   = LN2(x)
+//! g   = GELU(h W1ᵀ + b)              (GELU in the epilogue; bf16 out in the bf16 path)
+//! x  += g W2ᵀ + b                    (LayerScale folded; sum post-op)
+//! ```
+use candle_core::Tensor;
+use half::bf16;
+
+use super::linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src};
+use crate::model::attention::attention_into;
+use crate::model::kernels::{layer_norm_into, Elem};
+
+/// The f32 weights of one layer, already rewritten for inference (fused QKV, folded scales).
+pub struct LayerWeights {
+    pub norm1: (Tensor, Tensor),
+    pub qkv: (Tensor, Tensor),
+    pub out: (Tensor, Tensor),
+    pub norm2: (Tensor, Tensor),
+    pub fc1: (Tensor, Tensor),
+    pub fc2: (Tensor, Tensor),
+    pub eps: f64,
+    pub heads: usize,
+}
+
+#[derive(Debug)]
+pub struct OnednnLayer {
+    ln1: (Vec<f32>, Vec<f32>),
+    ln2: (Vec<f32>, Vec<f32>),
+    eps: f32,
+    qkv: DnnlLinear,
+    out: DnnlLinear,
+    fc1: DnnlLinear,
+    fc2: DnnlLinear,
+    heads: usize,
+    ty: MatmulType,
+}
+
+/// The intermediates of a forward through the layers, grown as needed and reused by every
+/// layer (one set per forward, not one per operation).
+#[derive(Default)]
+pub struct Scratch {
+    h32: Vec<f32>,
+    h16: Vec<bf16>,
+    qkv: Vec<f32>,
+    g32: Vec<f32>,
+    g16: Vec<bf16>,
+}
+
+/// `v` with exactly `len` values (contents unspecified).
+fn sized<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
+    if v.len() < len {
+        v.resize(len, T::default());
+    }
+    &mut v[..len]
+}
+
+fn vec1(t: &Tensor) -> Result<Vec<f32>, String> {
+    t.flatten_all()
+        .and_then(|t| t.to_vec1())
+        .map_err(|e| e.to_string())
+}
+
+impl OnednnLayer {
+    pub fn new(w: &LayerWeights, ty: MatmulType) -> Result<Self, String> {
+        let g_out = match ty {
+            MatmulType::F32 => Output::F32,
+            MatmulType::Bf16 => Output::Bf16,
+        };
+        let gelu = Epilogue {
+            gelu: true,
+            accumulate: false,
+            output: g_out,
+        };
+        let lin = |(wt, b): &(Tensor, Tensor), e| DnnlLinear::new(wt, b, ty, e);
+        Ok(Self {
+            ln1: (vec1(&w.norm1.0)?, vec1(&w.norm1.1)?),
+            ln2: (vec1(&w.norm2.0)?, vec1(&w.norm2.1)?),
+            eps: w.eps as f32,
+            qkv: lin(&w.qkv, Epilogue::PLAIN)?,
+            out: lin(&w.out, Epilogue::RESIDUAL)?,
+            fc1: lin(&w.fc1, gelu)?,
+            fc2: lin(&w.fc2, Epilogue::RESIDUAL)?,
+            heads: w.heads,
+            ty,
+        })
+    }
+
+    /// The matmul kernel oneDNN chose for the projections (e.g. `brg:avx512_core_amx_bf16`).
+    pub fn implementation(&self) -> &str {
+        self.qkv.implementation()
+    }
+
+    /// Updates `x` [frames · tokens, D] in place.
+    pub fn forward(
+        &self,
+        x: &mut [f32],
+        frames: usize,
+        tokens: usize,
+        s: &mut Scratch,
+    ) -> Result<(), String> {
+        match self.ty {
+            MatmulType::F32 => self.forward_typed::<f32>(x, frames, tokens, s),
+            MatmulType::Bf16 => self.forward_typed::<bf16>(x, frames, tokens, s),
+        }
+    }
+
+    fn forward_typed<T: Elem + Typed>(
+        &self,
+        x: &mut [f32],
+        frames: usize,
+        tokens: usize,
+        s: &mut Scratch,
+    ) -> Result<(), String> {
+        let m = frames * tokens;
+        let d = self.ln1.0.len();
+        let (_, n_qkv) = self.qkv.dims();
+        let (_, n_mlp) = self.fc1.dims();
+        if x.len() != m * d {
+            return Err(format!("layer input of {} values for {m} × {d}", x.len()));
+        }
+        let Scratch {
+            h32,
+            h16,
+            qkv,
+            g32,
+            g16,
+        } = s;
+        let qkv = sized(qkv, m * n_qkv);
+        let h = sized(T::pick(h32, h16), m * d);
+        let g = sized(T::pick(g32, g16), m * n_mlp);
+        layer_norm_into(x, &self.ln1.0, &self.ln1.1, self.eps, h);
+        self.qkv.run(T::src(h), m, Dst::F32(qkv))?;
+        attention_into(qkv, h, frames, tokens, self.heads);
+        self.out.run(T::src(h), m, Dst::F32(x))?;
+        layer_norm_into(x, &self.ln2.0, &self.ln2.1, self.eps, h);
+        self.fc1.run(T::src(h), m, T::dst(g))?;
+        self.fc2.run(T::src(g), m, Dst::F32(x))?;
+        Ok(())
+    }
+}
+
+/// The matmul input type of a path, and its buffer in a [`Scratch`].
+trait Typed: Sized {
+    fn src(v: &[Self]) -> Src<'_>;
+    fn dst(v: &mut [Self]) -> Dst<'_>;
+    /// Of a pair of buffers, the one in this type.
+    fn pick<'a>(v32: &'a mut Vec<f32>, v16: &'a mut Vec<bf16>) -> &'a mut Vec<Self>;
+}
+
+impl Typed for f32 {
+    fn src(v: &[Self]) -> Src<'_> {
+        Src::F32(v)
+    }
+    fn dst(v: &mut [Self]) -> Dst<'_> {
+        Dst::F32(v)
+    }
+    fn pick<'a>(v32: &'a mut Vec<f32>, _: &'a mut Vec<bf16>) -> &'a mut Vec<Self> {
+        v32
+    }
+}
+
+impl Typed for bf16 {
+    fn src(v: &[Self]) -> Src<'_> {
+        Src::Bf16(v)
+    }
+    fn dst(v: &mut [Self]) -> Dst<'_> {
+        Dst::Bf16(v)
+    }
+    fn pick<'a>(_: &'a mut Vec<f32>, v16: &'a mut Vec<bf16>) -> &'a mut Vec<Self> {
+        v16
+    }
+}

@@ -1,0 +1,575 @@
+//! `y = act(x Wᵀ + b)` (optionally `y += …`, the residual) through oneDNN's matmul, on raw
+//! row-major buffers: in f32, or with bf16 inputs and weights accumulated in f32 (AMX-BF16 tiles
+//! where the CPU has them, AVX512-BF16 otherwise). Bias, GELU and the residual add run in the
+//! matmul's epilogue (post-ops), so none of them is a pass of its own.
+//!
+//! Weights are converted and reordered once, at load, into the layout the kernel wants. Rows run
+//! in blocks of [`ROW_BLOCK`] through one primitive built for that M, and the rest in one block
+//! of the next multiple of [`TAIL_ROWS`] (its own primitive, built on first use; at most
+//! ROW_BLOCK / TAIL_ROWS of them): runtime-M kernels are several times slower here, and padding
+//! the rest to a whole block wasted up to a third of a chunk's work. Every block uses the
+//! same weights layout and K loop, so a row's result does not depend on the rows around it.
+use std::ffi::c_void;
+use std::sync::{Arc, Mutex};
+
+use candle_core::Tensor;
+use half::bf16;
+
+use super::ffi::*;
+use crate::model::kernels::to_bf16;
+
+/// The number types of a [`DnnlLinear`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatmulType {
+    /// f32 inputs, weights and accumulation.
+    F32,
+    /// bf16 inputs and weights, f32 accumulation.
+    Bf16,
+}
+
+/// The output type of a [`DnnlLinear`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    F32,
+    /// bf16, for a matmul whose only consumer is another bf16 matmul (no rounding on the way).
+    Bf16,
+}
+
+/// What runs after the matmul and bias.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Epilogue {
+    /// GELU (erf).
+    pub gelu: bool,
+    /// Add the result to the destination's values (a residual connection) instead of
+    /// overwriting them; f32 output only.
+    pub accumulate: bool,
+    pub output: Output,
+}
+
+impl Epilogue {
+    pub const PLAIN: Epilogue = Epilogue {
+        gelu: false,
+        accumulate: false,
+        output: Output::F32,
+    };
+    pub const RESIDUAL: Epilogue = Epilogue {
+        gelu: false,
+        accumulate: true,
+        output: Output::F32,
+    };
+}
+
+/// Rows per full block. Chosen by measurement (`a2r bench --precision reference,bf16
+/// --trajectories 40 --chunk 32`, the default model, one session): 256 rows 2.07× the reference
+/// path, 512 rows 2.78×, 1024 rows 2.61×.
+pub const ROW_BLOCK: usize = 512;
+
+/// The rows per full block: `A2R_ROW_BLOCK` (a multiple of TAIL_ROWS) or [`ROW_BLOCK`].
+pub fn row_block() -> usize {
+    static B: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *B.get_or_init(|| {
+        std::env::var("A2R_ROW_BLOCK")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&v| v > 0 && v % TAIL_ROWS == 0)
+            .unwrap_or(ROW_BLOCK)
+    })
+}
+/// The rest of the rows after the full blocks is padded to a multiple of this.
+pub const TAIL_ROWS: usize = 64;
+
+/// A matmul input: [M, K] row-major.
+#[derive(Clone, Copy)]
+pub enum Src<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [bf16]),
+}
+
+/// A matmul output: [M, N] row-major.
+pub enum Dst<'a> {
+    F32(&'a mut [f32]),
+    Bf16(&'a mut [bf16]),
+}
+
+/// One primitive, for blocks of `rows` rows.
+struct Block {
+    pd: PrimitiveDesc<'static>,
+    prim: Handle,
+    src_md: Box<MemDesc>,
+    dst_md: Box<MemDesc>,
+}
+
+// SAFETY: a oneDNN primitive and its descriptors may be executed from any thread (each
+// execution uses the calling thread's own stream).
+unsafe impl Send for Block {}
+unsafe impl Sync for Block {}
+
+impl Drop for Block {
+    fn drop(&mut self) {
+        // SAFETY: created by primitive_create, destroyed once.
+        unsafe {
+            (self.pd.dnnl.api.primitive_destroy)(self.prim);
+        }
+    }
+}
+
+/// A linear layer on oneDNN. The `'static` lifetimes borrow the process-wide library, which is
+/// never dropped.
+pub struct DnnlLinear {
+    k: usize,
+    n: usize,
+    ty: MatmulType,
+    epilogue: Epilogue,
+    /// The full blocks' primitive: its weights layout, chosen by oneDNN, is every block's.
+    full: Arc<Block>,
+    weights: Memory<'static>,
+    bias_md: Box<MemDesc>,
+    bias: Memory<'static>,
+    /// The f32 bias `bias` points into (kept alive for it).
+    _bias_values: Vec<f32>,
+    /// Index 0: full blocks; index i ≥ 1: blocks of i·TAIL_ROWS rows.
+    blocks: Mutex<Vec<Option<Arc<Block>>>>,
+    implementation: String,
+}
+
+// SAFETY: the handles are oneDNN objects usable from any thread; streams are per thread.
+unsafe impl Send for DnnlLinear {}
+unsafe impl Sync for DnnlLinear {}
+
+impl std::fmt::Debug for DnnlLinear {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DnnlLinear")
+            .field("k", &self.k)
+            .field("n", &self.n)
+            .field("type", &self.ty)
+            .field("epilogue", &self.epilogue)
+            .field("implementation", &self.implementation)
+            .finish()
+    }
+}
+
+fn io_dt(ty: MatmulType) -> std::ffi::c_int {
+    match ty {
+        MatmulType::F32 => DT_F32,
+        MatmulType::Bf16 => DT_BF16,
+    }
+}
+
+fn out_dt(o: Output) -> std::ffi::c_int {
+    match o {
+        Output::F32 => DT_F32,
+        Output::Bf16 => DT_BF16,
+    }
+}
+
+impl DnnlLinear {
+    /// From an f32 weight [N, K] (candle's `Linear` layout) and bias [N].
+    pub fn new(
+        weight: &Tensor,
+        bias: &Tensor,
+        ty: MatmulType,
+        epilogue: Epilogue,
+    ) -> Result<Self, String> {
+        let d = super::library(ty)?;
+        if epilogue.accumulate && epilogue.output != Output::F32 {
+            return Err("a residual matmul writes f32".into());
+        }
+        if ty == MatmulType::F32 && epilogue.output != Output::F32 {
+            return Err("an f32 matmul writes f32".into());
+        }
+        let e = |e: candle_core::Error| e.to_string();
+        let (n, k) = weight.dims2().map_err(e)?;
+        let mut w: Vec<f32> = weight.flatten_all().and_then(|t| t.to_vec1()).map_err(e)?;
+        let bias: Vec<f32> = bias.to_vec1().map_err(e)?;
+        if bias.len() != n {
+            return Err(format!("bias of {} for {n} outputs", bias.len()));
+        }
+        let mut w16: Vec<bf16> = match ty {
+            MatmulType::Bf16 => w.iter().map(|&x| to_bf16(x)).collect(),
+            MatmulType::F32 => Vec::new(),
+        };
+        let plain_ptr = match ty {
+            MatmulType::Bf16 => w16.as_mut_ptr() as *mut c_void,
+            MatmulType::F32 => w.as_mut_ptr() as *mut c_void,
+        };
+        let (kk, nn) = (k as i64, n as i64);
+        // The weights as oneDNN's B [K, N]: candle's [N, K] row-major is B column-major (`ba`).
+        let plain = d.md(&[kk, nn], io_dt(ty), TAG_BA)?;
+        let any = d.md(&[kk, nn], io_dt(ty), TAG_ANY)?;
+        let bias_md = d.md(&[1, nn], DT_F32, TAG_AB)?;
+        let full = Arc::new(block(d, row_block(), k, n, ty, epilogue, &any, &bias_md)?);
+        let implementation = full.pd.implementation();
+        // SAFETY: the pd's weights descriptor lives as long as the pd, which `full` keeps.
+        let weights_md = unsafe { &*full.pd.weights_md() };
+        // Reorder the plain weights into the kernel's layout, once.
+        let weights = d.memory(weights_md, usize::MAX as *mut c_void)?; // DNNL_MEMORY_ALLOCATE
+        {
+            let src_mem = d.memory(&plain, plain_ptr)?;
+            let mut rpd: Handle = std::ptr::null_mut();
+            // SAFETY: valid descriptors and engine.
+            check("reorder_pd_create", unsafe {
+                (d.api.reorder_pd_create)(
+                    &mut rpd,
+                    &*plain,
+                    d.engine,
+                    weights_md,
+                    d.engine,
+                    std::ptr::null_mut(),
+                )
+            })?;
+            let rpd = PrimitiveDesc { dnnl: d, pd: rpd };
+            let prim = rpd.primitive()?;
+            let r = d.execute(
+                prim,
+                &[
+                    ExecArg {
+                        arg: ARG_SRC,
+                        memory: src_mem.mem,
+                    },
+                    ExecArg {
+                        arg: ARG_DST,
+                        memory: weights.mem,
+                    },
+                ],
+            );
+            // SAFETY: created above, destroyed once.
+            unsafe {
+                (d.api.primitive_destroy)(prim);
+            }
+            r?;
+        }
+        let bias_mem = d.memory(&bias_md, bias.as_ptr() as *mut c_void)?;
+        let mut blocks: Vec<Option<Arc<Block>>> =
+            (0..=row_block() / TAIL_ROWS).map(|_| None).collect();
+        blocks[0] = Some(full.clone());
+        Ok(Self {
+            k,
+            n,
+            ty,
+            epilogue,
+            full,
+            weights,
+            bias_md,
+            bias: bias_mem,
+            _bias_values: bias,
+            blocks: Mutex::new(blocks),
+            implementation,
+        })
+    }
+
+    /// The oneDNN kernel chosen (e.g. `brg:avx512_core_amx_bf16`).
+    pub fn implementation(&self) -> &str {
+        &self.implementation
+    }
+
+    /// (K, N): input and output features.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.k, self.n)
+    }
+
+    /// Primitives built so far: the full block's, and one per tail size met.
+    pub fn primitives(&self) -> usize {
+        self.blocks
+            .lock()
+            .map(|b| b.iter().filter(|b| b.is_some()).count())
+            .unwrap_or(0)
+    }
+
+    /// The primitive for blocks of `rows` rows (ROW_BLOCK, or a multiple of TAIL_ROWS).
+    fn block(&self, rows: usize) -> Result<Arc<Block>, String> {
+        let index = if rows == row_block() {
+            0
+        } else {
+            rows / TAIL_ROWS
+        };
+        let mut blocks = self
+            .blocks
+            .lock()
+            .map_err(|_| "matmul blocks poisoned".to_string())?;
+        if let Some(b) = &blocks[index] {
+            return Ok(b.clone());
+        }
+        let d = super::library(self.ty)?;
+        // SAFETY: the full block's pd, which owns this descriptor, lives as long as `self`.
+        let weights_md = unsafe { &*self.full.pd.weights_md() };
+        let b = Arc::new(block(
+            d,
+            rows,
+            self.k,
+            self.n,
+            self.ty,
+            self.epilogue,
+            weights_md,
+            &self.bias_md,
+        )?);
+        blocks[index] = Some(b.clone());
+        Ok(b)
+    }
+
+    fn run_block(&self, b: &Block, src: *const c_void, dst: *mut c_void) -> Result<(), String> {
+        let d = b.pd.dnnl;
+        let src_mem = d.memory(&b.src_md, src as *mut c_void)?;
+        let dst_mem = d.memory(&b.dst_md, dst)?;
+        d.execute(
+            b.prim,
+            &[
+                ExecArg {
+                    arg: ARG_SRC,
+                    memory: src_mem.mem,
+                },
+                ExecArg {
+                    arg: ARG_WEIGHTS,
+                    memory: self.weights.mem,
+                },
+                ExecArg {
+                    arg: ARG_BIAS,
+                    memory: self.bias.mem,
+                },
+                ExecArg {
+                    arg: ARG_DST,
+                    memory: dst_mem.mem,
+                },
+            ],
+        )
+    }
+
+    /// Runs `m` rows of `src` into `dst` (which holds the residual when the epilogue
+    /// accumulates). The input type must be the layer's; the output type its epilogue's.
+    pub fn run(&self, src: Src<'_>, m: usize, dst: Dst<'_>) -> Result<(), String> {
+        let (k, n) = (self.k, self.n);
+        let src_len = match src {
+            Src::F32(s) => s.len(),
+            Src::Bf16(s) => s.len(),
+        };
+        let dst_len = match &dst {
+            Dst::F32(s) => s.len(),
+            Dst::Bf16(s) => s.len(),
+        };
+        if src_len != m * k || dst_len != m * n {
+            return Err(format!(
+                "matmul of {m} rows: input {src_len} values for K = {k}, output {dst_len} for N = {n}"
+            ));
+        }
+        match (self.ty, src, self.epilogue.output, dst) {
+            (MatmulType::F32, Src::F32(s), Output::F32, Dst::F32(o)) => self.rows(s, m, o),
+            (MatmulType::Bf16, Src::Bf16(s), Output::F32, Dst::F32(o)) => self.rows(s, m, o),
+            (MatmulType::Bf16, Src::Bf16(s), Output::Bf16, Dst::Bf16(o)) => self.rows(s, m, o),
+            _ => Err(format!(
+                "matmul {:?} with {:?}: wrong input or output type",
+                self.ty, self.epilogue
+            )),
+        }
+    }
+
+    fn rows<S: Copy + Default, D: Copy + Default>(
+        &self,
+        src: &[S],
+        m: usize,
+        dst: &mut [D],
+    ) -> Result<(), String> {
+        let (k, n) = (self.k, self.n);
+        let block = row_block();
+        let full = m / block;
+        if full > 0 {
+            let b = self.block(block)?;
+            for i in 0..full {
+                let s = src[i * block * k..].as_ptr() as *const c_void;
+                let o = dst[i * block * n..].as_mut_ptr() as *mut c_void;
+                self.run_block(&b, s, o)?;
+            }
+        }
+        let rest = m - full * block;
+        if rest == 0 {
+            return Ok(());
+        }
+        let rows = rest.div_ceil(TAIL_ROWS) * TAIL_ROWS;
+        let b = self.block(rows)?;
+        let (src, dst) = (&src[full * block * k..], &mut dst[full * block * n..]);
+        if rows == rest {
+            return self.run_block(
+                &b,
+                src.as_ptr() as *const c_void,
+                dst.as_mut_ptr() as *mut c_void,
+            );
+        }
+        let mut s = vec![S::default(); rows * k];
+        s[..rest * k].copy_from_slice(src);
+        let mut o = vec![D::default(); rows * n];
+        if self.epilogue.accumulate {
+            o[..rest * n].copy_from_slice(dst);
+        }
+        self.run_block(
+            &b,
+            s.as_ptr() as *const c_void,
+            o.as_mut_ptr() as *mut c_void,
+        )?;
+        dst.copy_from_slice(&o[..rest * n]);
+        Ok(())
+    }
+}
+
+/// The matmul primitive for blocks of `rows` rows, with its source and destination layouts.
+#[allow(clippy::too_many_arguments)]
+fn block(
+    d: &'static Dnnl,
+    rows: usize,
+    k: usize,
+    n: usize,
+    ty: MatmulType,
+    epilogue: Epilogue,
+    weights_md: &MemDesc,
+    bias_md: &MemDesc,
+) -> Result<Block, String> {
+    let m = rows as i64;
+    let src_md = d.md(&[m, k as i64], io_dt(ty), TAG_AB)?;
+    let dst_md = d.md(&[m, n as i64], out_dt(epilogue.output), TAG_AB)?;
+    let pd = d.matmul_pd(
+        &src_md,
+        weights_md,
+        bias_md,
+        &dst_md,
+        epilogue.gelu,
+        epilogue.accumulate,
+    )?;
+    let prim = pd.primitive()?;
+    Ok(Block {
+        pd,
+        prim,
+        src_md,
+        dst_md,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn reference(x: &[f32], w: &Tensor, b: &Tensor, m: usize, epi: Epilogue) -> Vec<f32> {
+        let (n, k) = w.dims2().expect("w");
+        let x = Tensor::from_vec(x.to_vec(), (m, k), &Device::Cpu).expect("x");
+        let y = x
+            .matmul(&w.t().expect("t"))
+            .and_then(|y| y.broadcast_add(b))
+            .expect("y");
+        let y = if epi.gelu {
+            y.gelu_erf().expect("gelu")
+        } else {
+            y
+        };
+        let _ = n;
+        y.flatten_all().and_then(|t| t.to_vec1()).expect("v")
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    }
+
+    /// f32 through oneDNN gives candle's matmul; the residual epilogue adds to the destination;
+    /// the rows that fill no whole block take a tail primitive, not a padded full block.
+    #[test]
+    fn f32_matches_candle_and_accumulates() {
+        if super::super::f32_support().is_err() {
+            return; // covered by tests/inference_paths.rs, which requires the library
+        }
+        let dev = Device::Cpu;
+        let (n, k, m) = (96usize, 48usize, 700usize);
+        let w = Tensor::randn(0f32, 0.2, (n, k), &dev).expect("w");
+        let b = Tensor::randn(0f32, 0.2, n, &dev).expect("b");
+        let x: Vec<f32> = Tensor::randn(0f32, 1.0, (m, k), &dev)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1())
+            .expect("x");
+        for epi in [
+            Epilogue::PLAIN,
+            Epilogue {
+                gelu: true,
+                ..Epilogue::PLAIN
+            },
+        ] {
+            let lin = DnnlLinear::new(&w, &b, MatmulType::F32, epi).expect("linear");
+            let mut y = vec![0f32; m * n];
+            lin.run(Src::F32(&x), m, Dst::F32(&mut y)).expect("run");
+            let want = reference(&x, &w, &b, m, epi);
+            let d = max_diff(&y, &want);
+            assert!(d < 1e-4, "{epi:?}: differs from candle by {d}");
+            // 700 rows = one block of 512 + 188 rows in a block of 192.
+            assert_eq!(lin.primitives(), 2);
+        }
+        let lin = DnnlLinear::new(&w, &b, MatmulType::F32, Epilogue::RESIDUAL).expect("res");
+        let residual: Vec<f32> = (0..m * n).map(|i| (i % 7) as f32).collect();
+        let mut y = residual.clone();
+        lin.run(Src::F32(&x), m, Dst::F32(&mut y)).expect("run");
+        let plain = reference(&x, &w, &b, m, Epilogue::PLAIN);
+        let want: Vec<f32> = plain.iter().zip(&residual).map(|(p, r)| p + r).collect();
+        let d = max_diff(&y, &want);
+        assert!(d < 1e-4, "residual: differs by {d}");
+        // Wrong types and sizes are refused, not run.
+        let x16: Vec<bf16> = x.iter().map(|&v| to_bf16(v)).collect();
+        assert!(lin.run(Src::Bf16(&x16), m, Dst::F32(&mut y)).is_err());
+        assert!(lin.run(Src::F32(&x[..k]), m, Dst::F32(&mut y)).is_err());
+    }
+
+    /// A row's output must not depend on the rows around it (the batch it arrives in), in
+    /// either type: full blocks and every tail size give the same bits.
+    #[test]
+    fn a_rows_result_does_not_depend_on_the_batch() {
+        let dev = Device::Cpu;
+        let (n, k) = (96usize, 48usize);
+        let w = Tensor::randn(0f32, 0.2, (n, k), &dev).expect("w");
+        let b = Tensor::randn(0f32, 0.2, n, &dev).expect("b");
+        let x: Vec<f32> = Tensor::randn(0f32, 1.0, (700, k), &dev)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1())
+            .expect("x");
+        let x16: Vec<bf16> = x.iter().map(|&v| to_bf16(v)).collect();
+        let cases = [
+            (MatmulType::F32, Epilogue::PLAIN),
+            (MatmulType::Bf16, Epilogue::PLAIN),
+            (
+                MatmulType::Bf16,
+                Epilogue {
+                    gelu: true,
+                    accumulate: false,
+                    output: Output::Bf16,
+                },
+            ),
+        ];
+        for (ty, epi) in cases {
+            if super::super::library(ty).is_err() {
+                continue; // covered by tests/inference_paths.rs, which checks the CPU's flags
+            }
+            let lin = DnnlLinear::new(&w, &b, ty, epi).expect("linear");
+            let run = |start: usize, len: usize| -> Vec<f32> {
+                let src = match ty {
+                    MatmulType::F32 => Src::F32(&x[start * k..(start + len) * k]),
+                    MatmulType::Bf16 => Src::Bf16(&x16[start * k..(start + len) * k]),
+                };
+                match epi.output {
+                    Output::F32 => {
+                        let mut y = vec![0f32; len * n];
+                        lin.run(src, len, Dst::F32(&mut y)).expect("run");
+                        y
+                    }
+                    Output::Bf16 => {
+                        let mut y = vec![bf16::ZERO; len * n];
+                        lin.run(src, len, Dst::Bf16(&mut y)).expect("run");
+                        y.iter().map(|v| v.to_f32()).collect()
+                    }
+                }
+            };
+            let all = run(0, 700);
+            for (start, len) in [(0usize, 4usize), (300, 9), (5, 256), (650, 50), (100, 512)] {
+                let part = run(start, len);
+                let want = &all[start * n..(start + len) * n];
+                let d = max_diff(&part, want);
+                assert_eq!(d, 0.0, "{ty:?} {epi:?}: rows {start}..+{len} differ by {d}");
+            }
+            // Full blocks, and tails of 192, 64, 256 rows.
+            assert_eq!(lin.primitives(), 4, "{ty:?}");
+        }
+    }
+}
