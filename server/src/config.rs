@@ -86,6 +86,13 @@ pub struct ServerArgs {
     /// milliseconds (0: only what is already queued).
     #[arg(long, env = "A2R_BATCH_MAX_WAIT_MS", default_value_t = 2)]
     pub batch_max_wait_ms: u64,
+    /// Pipelining: a request of more sampled frames is preprocessed and scored in pieces of
+    /// this many, the next piece decoded while the previous one is scored (0, the default: the
+    /// whole request first). Identical frames are encoded once within a piece (or batch). On
+    /// a 2-core machine it measured no gain (both stages share the cores; docs/serving.md);
+    /// it pays where the frame encoder leaves cores free.
+    #[arg(long, env = "A2R_PIPELINE_FRAMES", default_value_t = 0)]
+    pub pipeline_frames: usize,
     /// Instructions whose text features are kept (LRU).
     #[arg(long, env = "A2R_TEXT_CACHE_ENTRIES", default_value_t = 256)]
     pub text_cache_entries: usize,

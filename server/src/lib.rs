@@ -158,6 +158,7 @@ where
         },
         admission: Arc::new(Semaphore::new(args.max_concurrent_requests.max(1))),
         max_concurrent: args.max_concurrent_requests.max(1),
+        pipeline_frames: args.pipeline_frames,
         metrics: metrics.clone(),
         budget: budget.clone(),
     });

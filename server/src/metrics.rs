@@ -30,6 +30,8 @@ pub struct Metrics {
     requests: Family<Labels, Counter>,
     pub trajectories: Counter,
     pub frames: Counter,
+    /// Pieces requests were scored in (one per request unless pipelined).
+    pub pieces: Counter,
     pub queue_seconds: Histogram,
     pub compute_seconds: Histogram,
     pub batch_requests: Histogram,
@@ -72,6 +74,12 @@ impl Metrics {
                 &mut r,
                 "frames_scored",
                 "Sampled frames scored (T per trajectory), before deduplication",
+                Counter::default(),
+            ),
+            pieces: add(
+                &mut r,
+                "pipeline_pieces",
+                "Pieces requests were preprocessed and scored in (--pipeline-frames)",
                 Counter::default(),
             ),
             queue_seconds: add(

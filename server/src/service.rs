@@ -34,6 +34,8 @@ pub struct State {
     pub limits: RequestLimits,
     pub admission: Arc<Semaphore>,
     pub max_concurrent: usize,
+    /// Sampled frames per pipelined piece of a request (0: no pipelining).
+    pub pipeline_frames: usize,
     pub metrics: Metrics,
     pub budget: Budget,
 }
@@ -48,30 +50,47 @@ fn ready(state: &State) -> Result<&Ready, CallError> {
     state.ready.get().ok_or(CallError::Loading)
 }
 
-/// Validates and preprocesses a request into the model's input (runs on the blocking pool):
-/// the sampled frames of each trajectory, decoded, resized and normalised, in parallel.
+/// Preprocesses trajectories `range` of a request into the model's input (runs on the blocking
+/// pool): the sampled frames of each trajectory, decoded, resized and normalised, in parallel.
+/// Errors name the trajectory by its index in the request.
 fn prepare(
     req: &ScoreRequest,
+    range: std::ops::Range<usize>,
     input: &InputBuilder,
-    limits: &RequestLimits,
 ) -> Result<Vec<f32>, Status> {
     use rayon::prelude::*;
-    validate(req, limits)?;
-    let mut images = input.buffer(req.trajectories.len() * input.frames());
+    let start = range.start;
+    let mut images = input.buffer(range.len() * input.frames());
     images
         .par_chunks_mut(input.trajectory_len())
-        .zip(req.trajectories.par_iter())
+        .zip(req.trajectories[range].par_iter())
         .enumerate()
-        .try_for_each(|(ti, (slots, t))| {
+        .try_for_each(|(i, (slots, t))| {
             input
                 .fill_trajectory(
                     trajectory_len(t),
                     |i| frame_at(t, i).map_err(adapt2reward::Error::InvalidInput),
                     slots,
                 )
-                .map_err(|e| Status::from(CallError::frame(ti, &e)))
+                .map_err(|e| Status::from(CallError::frame(start + i, &e)))
         })?;
     Ok(images)
+}
+
+/// The pieces a request of `n` trajectories of `frames` sampled frames is scored in: ranges of
+/// trajectories of at most `piece_frames` sampled frames (at least one trajectory each), or
+/// one piece when `piece_frames` is 0. Never empty (an empty request is one empty piece, which
+/// validation refuses).
+pub fn pieces(n: usize, frames: usize, piece_frames: usize) -> Vec<std::ops::Range<usize>> {
+    if n == 0 {
+        return std::iter::once(0..0).collect();
+    }
+    let per = if piece_frames == 0 {
+        n.max(1)
+    } else {
+        (piece_frames / frames.max(1)).max(1)
+    };
+    (0..n).step_by(per).map(|s| s..(s + per).min(n)).collect()
 }
 
 /// An admitted call, counted in `a2r_in_flight_requests` until it ends.
@@ -147,24 +166,50 @@ impl RewardSvc {
             prost::Message::encoded_len(&req) as u64 + input_bytes,
             || format!("this call ({n} trajectories)"),
         )?;
-        let start = Instant::now();
-        let state = self.state.clone();
-        let (req, images) = tokio::task::spawn_blocking(move || {
-            let r = ready(&state)?;
-            let images = prepare(&req, &r.input, &state.limits)?;
-            Ok::<_, Status>((req, images))
-        })
-        .await
-        .map_err(|e| CallError::Task("preprocessing", e.to_string()))??;
-        let prep_time = start.elapsed();
-        let (tx, rx) = oneshot::channel();
-        r.pool.submit(Job {
-            instruction: req.instruction.clone(),
-            images,
-            enqueued: Instant::now(),
-            reply: tx,
-        })?;
-        let out = rx.await.map_err(|_| CallError::Dropped)??;
+        // Validation first (every limit, before any decoding), then the pieces: piece k + 1 is
+        // preprocessed on the blocking pool while piece k waits for or runs on the model.
+        let req = Arc::new(req);
+        let ranges = pieces(n, r.input.frames(), self.state.pipeline_frames);
+        let prep = |range: std::ops::Range<usize>, check: bool| {
+            let (state, req) = (self.state.clone(), req.clone());
+            tokio::task::spawn_blocking(move || {
+                if check {
+                    validate(&req, &state.limits)?;
+                }
+                prepare(&req, range, &ready(&state)?.input)
+            })
+        };
+        let mut next = Some(prep(ranges[0].clone(), true));
+        let mut replies = Vec::with_capacity(ranges.len());
+        let mut prep_time = std::time::Duration::ZERO;
+        for k in 0..ranges.len() {
+            let Some(task) = next.take() else { break };
+            let waited = Instant::now();
+            let images = task
+                .await
+                .map_err(|e| CallError::Task("preprocessing", e.to_string()))??;
+            prep_time += waited.elapsed();
+            if let Some(range) = ranges.get(k + 1) {
+                next = Some(prep(range.clone(), false));
+            }
+            let (tx, rx) = oneshot::channel();
+            r.pool.submit(Job {
+                instruction: req.instruction.clone(),
+                images,
+                enqueued: Instant::now(),
+                reply: tx,
+            })?;
+            replies.push(rx);
+            self.state.metrics.pieces.inc();
+        }
+        let mut out = crate::worker::JobOutput::default();
+        let mut batches = Vec::with_capacity(replies.len());
+        for rx in replies {
+            let piece = rx.await.map_err(|_| CallError::Dropped)??;
+            let new_batch = !batches.contains(&piece.batch_id);
+            batches.push(piece.batch_id);
+            out.merge(piece, new_batch);
+        }
         self.state.metrics.scored(
             out.scores.len(),
             out.scores.len() * r.input.frames(),
@@ -191,7 +236,7 @@ impl RewardSvc {
                 batch_frames: out.batch.frames as u32,
                 batch_unique_frames: out.batch.unique_frames as u32,
             }),
-            request_id: req.request_id,
+            request_id: req.request_id.clone(),
         })
     }
 }
@@ -267,5 +312,20 @@ impl RewardService for RewardSvc {
             .map_err(Status::from);
         self.state.metrics.request("GetModelInfo", code_of(&res));
         Ok(Response::new(res?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::pieces;
+
+    #[test]
+    fn pieces_cover_the_request_in_order() {
+        assert_eq!(pieces(7, 4, 8), vec![0..2, 2..4, 4..6, 6..7]);
+        assert_eq!(pieces(7, 4, 0), vec![0..7]);
+        // A trajectory larger than a piece is a piece of its own.
+        assert_eq!(pieces(3, 16, 8), vec![0..1, 1..2, 2..3]);
+        let empty = pieces(0, 4, 8);
+        assert_eq!((empty.len(), empty[0].clone()), (1, 0..0));
     }
 }

@@ -27,12 +27,32 @@ pub struct Job {
 }
 
 /// What a job gives back.
+#[derive(Default)]
 pub struct JobOutput {
     pub scores: Vec<TrajectoryScore>,
     pub queue_time: Duration,
     pub compute_time: Duration,
-    /// The batch this job was scored in.
+    /// The batch this job was scored in, and its number (the pieces of one request may share
+    /// a batch).
     pub batch: BatchStats,
+    pub batch_id: u64,
+}
+
+impl JobOutput {
+    /// Appends the output of the request's next piece: its scores after these; the longest
+    /// queue time; the compute time and frames of each batch once (`new_batch`: the piece's
+    /// batch is not one an earlier piece was scored in); the largest batch's request count.
+    pub fn merge(&mut self, piece: JobOutput, new_batch: bool) {
+        self.scores.extend(piece.scores);
+        self.queue_time = self.queue_time.max(piece.queue_time);
+        if new_batch {
+            self.compute_time += piece.compute_time;
+            self.batch.frames += piece.batch.frames;
+            self.batch.unique_frames += piece.batch.unique_frames;
+        }
+        self.batch.requests = self.batch.requests.max(piece.batch.requests);
+        self.batch_id = piece.batch_id;
+    }
 }
 
 /// What the loaded model says about itself.
@@ -294,6 +314,8 @@ fn run_batch(
         values = frame_values,
         "batch started"
     );
+    static BATCHES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let batch_id = BATCHES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let start = Instant::now();
     let requests: Vec<BatchRequest<'_>> = jobs
         .iter()
@@ -328,6 +350,7 @@ fn run_batch(
                         queue_time: start.saturating_duration_since(job.enqueued),
                         compute_time,
                         batch: stats,
+                        batch_id,
                     }),
                     Some(Err(e)) => Err(CallError::from(e)),
                 };

@@ -680,3 +680,69 @@ async fn tls_and_mutual_tls_with_a_certificate_made_in_the_test() {
     );
     server.shutdown().await;
 }
+
+/// With `--pipeline-frames 8` (2 trajectories of the tiny model's T = 4), a request of 7
+/// trajectories is preprocessed and scored in 4 pieces, each trajectory's score the one it
+/// gets alone, in request order; a bad frame in a later piece is refused naming its
+/// trajectory by its index in the request.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_large_request_is_scored_in_pieces_with_its_own_scores_in_order() {
+    let server = InProcess::start_with(true, &["--pipeline-frames", "8"]).await;
+    let metrics_addr = server.metrics_addr.clone().expect("metrics listener");
+    let mut c = server.client.clone();
+    let videos: Vec<Video> = (0..7).map(|i| packed(12, 3 + 2 * i as u8)).collect();
+    let before = sample(&scrape(&metrics_addr).await, "a2r_pipeline_pieces_total");
+    let resp = c
+        .raw()
+        .score_trajectories(request(&videos))
+        .await
+        .expect("score")
+        .into_inner();
+    let pieces = sample(&scrape(&metrics_addr).await, "a2r_pipeline_pieces_total") - before;
+    assert_eq!(pieces, 4.0, "7 trajectories in pieces of 2");
+    let meta = resp.metadata.expect("metadata");
+    assert_eq!(meta.batch_frames, 28, "every piece's frames counted");
+    assert_eq!(resp.scores.len(), 7);
+    for (i, v) in videos.iter().enumerate() {
+        let alone = c
+            .score("closing drawer", std::slice::from_ref(v))
+            .await
+            .expect("alone");
+        let d = (alone[0].reward - resp.scores[i].reward).abs();
+        assert!(
+            d < 1e-5,
+            "trajectory {i}: {} alone, {} in pieces",
+            alone[0].reward,
+            resp.scores[i].reward
+        );
+    }
+    // The rewards differ between trajectories (the order check is not between equals).
+    assert!(resp
+        .scores
+        .iter()
+        .any(|s| (s.reward - resp.scores[0].reward).abs() > 1e-4));
+
+    let mut bad = request(&videos);
+    bad.trajectories[5] = Trajectory {
+        frames: vec![
+            Frame {
+                image: Some(frame::Image::Encoded(b"not an image".to_vec())),
+            };
+            4
+        ],
+        packed: None,
+    };
+    let err = c
+        .raw()
+        .score_trajectories(bad)
+        .await
+        .expect_err("bad frame");
+    assert_eq!(err.code(), Code::InvalidArgument, "{err:?}");
+    assert!(
+        err.message().starts_with("trajectory 5, frame"),
+        "{}",
+        err.message()
+    );
+    still_scores(&server.client).await;
+    server.shutdown().await;
+}

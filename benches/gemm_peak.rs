@@ -1,0 +1,127 @@
+//! The frame encoder against this CPU's matmul peak: oneDNN's f32 and bf16 matmuls (the ones the
+//! inference layers use) at the frame encoder's shapes (one 32-frame chunk at 112×84, 1,568
+//! rows) and at a large square shape (the peak), then the whole frame encoder in f32 and bf16
+//! on the default model's weights if they are fetched (random weights otherwise), as GFLOP/s
+//! and as a share of the peak. Run: `cargo bench --bench gemm_peak` (libdnnl2 installed).
+use std::time::Instant;
+
+use adapt2reward::config::{FrameEncoderConfig, Precision};
+use adapt2reward::model::frame_encoder::FrameEncoder;
+use adapt2reward::model::onednn::{self, DnnlLinear, Dst, Epilogue, MatmulType, Src};
+use adapt2reward::weights::CheckedWeights;
+use candle_core::{DType, Device, Tensor};
+use half::bf16;
+
+/// Median seconds of `reps` runs after one warm-up.
+fn median<F: FnMut()>(reps: usize, mut f: F) -> f64 {
+    f();
+    let mut t: Vec<f64> = (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    t[reps / 2]
+}
+
+/// GFLOP/s of `m` × `k` × `n` through a oneDNN linear layer of type `ty`.
+fn matmul_gflops(ty: MatmulType, m: usize, k: usize, n: usize, reps: usize) -> f64 {
+    let dev = Device::Cpu;
+    let w = Tensor::randn(0f32, 0.05, (n, k), &dev).expect("w");
+    let b = Tensor::zeros(n, DType::F32, &dev).expect("b");
+    let lin = DnnlLinear::new(&w, &b, ty, Epilogue::PLAIN).expect("linear");
+    let x: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.1).collect();
+    let x16: Vec<bf16> = x.iter().map(|&v| bf16::from_f32(v)).collect();
+    let mut y = vec![0f32; m * n];
+    let s = median(reps, || {
+        let src = match ty {
+            MatmulType::F32 => Src::F32(&x),
+            MatmulType::Bf16 => Src::Bf16(&x16),
+        };
+        lin.run(src, m, Dst::F32(&mut y)).expect("run");
+    });
+    2.0 * (m * k * n) as f64 / s / 1e9
+}
+
+/// Multiply-adds ×2 of one frame: patch embedding, then per layer the four projections and
+/// the two attention products.
+fn flop_per_frame(cfg: &FrameEncoderConfig, tokens: usize) -> f64 {
+    let (d, l, p) = (cfg.hidden_size, tokens, cfg.patch_size);
+    let patch = 2 * (l - 1) * 3 * p * p * d;
+    let proj = 2 * l * d * (3 * d + d + 2 * cfg.mlp_size);
+    let attn = 2 * 2 * l * l * d;
+    (patch + cfg.num_hidden_layers * (proj + attn)) as f64
+}
+
+fn main() {
+    if let Err(why) = onednn::f32_support() {
+        eprintln!("oneDNN unavailable: {why}");
+        std::process::exit(1);
+    }
+    let bf16_ok = onednn::bf16_support().is_ok();
+    let types: Vec<MatmulType> = if bf16_ok {
+        vec![MatmulType::F32, MatmulType::Bf16]
+    } else {
+        vec![MatmulType::F32]
+    };
+    let mut peak = std::collections::HashMap::new();
+    for &ty in &types {
+        let big = matmul_gflops(ty, 2048, 2048, 2048, 5);
+        println!("{ty:?} matmul 2048x2048x2048 (peak)          {big:>8.0} GFLOP/s");
+        peak.insert(format!("{ty:?}"), big);
+        for (k, n) in [(384, 1152), (384, 384), (384, 1536), (1536, 384)] {
+            let g = matmul_gflops(ty, 1568, k, n, 20);
+            println!(
+                "{ty:?} matmul 1568x{k}x{n:<5}                  {g:>8.0} GFLOP/s ({:.0}% of peak)",
+                100.0 * g / big
+            );
+        }
+    }
+    // The whole frame encoder at 112×84, one chunk of 32 frames per forward.
+    let dev = Device::Cpu;
+    let cfg = FrameEncoderConfig::dinov2_small();
+    let (h, w, frames) = (84usize, 112usize, 32usize);
+    let path = adapt2reward::paths::backbones_dir().join("dinov2-small.safetensors");
+    let real = path.is_file();
+    println!(
+        "frame encoder: {}",
+        if real {
+            "the DINOv2-S weights"
+        } else {
+            "zero weights (fetch the backbones for the real ones)"
+        }
+    );
+    let load = || -> FrameEncoder {
+        if real {
+            CheckedWeights::open(&path)
+                .and_then(|wt| wt.load(&dev, &[], |vb| FrameEncoder::load(&cfg, h, w, vb)))
+                .expect("weights")
+        } else {
+            let vb = candle_nn::VarBuilder::zeros(DType::F32, &dev);
+            FrameEncoder::load(&cfg, h, w, vb).expect("encoder")
+        }
+    };
+    let images = Tensor::randn(0f32, 1.0, (frames, 3, h, w), &dev).expect("images");
+    for &ty in &types {
+        let mut enc = load();
+        let precision = match ty {
+            MatmulType::F32 => Precision::F32,
+            MatmulType::Bf16 => Precision::Bf16,
+        };
+        enc.prepare_inference(precision).expect("prepare");
+        let s = median(5, || {
+            enc.forward(&images).expect("forward");
+        });
+        let flop = flop_per_frame(&cfg, enc.tokens_per_image()) * frames as f64;
+        let g = flop / s / 1e9;
+        let p = peak[&format!("{ty:?}")];
+        println!(
+            "{ty:?} frame encoder, {frames} frames at {w}x{h}   {:>8.0} GFLOP/s ({:.0}% of the matmul peak; {:.1} frames/s)",
+            g,
+            100.0 * g / p,
+            frames as f64 / s
+        );
+    }
+}
