@@ -102,8 +102,12 @@ fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
         assert!(err.to_string().contains(&why), "{err} / {why}");
         return;
     }
-    let what = support.expect("this CPU has bf16 units: libdnnl2 must be installed");
-    assert!(what.contains("oneDNN 2."), "{what}");
+    let what =
+        support.expect("this CPU has bf16 units: oneDNN (libdnnl2 or the wheel) must be installed");
+    assert!(
+        what.contains("oneDNN 2.") || what.contains("oneDNN 3."),
+        "{what}"
+    );
     bf16_model.prepare_inference(Precision::Bf16).expect("bf16");
     assert_eq!(bf16_model.frame_encoder.precision(), Some(Precision::Bf16));
     let t = f32_model.config.frames;

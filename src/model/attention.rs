@@ -8,6 +8,7 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
 use super::kernels::Elem;
+use super::parallel::for_each_chunk_mut;
 
 /// Fused attention over `qkv` [B, L, 3·H·d] (q, k, v, each head-major) → [B, L, H·d].
 pub fn fused_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
@@ -439,26 +440,30 @@ impl CustomOp1 for FusedAttention {
 /// Attention over `src` [B·L, 3·H·d] (q, k, v, each head-major; q scaled) into `dst`
 /// [B·L, H·d], frames in parallel.
 pub fn attention_into<T: Elem>(src: &[f32], dst: &mut [T], b: usize, l: usize, heads: usize) {
-    use rayon::prelude::*;
     let three_hd = src.len() / (b * l).max(1);
     let d = three_hd / (3 * heads);
     assert_eq!(src.len(), b * l * 3 * heads * d, "attention input");
     assert_eq!(dst.len(), b * l * heads * d, "attention output");
     let (isa, shape) = (isa(), (l, heads, d));
     let scratch_len = padded(l, d).2.max(l);
-    dst.par_chunks_mut(l * heads * d)
-        .zip(src.par_chunks(l * three_hd))
-        .for_each_init(
-            || vec![0f32; scratch_len],
-            |scratch, (dst, src)| match isa {
+    // A few frames per task, one scratch buffer per task.
+    const FRAMES_PER_TASK: usize = 4;
+    let (out_frame, in_frame) = (l * heads * d, l * three_hd);
+    for_each_chunk_mut(dst, FRAMES_PER_TASK * out_frame, &|i, dst| {
+        let mut scratch = vec![0f32; scratch_len];
+        let src = &src[i * FRAMES_PER_TASK * in_frame..];
+        for (f, dst) in dst.chunks_exact_mut(out_frame).enumerate() {
+            let src = &src[f * in_frame..(f + 1) * in_frame];
+            match isa {
                 // SAFETY: the features were detected at run time.
                 #[cfg(target_arch = "x86_64")]
-                Isa::Avx512 => unsafe { frame_avx512(src, dst, scratch, shape) },
+                Isa::Avx512 => unsafe { frame_avx512(src, dst, &mut scratch, shape) },
                 #[cfg(target_arch = "x86_64")]
-                Isa::Avx2 => unsafe { frame_avx2(src, dst, scratch, shape) },
-                _ => frame_plain(src, dst, scratch, shape),
-            },
-        );
+                Isa::Avx2 => unsafe { frame_avx2(src, dst, &mut scratch, shape) },
+                _ => frame_plain(src, dst, &mut scratch, shape),
+            }
+        }
+    });
 }
 
 #[cfg(test)]

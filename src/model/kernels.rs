@@ -1,8 +1,10 @@
 //! Row kernels of the inference layers on raw buffers: LayerNorm written straight into the next
-//! matmul's input type (f32 or bf16), and f32 → bf16 rounding. Rows run in parallel (rayon);
-//! AVX-512 code is chosen at run time where the CPU has it.
+//! matmul's input type (f32 or bf16), and f32 → bf16 rounding. Rows run in parallel (on
+//! oneDNN's OpenMP threads where it is loaded: `parallel.rs`); AVX-512 code is chosen at run
+//! time where the CPU has it.
 use half::bf16;
-use rayon::prelude::*;
+
+use super::parallel::for_each_chunk_mut;
 
 /// A matmul input element: f32, or bf16 rounded to nearest even.
 pub trait Elem: Copy + Default + Send + Sync + 'static {
@@ -95,30 +97,29 @@ pub fn layer_norm_into<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32
     assert_eq!(beta.len(), d, "LayerNorm bias");
     assert_eq!(x.len(), dst.len(), "LayerNorm destination");
     let avx512 = has_avx512();
-    dst.par_chunks_mut(ROWS_PER_TASK * d)
-        .zip(x.par_chunks(ROWS_PER_TASK * d))
-        .for_each(|(o, x)| {
-            #[cfg(target_arch = "x86_64")]
-            if avx512 {
-                // SAFETY: the features were detected at run time.
-                unsafe { norm_rows_avx512(x, gamma, beta, eps, o) };
-                return;
-            }
-            let _ = avx512;
-            norm_rows(x, gamma, beta, eps, o)
-        });
+    let chunk = ROWS_PER_TASK * d;
+    for_each_chunk_mut(dst, chunk, &|i, o| {
+        let x = &x[i * chunk..i * chunk + o.len()];
+        #[cfg(target_arch = "x86_64")]
+        if avx512 {
+            // SAFETY: the features were detected at run time.
+            unsafe { norm_rows_avx512(x, gamma, beta, eps, o) };
+            return;
+        }
+        let _ = avx512;
+        norm_rows(x, gamma, beta, eps, o)
+    });
 }
 
 /// `src` rounded into `dst` (same length), in parallel.
 pub fn round_into(src: &[f32], dst: &mut [bf16]) {
     assert_eq!(src.len(), dst.len(), "rounding destination");
-    dst.par_chunks_mut(1 << 15)
-        .zip(src.par_chunks(1 << 15))
-        .for_each(|(o, i)| {
-            for (o, &x) in o.iter_mut().zip(i) {
-                *o = to_bf16(x);
-            }
-        });
+    let chunk = 1 << 15;
+    for_each_chunk_mut(dst, chunk, &|i, o| {
+        for (o, &x) in o.iter_mut().zip(&src[i * chunk..]) {
+            *o = to_bf16(x);
+        }
+    });
 }
 
 #[cfg(test)]

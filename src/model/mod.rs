@@ -6,6 +6,7 @@ pub mod frame_encoder;
 pub mod kernels;
 pub mod layers;
 pub mod onednn;
+pub mod parallel;
 pub mod reward_model;
 pub mod temporal;
 pub mod text_cache;

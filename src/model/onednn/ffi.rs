@@ -1,6 +1,8 @@
-//! The oneDNN C API (2.x), loaded at run time with `libloading`: the few types, constants and
-//! functions the linear layers need, the library and its CPU engine, per-thread streams,
-//! and owned primitive descriptors and memories that free themselves.
+//! The oneDNN C API, 2.x (Debian's `libdnnl2`) or 3.x (`libdnnl.so.3`, e.g. the pinned
+//! `onednn-cpu-gomp` wheel), loaded at run time with `libloading`: the few types, constants and
+//! functions the linear layers need (where the two versions differ, both), the library and its
+//! CPU engine, per-thread streams, and owned memory descriptors, primitive descriptors and
+//! memories that free themselves.
 use std::ffi::{c_char, c_int, c_void, CStr};
 use std::sync::OnceLock;
 
@@ -10,6 +12,9 @@ pub(super) type Handle = *mut c_void;
 /// `dnnl_memory_desc_t` of oneDNN 2.x (696 bytes); opaque here, sized with headroom.
 #[repr(C, align(8))]
 pub(super) struct MemDesc([u8; 1024]);
+
+/// A memory descriptor as the C API takes it: a pointer to 2.x's struct, or 3.x's handle.
+pub(super) type MdPtr = *const c_void;
 /// `dnnl_matmul_desc_t` of oneDNN 2.x (2,800 bytes), with headroom.
 #[repr(C, align(8))]
 pub(super) struct MatmulDesc([u8; 4096]);
@@ -37,26 +42,31 @@ pub(super) const DT_BF16: c_int = 2;
 pub(super) const DT_F32: c_int = 3;
 pub(super) const TAG_ANY: c_int = 1;
 pub(super) const TAG_AB: c_int = 3;
-pub(super) const TAG_BA: c_int = 22;
+/// `dnnl_ba`: 22 in 2.x, 14 in 3.x.
+const TAG_BA_V2: c_int = 22;
+const TAG_BA_V3: c_int = 14;
 pub(super) const QUERY_IMPL_INFO_STR: c_int = 8;
 pub(super) const QUERY_WEIGHTS_MD: c_int = 131;
 pub(super) const ARG_SRC: c_int = 1;
 pub(super) const ARG_DST: c_int = 17;
 pub(super) const ARG_WEIGHTS: c_int = 33;
 pub(super) const ARG_BIAS: c_int = 41;
-pub(super) const ALG_GELU_ERF: c_int = 48;
+/// `dnnl_eltwise_gelu_erf`: 48 in 2.x, 49 in 3.x.
+const ALG_GELU_ERF_V2: c_int = 48;
+const ALG_GELU_ERF_V3: c_int = 49;
 /// `dnnl_cpu_isa_avx512_core_bf16`: the ISA bits that native bf16 needs.
-pub(super) const ISA_AVX512_CORE_BF16: c_int = 0xe7;
-/// `dnnl_cpu_isa_avx512_core_amx`.
-pub(super) const ISA_AVX512_CORE_AMX: c_int = 0x3e7;
+const ISA_AVX512_CORE_BF16: c_int = 0xe7;
+/// `dnnl_cpu_isa_avx512_core_amx`: 0x3e7 in 2.x, 0xfef in 3.x.
+const ISA_AVX512_CORE_AMX_V2: c_int = 0x3e7;
+const ISA_AVX512_CORE_AMX_V3: c_int = 0xfef;
 
 macro_rules! api {
-    ($($name:ident : $sym:literal => fn($($arg:ty),*) -> $ret:ty;)*) => {
-        pub(super) struct Api {
+    ($api:ident { $($name:ident : $sym:literal => fn($($arg:ty),*) -> $ret:ty;)* }) => {
+        pub(super) struct $api {
             _lib: libloading::Library,
             $(pub(super) $name: unsafe extern "C" fn($($arg),*) -> $ret,)*
         }
-        impl Api {
+        impl $api {
             pub(super) fn load(path: &str) -> Result<Self, String> {
                 // SAFETY: loading oneDNN runs its (well-behaved) library constructors only.
                 let lib = unsafe { libloading::Library::new(path) }
@@ -75,45 +85,88 @@ macro_rules! api {
     };
 }
 
-api! {
+api! { Api {
     version: b"dnnl_version\0" => fn() -> *const Version;
     effective_isa: b"dnnl_get_effective_cpu_isa\0" => fn() -> c_int;
     engine_create: b"dnnl_engine_create\0" => fn(*mut Handle, c_int, usize) -> Status;
     stream_create: b"dnnl_stream_create\0" => fn(*mut Handle, Handle, u32) -> Status;
     stream_wait: b"dnnl_stream_wait\0" => fn(Handle) -> Status;
     stream_destroy: b"dnnl_stream_destroy\0" => fn(Handle) -> Status;
-    md_init_by_tag: b"dnnl_memory_desc_init_by_tag\0" =>
-        fn(*mut MemDesc, c_int, *const i64, c_int, c_int) -> Status;
-    matmul_desc_init: b"dnnl_matmul_desc_init\0" =>
-        fn(*mut MatmulDesc, *const MemDesc, *const MemDesc, *const MemDesc, *const MemDesc)
-            -> Status;
     attr_create: b"dnnl_primitive_attr_create\0" => fn(*mut Handle) -> Status;
     attr_destroy: b"dnnl_primitive_attr_destroy\0" => fn(Handle) -> Status;
     attr_set_post_ops: b"dnnl_primitive_attr_set_post_ops\0" => fn(Handle, Handle) -> Status;
     post_ops_create: b"dnnl_post_ops_create\0" => fn(*mut Handle) -> Status;
     post_ops_destroy: b"dnnl_post_ops_destroy\0" => fn(Handle) -> Status;
-    post_ops_append_eltwise: b"dnnl_post_ops_append_eltwise\0" =>
-        fn(Handle, f32, c_int, f32, f32) -> Status;
-    post_ops_append_sum: b"dnnl_post_ops_append_sum\0" => fn(Handle, f32) -> Status;
-    pd_create: b"dnnl_primitive_desc_create\0" =>
-        fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
-    pd_query_md: b"dnnl_primitive_desc_query_md\0" => fn(Handle, c_int, c_int) -> *const MemDesc;
+    pd_query_md: b"dnnl_primitive_desc_query_md\0" => fn(Handle, c_int, c_int) -> MdPtr;
     pd_query: b"dnnl_primitive_desc_query\0" => fn(Handle, c_int, c_int, *mut c_void) -> Status;
     pd_destroy: b"dnnl_primitive_desc_destroy\0" => fn(Handle) -> Status;
     reorder_pd_create: b"dnnl_reorder_primitive_desc_create\0" =>
-        fn(*mut Handle, *const MemDesc, Handle, *const MemDesc, Handle, Handle) -> Status;
+        fn(*mut Handle, MdPtr, Handle, MdPtr, Handle, Handle) -> Status;
     primitive_create: b"dnnl_primitive_create\0" => fn(*mut Handle, Handle) -> Status;
     primitive_execute: b"dnnl_primitive_execute\0" =>
         fn(Handle, Handle, c_int, *const ExecArg) -> Status;
     primitive_destroy: b"dnnl_primitive_destroy\0" => fn(Handle) -> Status;
-    memory_create: b"dnnl_memory_create\0" =>
-        fn(*mut Handle, *const MemDesc, Handle, *mut c_void) -> Status;
+    memory_create: b"dnnl_memory_create\0" => fn(*mut Handle, MdPtr, Handle, *mut c_void) -> Status;
     memory_destroy: b"dnnl_memory_destroy\0" => fn(Handle) -> Status;
+} }
+
+api! { ApiV2 {
+    md_init_by_tag: b"dnnl_memory_desc_init_by_tag\0" =>
+        fn(*mut MemDesc, c_int, *const i64, c_int, c_int) -> Status;
+    matmul_desc_init: b"dnnl_matmul_desc_init\0" =>
+        fn(*mut MatmulDesc, MdPtr, MdPtr, MdPtr, MdPtr) -> Status;
+    pd_create: b"dnnl_primitive_desc_create\0" =>
+        fn(*mut Handle, *const c_void, Handle, Handle, Handle) -> Status;
+    post_ops_append_eltwise: b"dnnl_post_ops_append_eltwise\0" =>
+        fn(Handle, f32, c_int, f32, f32) -> Status;
+    post_ops_append_sum: b"dnnl_post_ops_append_sum\0" => fn(Handle, f32) -> Status;
+} }
+
+api! { ApiV3 {
+    md_create_with_tag: b"dnnl_memory_desc_create_with_tag\0" =>
+        fn(*mut Handle, c_int, *const i64, c_int, c_int) -> Status;
+    md_destroy: b"dnnl_memory_desc_destroy\0" => fn(Handle) -> Status;
+    matmul_pd_create: b"dnnl_matmul_primitive_desc_create\0" =>
+        fn(*mut Handle, Handle, MdPtr, MdPtr, MdPtr, MdPtr, Handle) -> Status;
+    post_ops_append_eltwise: b"dnnl_post_ops_append_eltwise\0" =>
+        fn(Handle, c_int, f32, f32) -> Status;
+    post_ops_append_sum: b"dnnl_post_ops_append_sum\0" => fn(Handle, f32, i32, c_int) -> Status;
+} }
+
+/// The calls whose signatures differ between the major versions.
+pub(super) enum Versioned {
+    V2(ApiV2),
+    V3(ApiV3),
+}
+
+/// An owned memory descriptor: 2.x's struct in a box, or 3.x's handle (destroyed on drop).
+pub(super) struct Md {
+    ptr: MdPtr,
+    _v2: Option<Box<MemDesc>>,
+    destroy: Option<unsafe extern "C" fn(Handle) -> Status>,
+}
+
+impl Md {
+    pub(super) fn ptr(&self) -> MdPtr {
+        self.ptr
+    }
+}
+
+impl Drop for Md {
+    fn drop(&mut self) {
+        if let Some(destroy) = self.destroy {
+            // SAFETY: a 3.x handle made by md_create_with_tag, destroyed once.
+            unsafe {
+                destroy(self.ptr as Handle);
+            }
+        }
+    }
 }
 
 /// The loaded library and its CPU engine.
 pub(super) struct Dnnl {
     pub(super) api: Api,
+    versioned: Versioned,
     pub(super) engine: Handle,
     /// e.g. `oneDNN 2.7.3`.
     pub(super) version: String,
@@ -136,24 +189,41 @@ pub(super) fn check(what: &str, s: Status) -> Result<(), String> {
 
 impl Dnnl {
     pub(super) fn open() -> Result<Self, String> {
-        let path = std::env::var("A2R_DNNL_LIBRARY").unwrap_or_else(|_| "libdnnl.so.2".into());
-        // oneDNN's OpenMP threads otherwise spin after each matmul and take the cores from the
-        // rayon threads that run everything between matmuls. Read when libgomp loads (now).
-        if std::env::var_os("OMP_WAIT_POLICY").is_none() {
-            std::env::set_var("OMP_WAIT_POLICY", "passive");
-        }
+        // A2R_DNNL_LIBRARY, else 3.x where the loader finds it (several times faster on these
+        // matmuls than 2.6; README § Measured), else Debian's 2.x.
+        let path = match std::env::var("A2R_DNNL_LIBRARY") {
+            Ok(p) => p,
+            Err(_) => ["libdnnl.so.3", "libdnnl.so.2"]
+                .into_iter()
+                // SAFETY: as below (a library's constructors only).
+                .find(|p| unsafe { libloading::Library::new(*p) }.is_ok())
+                .unwrap_or("libdnnl.so.2")
+                .to_string(),
+        };
+        // OpenMP's own wait policy stays (spin a little, then sleep): the work between two
+        // matmuls runs on the same OpenMP threads (`model::parallel`), so nothing competes
+        // with their spinning. Measured, 80 rollouts × 4 frames: passive 91 / 235 frames/s
+        // (f32 / bf16), the default 113 / 310, active 103 / 285.
         let api = Api::load(&path)?;
         // SAFETY: plain calls into the loaded library with valid out-pointers.
         unsafe {
             let v = &*(api.version)();
-            if v.major != 2 || v.minor < 5 {
-                return Err(format!(
-                    "{path} is oneDNN {}.{}.{}; the oneDNN path needs 2.5–2.x",
-                    v.major, v.minor, v.patch
-                ));
-            }
+            let versioned = match (v.major, v.minor) {
+                (2, 5..) => Versioned::V2(ApiV2::load(&path)?),
+                (3, _) => Versioned::V3(ApiV3::load(&path)?),
+                _ => {
+                    return Err(format!(
+                        "{path} is oneDNN {}.{}.{}; the oneDNN path needs 2.5–2.x or 3.x",
+                        v.major, v.minor, v.patch
+                    ))
+                }
+            };
+            let amx = match versioned {
+                Versioned::V2(_) => ISA_AVX512_CORE_AMX_V2,
+                Versioned::V3(_) => ISA_AVX512_CORE_AMX_V3,
+            };
             let isa = (api.effective_isa)();
-            let bf16_units = if isa & ISA_AVX512_CORE_AMX == ISA_AVX512_CORE_AMX {
+            let bf16_units = if isa & amx == amx {
                 Ok("AMX-BF16")
             } else if isa & ISA_AVX512_CORE_BF16 == ISA_AVX512_CORE_BF16 {
                 Ok("AVX512-BF16")
@@ -171,39 +241,64 @@ impl Dnnl {
                 version: format!("oneDNN {}.{}.{}", v.major, v.minor, v.patch),
                 bf16_units,
                 api,
+                versioned,
                 engine,
             })
         }
     }
 
-    pub(super) fn md(&self, dims: &[i64], dt: c_int, tag: c_int) -> Result<Box<MemDesc>, String> {
-        let mut md = Box::new(MemDesc([0; 1024]));
-        // SAFETY: `md` is larger than oneDNN 2.x's descriptor; `dims` outlives the call.
-        check("memory_desc_init", unsafe {
-            (self.api.md_init_by_tag)(&mut *md, dims.len() as c_int, dims.as_ptr(), dt, tag)
-        })?;
-        Ok(md)
+    /// `dnnl_ba` of this version.
+    pub(super) fn tag_ba(&self) -> c_int {
+        match self.versioned {
+            Versioned::V2(_) => TAG_BA_V2,
+            Versioned::V3(_) => TAG_BA_V3,
+        }
+    }
+
+    pub(super) fn md(&self, dims: &[i64], dt: c_int, tag: c_int) -> Result<Md, String> {
+        let n = dims.len() as c_int;
+        match &self.versioned {
+            Versioned::V2(v2) => {
+                let mut md = Box::new(MemDesc([0; 1024]));
+                // SAFETY: `md` is larger than oneDNN 2.x's descriptor; `dims` outlives the call.
+                check("memory_desc_init", unsafe {
+                    (v2.md_init_by_tag)(&mut *md, n, dims.as_ptr(), dt, tag)
+                })?;
+                Ok(Md {
+                    ptr: &*md as *const MemDesc as MdPtr,
+                    _v2: Some(md),
+                    destroy: None,
+                })
+            }
+            Versioned::V3(v3) => {
+                let mut h: Handle = std::ptr::null_mut();
+                // SAFETY: valid out-pointer; `dims` outlives the call.
+                check("memory_desc_create", unsafe {
+                    (v3.md_create_with_tag)(&mut h, n, dims.as_ptr(), dt, tag)
+                })?;
+                Ok(Md {
+                    ptr: h as MdPtr,
+                    _v2: None,
+                    destroy: Some(v3.md_destroy),
+                })
+            }
+        }
     }
 
     /// A matmul primitive descriptor with its epilogue: GELU (erf) when `gelu`, then, when
     /// `accumulate`, the sum post-op (the result is added to what the destination holds).
     pub(super) fn matmul_pd(
         &self,
-        src: &MemDesc,
-        weights: &MemDesc,
-        bias: &MemDesc,
-        dst: &MemDesc,
+        src: MdPtr,
+        weights: MdPtr,
+        bias: MdPtr,
+        dst: MdPtr,
         gelu: bool,
         accumulate: bool,
     ) -> Result<PrimitiveDesc<'_>, String> {
         let api = &self.api;
-        let mut desc = Box::new(MatmulDesc([0; 4096]));
         // SAFETY: descriptors are valid and outlive the calls; handles are destroyed below.
         unsafe {
-            check(
-                "matmul_desc_init",
-                (api.matmul_desc_init)(&mut *desc, src, weights, bias, dst),
-            )?;
             let mut attr: Handle = std::ptr::null_mut();
             check("attr_create", (api.attr_create)(&mut attr))?;
             let mut post: Handle = std::ptr::null_mut();
@@ -213,25 +308,56 @@ impl Dnnl {
                     if gelu {
                         check(
                             "append_eltwise",
-                            (api.post_ops_append_eltwise)(post, 1.0, ALG_GELU_ERF, 0.0, 0.0),
+                            match &self.versioned {
+                                Versioned::V2(v2) => (v2.post_ops_append_eltwise)(
+                                    post,
+                                    1.0,
+                                    ALG_GELU_ERF_V2,
+                                    0.0,
+                                    0.0,
+                                ),
+                                Versioned::V3(v3) => {
+                                    (v3.post_ops_append_eltwise)(post, ALG_GELU_ERF_V3, 0.0, 0.0)
+                                }
+                            },
                         )?;
                     }
                     if accumulate {
-                        check("append_sum", (api.post_ops_append_sum)(post, 1.0))?;
+                        check(
+                            "append_sum",
+                            match &self.versioned {
+                                Versioned::V2(v2) => (v2.post_ops_append_sum)(post, 1.0),
+                                // Zero point 0; data type undef: the destination's.
+                                Versioned::V3(v3) => (v3.post_ops_append_sum)(post, 1.0, 0, 0),
+                            },
+                        )?;
                     }
                     check("set_post_ops", (api.attr_set_post_ops)(attr, post))?;
                 }
                 let mut pd: Handle = std::ptr::null_mut();
-                check(
-                    "primitive_desc_create",
-                    (api.pd_create)(
-                        &mut pd,
-                        &*desc as *const MatmulDesc as *const c_void,
-                        attr,
-                        self.engine,
-                        std::ptr::null_mut(),
-                    ),
-                )?;
+                match &self.versioned {
+                    Versioned::V2(v2) => {
+                        let mut desc = Box::new(MatmulDesc([0; 4096]));
+                        check(
+                            "matmul_desc_init",
+                            (v2.matmul_desc_init)(&mut *desc, src, weights, bias, dst),
+                        )?;
+                        check(
+                            "primitive_desc_create",
+                            (v2.pd_create)(
+                                &mut pd,
+                                &*desc as *const MatmulDesc as *const c_void,
+                                attr,
+                                self.engine,
+                                std::ptr::null_mut(),
+                            ),
+                        )?;
+                    }
+                    Versioned::V3(v3) => check(
+                        "matmul_primitive_desc_create",
+                        (v3.matmul_pd_create)(&mut pd, self.engine, src, weights, bias, dst, attr),
+                    )?,
+                }
                 Ok(PrimitiveDesc { dnnl: self, pd })
             })();
             if !post.is_null() {
@@ -242,7 +368,53 @@ impl Dnnl {
         }
     }
 
-    pub(super) fn memory(&self, md: &MemDesc, data: *mut c_void) -> Result<Memory<'_>, String> {
+    /// Copies `src` (laid out as `src_md`) into `dst` (a memory of layout `dst_md`).
+    pub(super) fn reorder(
+        &self,
+        src_md: MdPtr,
+        src: *mut c_void,
+        dst_md: MdPtr,
+        dst: &Memory<'_>,
+    ) -> Result<(), String> {
+        let src_mem = self.memory(src_md, src)?;
+        let mut rpd: Handle = std::ptr::null_mut();
+        // SAFETY: valid descriptors and engine.
+        check("reorder_pd_create", unsafe {
+            (self.api.reorder_pd_create)(
+                &mut rpd,
+                src_md,
+                self.engine,
+                dst_md,
+                self.engine,
+                std::ptr::null_mut(),
+            )
+        })?;
+        let rpd = PrimitiveDesc {
+            dnnl: self,
+            pd: rpd,
+        };
+        let prim = rpd.primitive()?;
+        let r = self.execute(
+            prim,
+            &[
+                ExecArg {
+                    arg: ARG_SRC,
+                    memory: src_mem.mem,
+                },
+                ExecArg {
+                    arg: ARG_DST,
+                    memory: dst.mem,
+                },
+            ],
+        );
+        // SAFETY: created above, destroyed once.
+        unsafe {
+            (self.api.primitive_destroy)(prim);
+        }
+        r
+    }
+
+    pub(super) fn memory(&self, md: MdPtr, data: *mut c_void) -> Result<Memory<'_>, String> {
         let mut mem: Handle = std::ptr::null_mut();
         // SAFETY: `md` is valid; `data` is a buffer of at least the descriptor's size (or the
         // library's own allocation when it is DNNL_MEMORY_ALLOCATE).
@@ -308,7 +480,7 @@ pub(super) struct PrimitiveDesc<'a> {
 }
 
 impl PrimitiveDesc<'_> {
-    pub(super) fn weights_md(&self) -> *const MemDesc {
+    pub(super) fn weights_md(&self) -> MdPtr {
         // SAFETY: valid pd; the pointer lives as long as it.
         unsafe { (self.dnnl.api.pd_query_md)(self.pd, QUERY_WEIGHTS_MD, 0) }
     }

@@ -95,8 +95,8 @@ pub enum Dst<'a> {
 struct Block {
     pd: PrimitiveDesc<'static>,
     prim: Handle,
-    src_md: Box<MemDesc>,
-    dst_md: Box<MemDesc>,
+    src_md: Md,
+    dst_md: Md,
 }
 
 // SAFETY: a oneDNN primitive and its descriptors may be executed from any thread (each
@@ -123,7 +123,7 @@ pub struct DnnlLinear {
     /// The full blocks' primitive: its weights layout, chosen by oneDNN, is every block's.
     full: Arc<Block>,
     weights: Memory<'static>,
-    bias_md: Box<MemDesc>,
+    bias_md: Md,
     bias: Memory<'static>,
     /// The f32 bias `bias` points into (kept alive for it).
     _bias_values: Vec<f32>,
@@ -194,51 +194,26 @@ impl DnnlLinear {
         };
         let (kk, nn) = (k as i64, n as i64);
         // The weights as oneDNN's B [K, N]: candle's [N, K] row-major is B column-major (`ba`).
-        let plain = d.md(&[kk, nn], io_dt(ty), TAG_BA)?;
+        let plain = d.md(&[kk, nn], io_dt(ty), d.tag_ba())?;
         let any = d.md(&[kk, nn], io_dt(ty), TAG_ANY)?;
         let bias_md = d.md(&[1, nn], DT_F32, TAG_AB)?;
-        let full = Arc::new(block(d, row_block(), k, n, ty, epilogue, &any, &bias_md)?);
+        let full = Arc::new(block(
+            d,
+            row_block(),
+            k,
+            n,
+            ty,
+            epilogue,
+            any.ptr(),
+            bias_md.ptr(),
+        )?);
         let implementation = full.pd.implementation();
-        // SAFETY: the pd's weights descriptor lives as long as the pd, which `full` keeps.
-        let weights_md = unsafe { &*full.pd.weights_md() };
+        // The pd's weights descriptor lives as long as the pd, which `full` keeps.
+        let weights_md = full.pd.weights_md();
         // Reorder the plain weights into the kernel's layout, once.
         let weights = d.memory(weights_md, usize::MAX as *mut c_void)?; // DNNL_MEMORY_ALLOCATE
-        {
-            let src_mem = d.memory(&plain, plain_ptr)?;
-            let mut rpd: Handle = std::ptr::null_mut();
-            // SAFETY: valid descriptors and engine.
-            check("reorder_pd_create", unsafe {
-                (d.api.reorder_pd_create)(
-                    &mut rpd,
-                    &*plain,
-                    d.engine,
-                    weights_md,
-                    d.engine,
-                    std::ptr::null_mut(),
-                )
-            })?;
-            let rpd = PrimitiveDesc { dnnl: d, pd: rpd };
-            let prim = rpd.primitive()?;
-            let r = d.execute(
-                prim,
-                &[
-                    ExecArg {
-                        arg: ARG_SRC,
-                        memory: src_mem.mem,
-                    },
-                    ExecArg {
-                        arg: ARG_DST,
-                        memory: weights.mem,
-                    },
-                ],
-            );
-            // SAFETY: created above, destroyed once.
-            unsafe {
-                (d.api.primitive_destroy)(prim);
-            }
-            r?;
-        }
-        let bias_mem = d.memory(&bias_md, bias.as_ptr() as *mut c_void)?;
+        d.reorder(plain.ptr(), plain_ptr, weights_md, &weights)?;
+        let bias_mem = d.memory(bias_md.ptr(), bias.as_ptr() as *mut c_void)?;
         let mut blocks: Vec<Option<Arc<Block>>> =
             (0..=row_block() / TAIL_ROWS).map(|_| None).collect();
         blocks[0] = Some(full.clone());
@@ -290,8 +265,8 @@ impl DnnlLinear {
             return Ok(b.clone());
         }
         let d = super::library(self.ty)?;
-        // SAFETY: the full block's pd, which owns this descriptor, lives as long as `self`.
-        let weights_md = unsafe { &*self.full.pd.weights_md() };
+        // The full block's pd, which owns this descriptor, lives as long as `self`.
+        let weights_md = self.full.pd.weights_md();
         let b = Arc::new(block(
             d,
             rows,
@@ -300,7 +275,7 @@ impl DnnlLinear {
             self.ty,
             self.epilogue,
             weights_md,
-            &self.bias_md,
+            self.bias_md.ptr(),
         )?);
         blocks[index] = Some(b.clone());
         Ok(b)
@@ -308,8 +283,8 @@ impl DnnlLinear {
 
     fn run_block(&self, b: &Block, src: *const c_void, dst: *mut c_void) -> Result<(), String> {
         let d = b.pd.dnnl;
-        let src_mem = d.memory(&b.src_md, src as *mut c_void)?;
-        let dst_mem = d.memory(&b.dst_md, dst)?;
+        let src_mem = d.memory(b.src_md.ptr(), src as *mut c_void)?;
+        let dst_mem = d.memory(b.dst_md.ptr(), dst)?;
         d.execute(
             b.prim,
             &[
@@ -417,17 +392,17 @@ fn block(
     n: usize,
     ty: MatmulType,
     epilogue: Epilogue,
-    weights_md: &MemDesc,
-    bias_md: &MemDesc,
+    weights_md: MdPtr,
+    bias_md: MdPtr,
 ) -> Result<Block, String> {
     let m = rows as i64;
     let src_md = d.md(&[m, k as i64], io_dt(ty), TAG_AB)?;
     let dst_md = d.md(&[m, n as i64], out_dt(epilogue.output), TAG_AB)?;
     let pd = d.matmul_pd(
-        &src_md,
+        src_md.ptr(),
         weights_md,
         bias_md,
-        &dst_md,
+        dst_md.ptr(),
         epilogue.gelu,
         epilogue.accumulate,
     )?;

@@ -1,0 +1,130 @@
+//! The parallel loops of the inference kernels (LayerNorm, attention, rounding), run on the
+//! OpenMP threads that oneDNN runs its matmuls on (libgomp's `GOMP_parallel`) where libgomp is
+//! loaded, so that the work between two matmuls does not hand over to a second thread pool
+//! (rayon's) and back: on 2 cores the two pools either slept and woke on every hand-over or,
+//! spinning, took the cores from each other. Elsewhere rayon runs them.
+use std::ffi::c_void;
+use std::sync::OnceLock;
+
+use rayon::prelude::*;
+
+type Body = extern "C" fn(*mut c_void);
+
+struct Gomp {
+    _lib: libloading::Library,
+    parallel: unsafe extern "C" fn(Body, *mut c_void, u32, u32),
+    thread_num: unsafe extern "C" fn() -> i32,
+    num_threads: unsafe extern "C" fn() -> i32,
+}
+
+static GOMP: OnceLock<Option<Gomp>> = OnceLock::new();
+
+fn load() -> Option<Gomp> {
+    // Only alongside oneDNN (which brings libgomp and whose matmuls share the threads).
+    super::onednn::f32_support().ok()?;
+    // SAFETY: libgomp is already loaded by oneDNN; opening it again runs no constructors.
+    let lib = unsafe { libloading::Library::new("libgomp.so.1") }.ok()?;
+    // SAFETY: the signatures are libgomp's (GCC ≥ 4.9) and the OpenMP API's.
+    unsafe {
+        let parallel = *lib.get(b"GOMP_parallel\0").ok()?;
+        let thread_num = *lib.get(b"omp_get_thread_num\0").ok()?;
+        let num_threads = *lib.get(b"omp_get_num_threads\0").ok()?;
+        Some(Gomp {
+            _lib: lib,
+            parallel,
+            thread_num,
+            num_threads,
+        })
+    }
+}
+
+fn gomp() -> Option<&'static Gomp> {
+    GOMP.get_or_init(load).as_ref()
+}
+
+/// Whether the loops run on the OpenMP threads (else on rayon's).
+pub fn on_openmp() -> bool {
+    gomp().is_some()
+}
+
+struct Job<'a> {
+    gomp: &'a Gomp,
+    tasks: usize,
+    f: &'a (dyn Fn(usize) + Sync),
+}
+
+extern "C" fn body(data: *mut c_void) {
+    // SAFETY: `data` is the `Job` that `for_each_task` keeps alive until GOMP_parallel returns.
+    let job = unsafe { &*(data as *const Job<'_>) };
+    // SAFETY: plain OpenMP queries inside the parallel region.
+    let (t, n) = unsafe { ((job.gomp.thread_num)(), (job.gomp.num_threads)()) };
+    let (t, n) = (t.max(0) as usize, n.max(1) as usize);
+    let mut i = t;
+    while i < job.tasks {
+        (job.f)(i);
+        i += n;
+    }
+}
+
+/// Runs `f(0..tasks)` in parallel, each index once (the kernels' bodies never panic: their
+/// sizes are checked before they start).
+pub fn for_each_task(tasks: usize, f: &(dyn Fn(usize) + Sync)) {
+    match gomp() {
+        Some(g) if tasks > 1 => {
+            let job = Job { gomp: g, tasks, f };
+            // SAFETY: `body` reads `job` only during the call, which waits for every thread.
+            unsafe { (g.parallel)(body, &job as *const Job<'_> as *mut c_void, 0, 0) };
+        }
+        _ => (0..tasks).into_par_iter().for_each(f),
+    }
+}
+
+/// A pointer that may cross threads: each task touches only its own part of the buffer.
+struct Shared<T>(*mut T);
+// SAFETY: the tasks write disjoint ranges (see `for_each_chunk_mut`).
+unsafe impl<T: Send> Sync for Shared<T> {}
+
+/// `f(i, chunk i)` over the chunks of `chunk` values of `dst` (the last one shorter), in
+/// parallel.
+pub fn for_each_chunk_mut<T: Send>(
+    dst: &mut [T],
+    chunk: usize,
+    f: &(dyn Fn(usize, &mut [T]) + Sync),
+) {
+    let chunk = chunk.max(1);
+    let len = dst.len();
+    let ptr = Shared(dst.as_mut_ptr());
+    let ptr = &ptr;
+    for_each_task(len.div_ceil(chunk), &move |i| {
+        let start = i * chunk;
+        let n = chunk.min(len - start);
+        // SAFETY: chunk i is [start, start + n) of `dst`, disjoint from every other task's,
+        // and `dst` is borrowed mutably for the whole call.
+        let part = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(start), n) };
+        f(i, part)
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn every_task_runs_once_and_chunks_are_disjoint() {
+        let counts: Vec<AtomicUsize> = (0..103).map(|_| AtomicUsize::new(0)).collect();
+        for_each_task(counts.len(), &|i| {
+            counts[i].fetch_add(1, Ordering::Relaxed);
+        });
+        assert!(counts.iter().all(|c| c.load(Ordering::Relaxed) == 1));
+        let mut v = vec![0usize; 1000];
+        for_each_chunk_mut(&mut v, 64, &|i, part| {
+            for x in part.iter_mut() {
+                *x += i + 1;
+            }
+        });
+        for (j, x) in v.iter().enumerate() {
+            assert_eq!(*x, j / 64 + 1, "value {j}");
+        }
+    }
+}
