@@ -1,6 +1,6 @@
 //! The frame encoder against this CPU's matmul peak: oneDNN's f32 and bf16 matmuls (the ones the
 //! inference layers use) at the frame encoder's shapes (one 32-frame chunk at 112×84, 1,568
-//! rows) and at a large square shape (the peak), then the whole frame encoder in f32 and bf16
+//! rows) and at a large square shape (the peak: the best of them), then the whole frame encoder in f32 and bf16
 //! on the default model's weights if they are fetched (random weights otherwise), as GFLOP/s
 //! and as a share of the peak. Run: `cargo bench --bench gemm_peak` (libdnnl2 installed).
 use std::time::Instant;
@@ -68,16 +68,16 @@ fn main() {
     };
     let mut peak = std::collections::HashMap::new();
     for &ty in &types {
-        let big = matmul_gflops(ty, 2048, 2048, 2048, 5);
-        println!("{ty:?} matmul 2048x2048x2048 (peak)          {big:>8.0} GFLOP/s");
-        peak.insert(format!("{ty:?}"), big);
+        let mut best = matmul_gflops(ty, 2048, 2048, 2048, 5);
+        println!("{ty:?} matmul 2048x2048x2048               {best:>8.0} GFLOP/s");
         for (k, n) in [(384, 1152), (384, 384), (384, 1536), (1536, 384)] {
             let g = matmul_gflops(ty, 1568, k, n, 20);
-            println!(
-                "{ty:?} matmul 1568x{k}x{n:<5}                  {g:>8.0} GFLOP/s ({:.0}% of peak)",
-                100.0 * g / big
-            );
+            println!("{ty:?} matmul 1568x{k}x{n:<5}                  {g:>8.0} GFLOP/s");
+            best = best.max(g);
         }
+        // The peak: the best rate any of these matmuls reached in this run.
+        println!("{ty:?} matmul peak (best of the above)     {best:>8.0} GFLOP/s");
+        peak.insert(format!("{ty:?}"), best);
     }
     // The whole frame encoder at 112×84, one chunk of 32 frames per forward.
     let dev = Device::Cpu;
