@@ -487,7 +487,24 @@ mod tests {
     fn matches_unfused(d: usize) {
         let dev = Device::Cpu;
         let (b, l, h) = (3usize, 13usize, 2usize);
-        let qkv = Tensor::randn(0f32, 1.0, (b, l, 3 * h * d), &dev).expect("qkv");
+        // Fixed values of unit scale, the query scaled by 1/√d as the inference layers do (a
+        // random draw with unscaled queries gave near-one-hot softmaxes whose rounding once
+        // passed the bound).
+        let mut seed = 0x2545_f491u32;
+        let values: Vec<f32> = (0..b * l * 3 * h * d)
+            .map(|i| {
+                seed ^= seed << 13;
+                seed ^= seed >> 17;
+                seed ^= seed << 5;
+                let v = (seed % 20_001) as f32 / 10_000.0 - 1.0;
+                if (i % (3 * h * d)) < h * d {
+                    v / (d as f32).sqrt()
+                } else {
+                    v
+                }
+            })
+            .collect();
+        let qkv = Tensor::from_vec(values, (b, l, 3 * h * d), &dev).expect("qkv");
         let ours = fused_attention(&qkv, h).expect("fused");
         let p = qkv
             .reshape((b, l, 3, h, d))

@@ -7,8 +7,12 @@ use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
 use super::attention::fused_attention;
+use super::kernels::layer_norm_into;
 use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
-use super::onednn::{LayerWeights, MatmulType, OnednnLayer, Scratch};
+use super::onednn::{
+    DnnlLinear, Dst, Epilogue, LayerWeights, MatmulType, OnednnLayer, Scratch, Src,
+};
+use super::parallel::for_each_chunk_mut;
 use crate::config::{FrameEncoderConfig, Precision};
 
 #[derive(Debug, Clone)]
@@ -118,7 +122,19 @@ enum Inference {
     /// candle's f32 ops (no oneDNN here).
     Candle(Vec<InferenceLayer>),
     /// oneDNN matmuls with fused epilogues on raw buffers, in f32 or bf16.
-    Onednn(Arc<Vec<OnednnLayer>>),
+    Onednn(Arc<OnednnEncoder>),
+}
+
+/// The whole encoder on raw buffers: the patch embedding as a oneDNN f32 matmul (bias fused),
+/// the class token and positions added in one pass, the layers, the final LayerNorm.
+#[derive(Debug)]
+struct OnednnEncoder {
+    layers: Vec<OnednnLayer>,
+    patch: DnnlLinear,
+    /// [D] class token and [(1 + P) · D] positions.
+    cls: Vec<f32>,
+    position: Vec<f32>,
+    norm: (Vec<f32>, Vec<f32>, f32),
 }
 
 /// The frame encoder: images [B, 3, H, W] (normalised) → tokens [B, 1 + P, D] (CLS first).
@@ -228,14 +244,31 @@ impl FrameEncoder {
     /// Fails if `precision` cannot run on this machine.
     pub fn prepare_inference(&mut self, precision: Precision) -> Result<()> {
         let onednn = |ty: MatmulType| -> Result<Inference> {
+            let msg = candle_core::Error::Msg;
             let layers = self
                 .layers
                 .iter()
-                .map(|l| {
-                    OnednnLayer::new(&inference_weights(l)?, ty).map_err(candle_core::Error::Msg)
-                })
+                .map(|l| OnednnLayer::new(&inference_weights(l)?, ty).map_err(msg))
                 .collect::<Result<Vec<_>>>()?;
-            Ok(Inference::Onednn(Arc::new(layers)))
+            let patch = DnnlLinear::new(
+                &self.patch_weight,
+                &self.patch_bias,
+                MatmulType::F32,
+                Epilogue::PLAIN,
+            )
+            .map_err(msg)?;
+            let (nw, nb, eps) = self.layernorm.params();
+            Ok(Inference::Onednn(Arc::new(OnednnEncoder {
+                layers,
+                patch,
+                cls: self.cls_token.flatten_all()?.to_vec1()?,
+                position: self.position.flatten_all()?.to_vec1()?,
+                norm: (
+                    nw.flatten_all()?.to_vec1()?,
+                    nb.flatten_all()?.to_vec1()?,
+                    eps as f32,
+                ),
+            })))
         };
         let inference = match precision {
             Precision::Bf16 => {
@@ -264,20 +297,22 @@ impl FrameEncoder {
     pub fn inference_backend(&self) -> Option<String> {
         self.inference.as_ref().map(|(_, i)| match i {
             Inference::Candle(_) => "candle".to_string(),
-            Inference::Onednn(l) => format!(
+            Inference::Onednn(e) => format!(
                 "oneDNN {}",
-                l.first().map_or("(no layers)", |l| l.implementation())
+                e.layers
+                    .first()
+                    .map_or("(no layers)", |l| l.implementation())
             ),
         })
     }
 
     fn run_layers(&self, mut x: Tensor, range: std::ops::Range<usize>) -> Result<Tensor> {
         match &self.inference {
-            Some((_, Inference::Onednn(layers))) => {
+            Some((_, Inference::Onednn(e))) => {
                 let (b, l, d) = x.dims3()?;
                 let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
                 let mut scratch = Scratch::default();
-                for layer in &layers[range] {
+                for layer in &e.layers[range] {
                     layer
                         .forward(&mut v, b, l, &mut scratch)
                         .map_err(candle_core::Error::Msg)?;
@@ -313,8 +348,70 @@ impl FrameEncoder {
 
     /// Full forward: [B, 3, H, W] → [B, 1 + P, D] after the final LayerNorm.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        if let Some((_, Inference::Onednn(e))) = &self.inference {
+            if images.device().is_cpu() {
+                return self.forward_onednn(images, e);
+            }
+        }
         let x = self.forward_until(images, self.layers.len())?;
         self.layernorm.forward(&x)
+    }
+
+    /// [`Self::forward`] on raw buffers from the images to the final LayerNorm.
+    fn forward_onednn(&self, images: &Tensor, e: &OnednnEncoder) -> Result<Tensor> {
+        let (b, c, h, w) = images.dims4()?;
+        let p = self.patch;
+        let (gh, gw) = (self.grid_h, self.grid_w);
+        if h / p != gh || w / p != gw || c != 3 {
+            candle_core::bail!(
+                "frame encoder expects [B, 3, {}, {}], got {:?}",
+                gh * p,
+                gw * p,
+                images.dims()
+            );
+        }
+        let img: Vec<f32> = images.flatten_all()?.to_vec1()?;
+        let (np, d, k) = (gh * gw, self.hidden, c * p * p);
+        // Patches [B·P, 3·p·p] in (channel, row, column) order, as the projection's weights.
+        let mut patches = vec![0f32; b * np * k];
+        for_each_chunk_mut(&mut patches, k, &|i, out| {
+            let (f, q) = (i / np, i % np);
+            let (gy, gx) = (q / gw, q % gw);
+            for ch in 0..c {
+                for y in 0..p {
+                    let row = ((f * c + ch) * h + gy * p + y) * w + gx * p;
+                    out[(ch * p + y) * p..][..p].copy_from_slice(&img[row..row + p]);
+                }
+            }
+        });
+        let mut emb = vec![0f32; b * np * d];
+        e.patch
+            .run(Src::F32(&patches), b * np, Dst::F32(&mut emb))
+            .map_err(candle_core::Error::Msg)?;
+        // [B, 1 + P, D]: the class token, then the patches, each plus its position.
+        let l = 1 + np;
+        let mut x = vec![0f32; b * l * d];
+        for_each_chunk_mut(&mut x, l * d, &|f, frame| {
+            for (t, row) in frame.chunks_exact_mut(d).enumerate() {
+                let src = if t == 0 {
+                    &e.cls[..]
+                } else {
+                    &emb[(f * np + t - 1) * d..][..d]
+                };
+                for ((o, &s), &q) in row.iter_mut().zip(src).zip(&e.position[t * d..]) {
+                    *o = s + q;
+                }
+            }
+        });
+        let mut scratch = Scratch::default();
+        for layer in &e.layers {
+            layer
+                .forward(&mut x, b, l, &mut scratch)
+                .map_err(candle_core::Error::Msg)?;
+        }
+        let mut out = vec![0f32; x.len()];
+        layer_norm_into(&x, &e.norm.0, &e.norm.1, e.norm.2, &mut out);
+        Tensor::from_vec(out, (b, l, d), images.device())
     }
 }
 
