@@ -77,6 +77,11 @@ fn fused_f32_layers_give_the_training_layers_scores() {
         Ok(_) => assert!(backend.starts_with("oneDNN"), "{backend}"),
         Err(_) => assert_eq!(backend, "candle"),
     }
+    // The temporal encoder runs on the same oneDNN layers where the library is here.
+    assert_eq!(
+        fused.adapter.temporal.on_onednn(),
+        adapt2reward::model::onednn::f32_support().is_ok()
+    );
     let t = reference.config.frames;
     let data = frames(&reference, 6 * t, 1);
     let a = rewards(&mut reference, data.clone());

@@ -182,16 +182,15 @@ impl RewardSvc {
         let mut next = Some(prep(ranges[0].clone(), true));
         let mut replies = Vec::with_capacity(ranges.len());
         let mut prep_time = std::time::Duration::ZERO;
-        for k in 0..ranges.len() {
-            let Some(task) = next.take() else { break };
+        while let Some(task) = next.take() {
             let waited = Instant::now();
             let images = task
                 .await
                 .map_err(|e| CallError::Task("preprocessing", e.to_string()))??;
             prep_time += waited.elapsed();
-            if let Some(range) = ranges.get(k + 1) {
-                next = Some(prep(range.clone(), false));
-            }
+            next = ranges
+                .get(replies.len() + 1)
+                .map(|range| prep(range.clone(), false));
             let (tx, rx) = oneshot::channel();
             r.pool.submit(Job {
                 instruction: req.instruction.clone(),

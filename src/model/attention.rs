@@ -1,13 +1,13 @@
 //! Fused multi-head attention for inference on the CPU: from the QKV projection's output
-//! [B, L, 3, H, d] straight to the context [B, L, H·d], one frame per task and its heads in
-//! turn, with each head's queries, keys, values and scores in a scratch buffer that stays in
+//! [B, L, 3, H, d] straight to the context [B, L, H·d], a few frames per parallel task and each
+//! frame's heads in turn, with each head's queries, keys, values and scores in a scratch buffer that stays in
 //! cache: no per-head tensors, no score tensor, no separate scale or softmax pass. The query must already be
 //! scaled by 1/√d (the inference layers fold it into the weights). The context is written in
 //! the next matmul's input type (f32 or bf16). AVX-512 or AVX2+FMA code is chosen at run time;
 //! head sizes that are not a multiple of [`LB`] take a plain loop.
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
-use super::kernels::Elem;
+use super::kernels::{isa, max16, sum16_of, Elem, Isa};
 use super::parallel::for_each_chunk_mut;
 
 /// Fused attention over `qkv` [B, L, 3·H·d] (q, k, v, each head-major) → [B, L, H·d].
@@ -54,37 +54,6 @@ fn fmadd<const F: bool>(a: f32, b: f32, c: f32) -> f32 {
     }
 }
 
-/// A sum with 16 independent accumulators (vectorises; no long dependency chain).
-#[inline(always)]
-fn sum16(x: &[f32]) -> f32 {
-    let mut acc = [0f32; 16];
-    let chunks = x.chunks_exact(16);
-    let tail: f32 = chunks.remainder().iter().sum();
-    for c in chunks {
-        for t in 0..16 {
-            acc[t] += c[t];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
-}
-
-#[inline(always)]
-fn max16(x: &[f32]) -> f32 {
-    let mut acc = [f32::NEG_INFINITY; 16];
-    let chunks = x.chunks_exact(16);
-    let tail = chunks
-        .remainder()
-        .iter()
-        .copied()
-        .fold(f32::NEG_INFINITY, f32::max);
-    for c in chunks {
-        for t in 0..16 {
-            acc[t] = acc[t].max(c[t]);
-        }
-    }
-    acc.iter().copied().fold(tail, f32::max)
-}
-
 /// Rows of queries per register block.
 const QB: usize = 4;
 /// Lanes per register block (two AVX-512 vectors of f32: 2·QB independent accumulators).
@@ -105,13 +74,17 @@ fn head_body<T: Elem, const F: bool, const A512: bool>(
     src: &[f32],
     dst: &mut [T],
     scratch: &mut [f32],
-    l: usize,
-    heads: usize,
-    d: usize,
-    h: usize,
+    at: Head,
 ) {
+    let Head {
+        l,
+        lq,
+        lk,
+        heads,
+        d,
+        h,
+    } = at;
     let row = 3 * heads * d;
-    let (lq, lk, _) = padded(l, d);
     let (q, rest) = scratch.split_at_mut(lq * d);
     let (kt, rest) = rest.split_at_mut(d * lk);
     let (v, rest) = rest.split_at_mut(l * d);
@@ -145,19 +118,11 @@ fn head_body<T: Elem, const F: bool, const A512: bool>(
         for s in real.iter_mut() {
             *s = exp_nonpositive(*s - max);
         }
-        let inv = 1.0 / sum16(real);
+        let inv = 1.0 / sum16_of(real, |v| v);
         real.iter_mut().for_each(|s| *s *= inv);
         pad.iter_mut().for_each(|s| *s = 0.0);
     }
     // Context.
-    let at = Head {
-        l,
-        lq,
-        lk,
-        heads,
-        d,
-        h,
-    };
     #[cfg(target_arch = "x86_64")]
     if A512 {
         // SAFETY: as for the scores.
@@ -167,7 +132,7 @@ fn head_body<T: Elem, const F: bool, const A512: bool>(
     context_plain::<T, F>(p, v, dst, at);
 }
 
-/// Where a head's context goes: L tokens (Lq, Lk padded), head `h` of `heads` of size d.
+/// One head of a frame: L tokens (Lq, Lk padded), head `h` of `heads` of size d.
 #[derive(Clone, Copy)]
 struct Head {
     l: usize,
@@ -176,6 +141,20 @@ struct Head {
     heads: usize,
     d: usize,
     h: usize,
+}
+
+impl Head {
+    fn new((l, heads, d): Shape3, h: usize) -> Self {
+        let (lq, lk, _) = padded(l, d);
+        Head {
+            l,
+            lq,
+            lk,
+            heads,
+            d,
+            h,
+        }
+    }
 }
 
 /// Scores `p` [Lq, Lk] = `q` [Lq, d] · `kt` [d, Lk], QB × LB blocks in registers.
@@ -340,7 +319,7 @@ fn head_plain<T: Elem, const F: bool>(
         for s in scores.iter_mut() {
             *s = exp_nonpositive(*s - max);
         }
-        let inv = 1.0 / sum16(scores);
+        let inv = 1.0 / sum16_of(scores, |v| v);
         let o = &mut dst[i * heads * d + h * d..][..d];
         for (c, o) in o.iter_mut().enumerate() {
             let mut acc = 0f32;
@@ -360,10 +339,10 @@ fn frame_body<T: Elem, const F: bool, const A512: bool>(
     scratch: &mut [f32],
     shape: Shape3,
 ) {
-    let (l, heads, d) = shape;
+    let (_, heads, d) = shape;
     for h in 0..heads {
         if d.is_multiple_of(LB) {
-            head_body::<T, F, A512>(src, dst, scratch, l, heads, d, h);
+            head_body::<T, F, A512>(src, dst, scratch, Head::new(shape, h));
         } else {
             head_plain::<T, F>(src, dst, scratch, shape, h);
         }
@@ -387,26 +366,6 @@ unsafe fn frame_avx2<T: Elem>(src: &[f32], dst: &mut [T], scratch: &mut [f32], s
 
 fn frame_plain<T: Elem>(src: &[f32], dst: &mut [T], scratch: &mut [f32], shape: Shape3) {
     frame_body::<T, false, false>(src, dst, scratch, shape)
-}
-
-#[derive(Clone, Copy)]
-enum Isa {
-    Avx512,
-    Avx2,
-    Plain,
-}
-
-fn isa() -> Isa {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::is_x86_feature_detected!("avx512f") {
-            return Isa::Avx512;
-        }
-        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-            return Isa::Avx2;
-        }
-    }
-    Isa::Plain
 }
 
 impl CustomOp1 for FusedAttention {

@@ -8,9 +8,10 @@ use candle_nn::{Linear, Module, VarBuilder};
 
 use super::attention::fused_attention;
 use super::kernels::layer_norm_into;
-use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, weight_and_bias, LayerNorm, SelfAttention};
 use super::onednn::{
-    DnnlLinear, Dst, Epilogue, LayerWeights, MatmulType, OnednnLayer, Scratch, Src,
+    run_layers, run_layers_on, DnnlLinear, Dst, Epilogue, LayerWeights, MatmulType, OnednnLayer,
+    Src,
 };
 use super::parallel::for_each_chunk_mut;
 use crate::config::{FrameEncoderConfig, Precision};
@@ -59,20 +60,16 @@ impl Layer {
 /// instead of three, the 1/√d score scale folded into the query weights, the layer scales folded
 /// into the output and fc2 weights.
 fn inference_weights(layer: &Layer) -> Result<LayerWeights> {
-    let bias = |l: &Linear| -> Result<Tensor> {
-        l.bias()
-            .cloned()
-            .ok_or_else(|| candle_core::Error::Msg("frame encoder linear without bias".into()))
-    };
     let scaled = |l: &Linear, s: &Tensor| -> Result<(Tensor, Tensor)> {
-        Ok((l.weight().broadcast_mul(&s.unsqueeze(1)?)?, (bias(l)? * s)?))
+        let (w, b) = weight_and_bias(l)?;
+        Ok((w.broadcast_mul(&s.unsqueeze(1)?)?, (b * s)?))
     };
     Ok(LayerWeights {
         norm1: layer.norm1.params_owned(),
         qkv: layer.attention.fused_qkv()?,
         out: scaled(layer.attention.output(), &layer.layer_scale1)?,
         norm2: layer.norm2.params_owned(),
-        fc1: (layer.fc1.weight().clone(), bias(&layer.fc1)?),
+        fc1: weight_and_bias(&layer.fc1)?,
         fc2: scaled(&layer.fc2, &layer.layer_scale2)?,
         eps: layer.norm1.params().2,
         heads: layer.attention.heads().0,
@@ -206,11 +203,11 @@ impl FrameEncoder {
         self.layers.len()
     }
 
-    fn patchify(&self, images: &Tensor) -> Result<Tensor> {
+    /// [B, 3, H, W] of this encoder's size (whole patches), or an error naming both shapes.
+    fn check_images(&self, images: &Tensor) -> Result<(usize, usize, usize, usize)> {
         let (b, c, h, w) = images.dims4()?;
         let p = self.patch;
-        let (gh, gw) = (h / p, w / p);
-        if gh != self.grid_h || gw != self.grid_w || c != 3 {
+        if h / p != self.grid_h || w / p != self.grid_w || c != 3 {
             candle_core::bail!(
                 "frame encoder expects [B, 3, {}, {}], got {:?}",
                 self.grid_h * p,
@@ -218,6 +215,13 @@ impl FrameEncoder {
                 images.dims()
             );
         }
+        Ok((b, c, h, w))
+    }
+
+    fn patchify(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = self.check_images(images)?;
+        let p = self.patch;
+        let (gh, gw) = (h / p, w / p);
         let patches = images
             .reshape((b, c, gh, p, gw, p))?
             .permute((0, 2, 4, 1, 3, 5))?
@@ -308,17 +312,7 @@ impl FrameEncoder {
 
     fn run_layers(&self, mut x: Tensor, range: std::ops::Range<usize>) -> Result<Tensor> {
         match &self.inference {
-            Some((_, Inference::Onednn(e))) => {
-                let (b, l, d) = x.dims3()?;
-                let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
-                let mut scratch = Scratch::default();
-                for layer in &e.layers[range] {
-                    layer
-                        .forward(&mut v, b, l, &mut scratch)
-                        .map_err(candle_core::Error::Msg)?;
-                }
-                x = Tensor::from_vec(v, (b, l, d), x.device())?;
-            }
+            Some((_, Inference::Onednn(e))) => x = run_layers_on(&e.layers[range], &x)?,
             Some((_, Inference::Candle(layers))) => {
                 for layer in &layers[range] {
                     x = layer.forward(&x)?;
@@ -359,17 +353,8 @@ impl FrameEncoder {
 
     /// [`Self::forward`] on raw buffers from the images to the final LayerNorm.
     fn forward_onednn(&self, images: &Tensor, e: &OnednnEncoder) -> Result<Tensor> {
-        let (b, c, h, w) = images.dims4()?;
-        let p = self.patch;
-        let (gh, gw) = (self.grid_h, self.grid_w);
-        if h / p != gh || w / p != gw || c != 3 {
-            candle_core::bail!(
-                "frame encoder expects [B, 3, {}, {}], got {:?}",
-                gh * p,
-                gw * p,
-                images.dims()
-            );
-        }
+        let (b, c, h, w) = self.check_images(images)?;
+        let (p, gh, gw) = (self.patch, self.grid_h, self.grid_w);
         let img: Vec<f32> = images.flatten_all()?.to_vec1()?;
         let (np, d, k) = (gh * gw, self.hidden, c * p * p);
         // Patches [B·P, 3·p·p] in (channel, row, column) order, as the projection's weights.
@@ -403,12 +388,7 @@ impl FrameEncoder {
                 }
             }
         });
-        let mut scratch = Scratch::default();
-        for layer in &e.layers {
-            layer
-                .forward(&mut x, b, l, &mut scratch)
-                .map_err(candle_core::Error::Msg)?;
-        }
+        run_layers(&e.layers, &mut x, b, l).map_err(candle_core::Error::Msg)?;
         let mut out = vec![0f32; x.len()];
         layer_norm_into(&x, &e.norm.0, &e.norm.1, e.norm.2, &mut out);
         Tensor::from_vec(out, (b, l, d), images.device())

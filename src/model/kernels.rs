@@ -1,7 +1,7 @@
 //! Row kernels of the inference layers on raw buffers: LayerNorm written straight into the next
-//! matmul's input type (f32 or bf16), and f32 → bf16 rounding. Rows run in parallel (on
-//! oneDNN's OpenMP threads where it is loaded: `parallel.rs`); AVX-512 code is chosen at run
-//! time where the CPU has it.
+//! matmul's input type (f32 or bf16), f32 → bf16 rounding, the 16-lane sums and maxima that
+//! LayerNorm and the attention kernel share, and the run-time choice of vector code (`isa`).
+//! Rows run in parallel (on oneDNN's OpenMP threads where it is loaded: `parallel.rs`).
 use half::bf16;
 
 use super::parallel::for_each_chunk_mut;
@@ -37,31 +37,44 @@ pub fn to_bf16(x: f32) -> bf16 {
 /// Rows per parallel task.
 const ROWS_PER_TASK: usize = 16;
 
+/// `f(v)` summed over `x` with 16 independent accumulators (vectorises; no long dependency
+/// chain).
+#[inline(always)]
+pub(crate) fn sum16_of(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 16];
+    let chunks = x.chunks_exact(16);
+    let tail: f32 = chunks.remainder().iter().map(|&v| f(v)).sum();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// The maximum of `x` with 16 independent accumulators.
+#[inline(always)]
+pub(crate) fn max16(x: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 16];
+    let chunks = x.chunks_exact(16);
+    let tail = chunks
+        .remainder()
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = a.max(v);
+        }
+    }
+    acc.iter().copied().fold(tail, f32::max)
+}
+
 #[inline(always)]
 fn norm_row<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, dst: &mut [T]) {
     let d = x.len() as f32;
-    let mut acc = [0f32; 16];
-    let chunks = x.chunks_exact(16);
-    let tail: f32 = chunks.remainder().iter().sum();
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += v;
-        }
-    }
-    let mean = (acc.iter().sum::<f32>() + tail) / d;
-    let mut acc = [0f32; 16];
-    let chunks = x.chunks_exact(16);
-    let tail: f32 = chunks
-        .remainder()
-        .iter()
-        .map(|v| (v - mean) * (v - mean))
-        .sum();
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a += (v - mean) * (v - mean);
-        }
-    }
-    let var = (acc.iter().sum::<f32>() + tail) / d;
+    let mean = sum16_of(x, |v| v) / d;
+    let var = sum16_of(x, |v| (v - mean) * (v - mean)) / d;
     let inv = 1.0 / (var + eps).sqrt();
     for (((o, &v), &g), &b) in dst.iter_mut().zip(x).zip(gamma).zip(beta) {
         *o = T::from_f32((v - mean) * inv * g + b);
@@ -77,18 +90,30 @@ fn norm_rows<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, dst: &mu
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bw,avx2,fma")]
+#[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn norm_rows_avx512<T: Elem>(x: &[f32], g: &[f32], b: &[f32], eps: f32, dst: &mut [T]) {
     norm_rows(x, g, b, eps, dst)
 }
 
-fn has_avx512() -> bool {
+/// The vector code the kernels run, chosen once per call from the CPU's features.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Isa {
+    Avx512,
+    Avx2,
+    Plain,
+}
+
+pub(crate) fn isa() -> Isa {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bw")
+        if std::is_x86_feature_detected!("avx512f") {
+            return Isa::Avx512;
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return Isa::Avx2;
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
+    Isa::Plain
 }
 
 /// LayerNorm of each row of `x` [M, D] (D = `gamma.len()`) into `dst` [M, D].
@@ -96,7 +121,7 @@ pub fn layer_norm_into<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32
     let d = gamma.len();
     assert_eq!(beta.len(), d, "LayerNorm bias");
     assert_eq!(x.len(), dst.len(), "LayerNorm destination");
-    let avx512 = has_avx512();
+    let avx512 = isa() == Isa::Avx512;
     let chunk = ROWS_PER_TASK * d;
     for_each_chunk_mut(dst, chunk, &|i, o| {
         let x = &x[i * chunk..i * chunk + o.len()];
@@ -108,17 +133,6 @@ pub fn layer_norm_into<T: Elem>(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32
         }
         let _ = avx512;
         norm_rows(x, gamma, beta, eps, o)
-    });
-}
-
-/// `src` rounded into `dst` (same length), in parallel.
-pub fn round_into(src: &[f32], dst: &mut [bf16]) {
-    assert_eq!(src.len(), dst.len(), "rounding destination");
-    let chunk = 1 << 15;
-    for_each_chunk_mut(dst, chunk, &|i, o| {
-        for (o, &x) in o.iter_mut().zip(&src[i * chunk..]) {
-            *o = to_bf16(x);
-        }
     });
 }
 

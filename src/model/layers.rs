@@ -41,6 +41,15 @@ impl LayerNorm {
     }
 }
 
+/// A linear layer's (weight, bias) for the inference rewrites; an error if it has no bias.
+pub fn weight_and_bias(l: &Linear) -> Result<(Tensor, Tensor)> {
+    let bias = l
+        .bias()
+        .cloned()
+        .ok_or_else(|| candle_core::Error::Msg("linear layer without bias".into()))?;
+    Ok((l.weight().clone(), bias))
+}
+
 /// LayerNorm on HF names (`weight`, `bias`).
 pub fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
     Ok(LayerNorm {
@@ -92,14 +101,11 @@ impl SelfAttention {
     /// scaled by 1/√d so that the scores need no scaling (for inference).
     pub fn fused_qkv(&self) -> Result<(Tensor, Tensor)> {
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let bias = |l: &Linear| -> Result<Tensor> {
-            l.bias()
-                .cloned()
-                .ok_or_else(|| candle_core::Error::Msg("attention projection without bias".into()))
-        };
-        let (q, k, v) = (&self.query, &self.key, &self.value);
-        let w = Tensor::cat(&[&(q.weight() * scale)?, k.weight(), v.weight()], 0)?;
-        let b = Tensor::cat(&[&(bias(q)? * scale)?, &bias(k)?, &bias(v)?], 0)?;
+        let (qw, qb) = weight_and_bias(&self.query)?;
+        let (kw, kb) = weight_and_bias(&self.key)?;
+        let (vw, vb) = weight_and_bias(&self.value)?;
+        let w = Tensor::cat(&[&(qw * scale)?, &kw, &vw], 0)?;
+        let b = Tensor::cat(&[&(qb * scale)?, &kb, &vb], 0)?;
         Ok((w, b))
     }
 

@@ -42,11 +42,6 @@ fn gomp() -> Option<&'static Gomp> {
     GOMP.get_or_init(load).as_ref()
 }
 
-/// Whether the loops run on the OpenMP threads (else on rayon's).
-pub fn on_openmp() -> bool {
-    gomp().is_some()
-}
-
 struct Job<'a> {
     gomp: &'a Gomp,
     tasks: usize,
@@ -117,6 +112,18 @@ mod tests {
             counts[i].fetch_add(1, Ordering::Relaxed);
         });
         assert!(counts.iter().all(|c| c.load(Ordering::Relaxed) == 1));
+        // With oneDNN here (CI installs it) no task runs on a rayon worker: the loops are on
+        // the OpenMP threads that run the matmuls; without it, all of them are on rayon's.
+        let on_rayon: Vec<AtomicUsize> = (0..64).map(|_| AtomicUsize::new(0)).collect();
+        for_each_task(on_rayon.len(), &|i| {
+            let r = usize::from(rayon::current_thread_index().is_some());
+            on_rayon[i].store(r, Ordering::Relaxed);
+        });
+        let rayon_tasks: usize = on_rayon.iter().map(|c| c.load(Ordering::Relaxed)).sum();
+        match crate::model::onednn::f32_support() {
+            Ok(_) => assert_eq!(rayon_tasks, 0, "tasks ran on rayon's pool beside oneDNN"),
+            Err(_) => assert_eq!(rayon_tasks, on_rayon.len()),
+        }
         let mut v = vec![0usize; 1000];
         for_each_chunk_mut(&mut v, 64, &|i, part| {
             for x in part.iter_mut() {

@@ -12,9 +12,8 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
-use super::onednn::{LayerWeights, MatmulType, OnednnLayer, Scratch};
-
-use super::layers::{gelu_erf, layer_norm, linear, LayerNorm, SelfAttention};
+use super::layers::{gelu_erf, layer_norm, linear, weight_and_bias, LayerNorm, SelfAttention};
+use super::onednn::{run_layers_on, LayerWeights, MatmulType, OnednnLayer};
 use crate::config::TemporalConfig;
 
 /// Global token positions per frame ([CLS], mean patch); region tokens follow them.
@@ -86,19 +85,13 @@ impl TemporalEncoder {
             .layers
             .iter()
             .map(|l| {
-                let bias = |lin: &Linear| -> Result<(Tensor, Tensor)> {
-                    let b = lin.bias().cloned().ok_or_else(|| {
-                        candle_core::Error::Msg("temporal encoder linear without bias".into())
-                    })?;
-                    Ok((lin.weight().clone(), b))
-                };
                 let w = LayerWeights {
                     norm1: l.norm1.params_owned(),
                     qkv: l.attention.fused_qkv()?,
-                    out: bias(l.attention.output())?,
+                    out: weight_and_bias(l.attention.output())?,
                     norm2: l.norm2.params_owned(),
-                    fc1: bias(&l.fc1)?,
-                    fc2: bias(&l.fc2)?,
+                    fc1: weight_and_bias(&l.fc1)?,
+                    fc2: weight_and_bias(&l.fc2)?,
                     eps: l.norm1.params().2,
                     heads: l.attention.heads().0,
                 };
@@ -107,6 +100,11 @@ impl TemporalEncoder {
             .collect::<Result<Vec<_>>>()?;
         self.inference = Some(Arc::new(layers));
         Ok(())
+    }
+
+    /// Whether [`Self::prepare_inference`] ran (the forward then runs on oneDNN).
+    pub fn on_onednn(&self) -> bool {
+        self.inference.is_some()
     }
 
     /// Width of the output feature.
@@ -141,16 +139,7 @@ impl TemporalEncoder {
             .contiguous()?
             .reshape((n * p, t, d))?;
         match &self.inference {
-            Some(layers) if x.device().is_cpu() => {
-                let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
-                let mut scratch = Scratch::default();
-                for layer in layers.iter() {
-                    layer
-                        .forward(&mut v, n * p, t, &mut scratch)
-                        .map_err(candle_core::Error::Msg)?;
-                }
-                x = Tensor::from_vec(v, (n * p, t, d), x.device())?;
-            }
+            Some(layers) if x.device().is_cpu() => x = run_layers_on(layers, &x)?,
             _ => {
                 for layer in &self.layers {
                     x = layer.forward(&x)?;

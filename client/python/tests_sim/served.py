@@ -1,13 +1,25 @@
-"""Scoring collected episodes through a served model and the ROC-AUC of the scores, for the
-tests of the committed models (``test_default_model.py``, ``test_joint_model.py``)."""
+"""Fresh MetaWorld episodes, scoring collected episodes through a served model and the ROC-AUC
+of the scores, for the tests of the committed models (``test_default_model.py``,
+``test_joint_model.py``)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 
 from adapt2reward_client import RewardClient
 from adapt2reward_client.episodes import EpisodeDataset
-from adapt2reward_sim.metaworld import sweep
+from adapt2reward_sim.metaworld import collect, sweep
+
+
+def fresh_metaworld(task: str, variant: str, out: Path) -> EpisodeDataset:
+    """8 successes + 8 failures of ``task`` in ``variant`` that no model saw: scene seed 7 and
+    attempt seed 900 (training used 0, the held-out set 100-102), one frame per segment."""
+    args = ["--task", task, "--variant", variant, "--scene-seed", "7", "--seed", "900"]
+    args += ["--successes", "8", "--failures", "8", "--frames-per-segment", "1"]
+    assert collect.main([*args, "--out", str(out), "--workers", "2"]) == 0
+    return EpisodeDataset.open(out)
 
 
 def served_auc(

@@ -13,13 +13,13 @@ import pytest
 
 from adapt2reward_client import RewardClient
 from adapt2reward_client.episodes import EpisodeDataset
-from adapt2reward_sim.metaworld import collect, sweep
+from adapt2reward_sim.metaworld import sweep
 from adapt2reward_sim.metaworld.tasks import get_task
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
 from helpers import DEFAULT_MODEL, ServerProcess, start_server, stop_server  # noqa: E402
-from served import served_auc  # noqa: E402
+from served import fresh_metaworld, served_auc  # noqa: E402
 
 # (task, variant, minimum AUC on 8 + 8 fresh episodes; the offline tables report 48 per cell).
 # The episodes are seeded, so the figures are fixed. Measured with the committed default (the
@@ -43,11 +43,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
 def test_committed_model_separates_fresh_successes_and_failures(
     server: ServerProcess, tmp_path: Path, task: str, variant: str, minimum: float
 ) -> None:
-    out = tmp_path / "episodes"
-    args = ["--task", task, "--variant", variant, "--scene-seed", "7", "--seed", "900"]
-    args += ["--successes", "8", "--failures", "8", "--frames-per-segment", "1"]
-    assert collect.main([*args, "--out", str(out), "--workers", "2"]) == 0
-    a = served_auc(server.address, get_task(task).instruction, EpisodeDataset.open(out))
+    data = fresh_metaworld(task, variant, tmp_path / "episodes")
+    a = served_auc(server.address, get_task(task).instruction, data)
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"
 
 

@@ -17,13 +17,12 @@ import pytest
 from adapt2reward_client.episodes import EpisodeDataset
 from adapt2reward_sim.c2r import TASKS
 from adapt2reward_sim.c2r import collect as c2r_collect
-from adapt2reward_sim.metaworld import collect as mw_collect
 from adapt2reward_sim.metaworld.tasks import get_task
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
 from helpers import REPO_ROOT, ServerProcess, start_server, stop_server  # noqa: E402
-from served import served_auc  # noqa: E402
+from served import fresh_metaworld, served_auc  # noqa: E402
 
 JOINT_MODEL = REPO_ROOT / "models" / "adapt2reward-joint"
 MODEL_ID = "a2r-joint-112x84"
@@ -67,12 +66,7 @@ def test_joint_model_separates_fresh_c2r_episodes(
 def test_joint_model_separates_fresh_metaworld_episodes(
     server: ServerProcess, tmp_path: Path, task: str, variant: str, minimum: float
 ) -> None:
-    out = tmp_path / "mw"
-    args = ["--task", task, "--variant", variant, "--scene-seed", "7", "--seed", "900"]
-    args += ["--successes", "8", "--failures", "8", "--frames-per-segment", "1"]
-    assert mw_collect.main([*args, "--out", str(out), "--workers", "2"]) == 0
-    a = served_auc(
-        server.address, get_task(task).instruction, EpisodeDataset.open(out), model_id=MODEL_ID
-    )
+    data = fresh_metaworld(task, variant, tmp_path / "mw")
+    a = served_auc(server.address, get_task(task).instruction, data, model_id=MODEL_ID)
     print(f"{task} [{variant}]: AUC {a:.3f}")
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"

@@ -189,22 +189,22 @@ pub(super) fn check(what: &str, s: Status) -> Result<(), String> {
 
 impl Dnnl {
     pub(super) fn open() -> Result<Self, String> {
-        // A2R_DNNL_LIBRARY, else 3.x where the loader finds it (several times faster on these
-        // matmuls than 2.6; README § Measured), else Debian's 2.x.
-        let path = match std::env::var("A2R_DNNL_LIBRARY") {
-            Ok(p) => p,
-            Err(_) => ["libdnnl.so.3", "libdnnl.so.2"]
-                .into_iter()
-                // SAFETY: as below (a library's constructors only).
-                .find(|p| unsafe { libloading::Library::new(*p) }.is_ok())
-                .unwrap_or("libdnnl.so.2")
-                .to_string(),
+        // A2R_DNNL_LIBRARY, else 3.x where the loader finds it (about 7% faster in bf16 than
+        // Debian's 2.6 here; README § Measured), else 2.x; each loaded once.
+        let (path, api) = match std::env::var("A2R_DNNL_LIBRARY") {
+            Ok(p) => {
+                let api = Api::load(&p)?;
+                (p, api)
+            }
+            Err(_) => match Api::load("libdnnl.so.3") {
+                Ok(api) => ("libdnnl.so.3".to_string(), api),
+                Err(_) => ("libdnnl.so.2".to_string(), Api::load("libdnnl.so.2")?),
+            },
         };
         // OpenMP's own wait policy stays (spin a little, then sleep): the work between two
         // matmuls runs on the same OpenMP threads (`model::parallel`), so nothing competes
         // with their spinning. Measured, 80 rollouts × 4 frames: passive 91 / 235 frames/s
         // (f32 / bf16), the default 113 / 310, active 103 / 285.
-        let api = Api::load(&path)?;
         // SAFETY: plain calls into the loaded library with valid out-pointers.
         unsafe {
             let v = &*(api.version)();

@@ -1,6 +1,6 @@
 //! One DINOv2 layer at inference on raw buffers, its four projections on oneDNN: the hidden
 //! state x [M, D] (f32) is updated in place, and every intermediate lives in a [`Scratch`]
-//! reused across layers and chunks.
+//! reused by every layer of one forward ([`run_layers`]).
 //!
 //! ```text
 //! h   = LN1(x)                       (written in the matmul's input type)
@@ -46,7 +46,7 @@ pub struct OnednnLayer {
 /// The intermediates of a forward through the layers, grown as needed and reused by every
 /// layer (one set per forward, not one per operation).
 #[derive(Default)]
-pub struct Scratch {
+struct Scratch {
     h32: Vec<f32>,
     h16: Vec<bf16>,
     qkv: Vec<f32>,
@@ -99,7 +99,7 @@ impl OnednnLayer {
     }
 
     /// Updates `x` [frames · tokens, D] in place.
-    pub fn forward(
+    fn forward(
         &self,
         x: &mut [f32],
         frames: usize,
@@ -147,6 +147,28 @@ impl OnednnLayer {
     }
 }
 
+/// Runs `layers` in turn over `x` [frames · tokens, D], in place, with one [`Scratch`].
+pub fn run_layers(
+    layers: &[OnednnLayer],
+    x: &mut [f32],
+    frames: usize,
+    tokens: usize,
+) -> Result<(), String> {
+    let mut scratch = Scratch::default();
+    for layer in layers {
+        layer.forward(x, frames, tokens, &mut scratch)?;
+    }
+    Ok(())
+}
+
+/// [`run_layers`] over a [B, L, D] tensor (a copy in and a copy out).
+pub fn run_layers_on(layers: &[OnednnLayer], x: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, l, d) = x.dims3()?;
+    let mut v: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    run_layers(layers, &mut v, b, l).map_err(candle_core::Error::Msg)?;
+    Tensor::from_vec(v, (b, l, d), x.device())
+}
+
 /// The matmul input type of a path, and its buffer in a [`Scratch`].
 trait Typed: Sized {
     fn src(v: &[Self]) -> Src<'_>;
@@ -155,26 +177,23 @@ trait Typed: Sized {
     fn pick<'a>(v32: &'a mut Vec<f32>, v16: &'a mut Vec<bf16>) -> &'a mut Vec<Self>;
 }
 
-impl Typed for f32 {
-    fn src(v: &[Self]) -> Src<'_> {
-        Src::F32(v)
-    }
-    fn dst(v: &mut [Self]) -> Dst<'_> {
-        Dst::F32(v)
-    }
-    fn pick<'a>(v32: &'a mut Vec<f32>, _: &'a mut Vec<bf16>) -> &'a mut Vec<Self> {
-        v32
-    }
+/// `Typed` for `$t`, whose `Src`/`Dst` variant is `$variant` and whose buffer is the `$which`
+/// (0: f32, 1: bf16) of the pair.
+macro_rules! typed {
+    ($t:ty, $variant:ident, $which:tt) => {
+        impl Typed for $t {
+            fn src(v: &[Self]) -> Src<'_> {
+                Src::$variant(v)
+            }
+            fn dst(v: &mut [Self]) -> Dst<'_> {
+                Dst::$variant(v)
+            }
+            fn pick<'a>(v32: &'a mut Vec<f32>, v16: &'a mut Vec<bf16>) -> &'a mut Vec<Self> {
+                (v32, v16).$which
+            }
+        }
+    };
 }
 
-impl Typed for bf16 {
-    fn src(v: &[Self]) -> Src<'_> {
-        Src::Bf16(v)
-    }
-    fn dst(v: &mut [Self]) -> Dst<'_> {
-        Dst::Bf16(v)
-    }
-    fn pick<'a>(_: &'a mut Vec<f32>, v16: &'a mut Vec<bf16>) -> &'a mut Vec<Self> {
-        v16
-    }
-}
+typed!(f32, F32, 0);
+typed!(bf16, Bf16, 1);

@@ -59,12 +59,15 @@ impl Epilogue {
     };
 }
 
-/// Rows per full block. Chosen by measurement (`a2r bench --precision reference,bf16
-/// --trajectories 40 --chunk 32`, the default model, one session): 256 rows 2.07× the reference
-/// path, 512 rows 2.78×, 1024 rows 2.61×.
+/// Rows per full block. Chosen by measurement (`A2R_ROW_BLOCK=… a2r bench --precision f32,bf16
+/// --trajectories 80 --chunk 32 --frame-encoder-only`, the default model, one session): 256,
+/// 512, 1,024 and 2,048 rows gave 175, 243, 165 and 160 bf16 frames/s.
 pub const ROW_BLOCK: usize = 512;
+/// The rest of the rows after the full blocks is padded to a multiple of this.
+pub const TAIL_ROWS: usize = 64;
 
-/// The rows per full block: `A2R_ROW_BLOCK` (a multiple of TAIL_ROWS) or [`ROW_BLOCK`].
+/// The rows per full block: `A2R_ROW_BLOCK` (a multiple of TAIL_ROWS; the knob of the
+/// measurement above) or [`ROW_BLOCK`].
 pub fn row_block() -> usize {
     static B: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     *B.get_or_init(|| {
@@ -75,8 +78,6 @@ pub fn row_block() -> usize {
             .unwrap_or(ROW_BLOCK)
     })
 }
-/// The rest of the rows after the full blocks is padded to a multiple of this.
-pub const TAIL_ROWS: usize = 64;
 
 /// A matmul input: [M, K] row-major.
 #[derive(Clone, Copy)]

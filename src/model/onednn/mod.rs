@@ -1,15 +1,15 @@
-//! The frame encoder's fast inference path on oneDNN (`libdnnl.so.2`, Debian's `libdnnl2`,
-//! loaded at run time, so the binary builds and runs without it): linear layers whose bias,
-//! GELU and residual add run in the matmul's epilogue (`linear.rs`), in f32 or in bf16 on this
-//! CPU's matrix units (AMX-BF16 tiles, or AVX512-BF16), and the DINOv2 layer built from them on
-//! raw buffers (`layer.rs`).
+//! The encoders' fast inference path on oneDNN (2.x, Debian's `libdnnl2`, or 3.x, e.g. the
+//! pinned `onednn-cpu-gomp` wheel; loaded at run time, so the binary builds and runs without
+//! it): linear layers whose bias, GELU and residual add run in the matmul's epilogue
+//! (`linear.rs`), in f32 or in bf16 on this CPU's matrix units (AMX-BF16 tiles, or
+//! AVX512-BF16), and the transformer layer built from them on raw buffers (`layer.rs`).
 //!
-//! `ffi.rs` holds the oneDNN C API.
+//! `ffi.rs` holds the oneDNN C API of both major versions.
 mod ffi;
 mod layer;
 mod linear;
 
-pub use layer::{LayerWeights, OnednnLayer, Scratch};
+pub use layer::{run_layers, run_layers_on, LayerWeights, OnednnLayer};
 pub use linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src, ROW_BLOCK, TAIL_ROWS};
 
 /// Whether the bf16 path can run here; `Err` says why not (no library, old version, no bf16
@@ -20,7 +20,7 @@ pub fn bf16_support() -> Result<String, String> {
     Ok(format!("{} ({units})", d.version))
 }
 
-/// Whether the f32 oneDNN path can run here (the library, 2.5–2.x); `Ok` names it.
+/// Whether the f32 oneDNN path can run here (the library, 2.5–2.x or 3.x); `Ok` names it.
 pub fn f32_support() -> Result<String, String> {
     ffi::dnnl().map(|d| d.version.clone())
 }
