@@ -2,10 +2,13 @@
 //! inference layers use) at the frame encoder's shapes (one 32-frame chunk at 112×84, 1,568
 //! rows) and at a large square shape (the peak: the best of them), then the whole frame encoder in f32 and bf16
 //! on the default model's weights if they are fetched (random weights otherwise), as GFLOP/s
-//! and as a share of the peak. Run: `cargo bench --bench gemm_peak` (libdnnl2 installed).
+//! and as a share of the peak, and the fused attention kernel alone at the same shape (its time
+//! for the 12 layers as a share of the whole encoder's). Run: `cargo bench --bench gemm_peak`
+//! (libdnnl2 installed).
 use std::time::Instant;
 
 use adapt2reward::config::{FrameEncoderConfig, Precision};
+use adapt2reward::model::attention::attention_into;
 use adapt2reward::model::frame_encoder::FrameEncoder;
 use adapt2reward::model::onednn::{self, DnnlLinear, Dst, Epilogue, MatmulType, Src};
 use adapt2reward::weights::CheckedWeights;
@@ -122,6 +125,33 @@ fn main() {
             g,
             100.0 * g / p,
             frames as f64 / s
+        );
+        // The attention kernel alone, on the same chunk: [frames·L, 3·H·d] → [frames·L, H·d]
+        // in the next matmul's input type, once per layer.
+        let (l, heads, d) = (
+            enc.tokens_per_image(),
+            cfg.num_attention_heads,
+            cfg.hidden_size,
+        );
+        let src: Vec<f32> = (0..frames * l * 3 * d)
+            .map(|i| ((i % 29) as f32 - 14.0) * 0.02)
+            .collect();
+        let a = match ty {
+            MatmulType::F32 => {
+                let mut dst = vec![0f32; frames * l * d];
+                median(20, || attention_into(&src, &mut dst, frames, l, heads))
+            }
+            MatmulType::Bf16 => {
+                let mut dst = vec![bf16::ZERO; frames * l * d];
+                median(20, || attention_into(&src, &mut dst, frames, l, heads))
+            }
+        };
+        let layers = cfg.num_hidden_layers as f64;
+        println!(
+            "{ty:?} attention, {frames} frames x {l} tokens      {:>8.0} GFLOP/s ({:.1} us per frame and layer; {:.0}% of the encoder's time)",
+            (2 * 2 * l * l * d * frames) as f64 / a / 1e9,
+            a / frames as f64 * 1e6,
+            100.0 * a * layers / s
         );
     }
 }

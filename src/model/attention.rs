@@ -7,6 +7,8 @@
 //! head sizes that are not a multiple of [`LB`] take a plain loop.
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
+#[cfg(target_arch = "x86_64")]
+use super::kernels::store_bf16_avx512;
 use super::kernels::{isa, max16, sum16_of, Elem, Isa};
 use super::parallel::for_each_chunk_mut;
 
@@ -35,7 +37,10 @@ fn exp_nonpositive(x: f32) -> f32 {
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let y = p * f32::from_bits(((n as i32 + 127) << 23) as u32);
+    // 2^n without a float → int conversion (Rust's saturating `as i32` kept the loop scalar):
+    // n + 127 + 2^23 (exact: n is an integer in [-126, 0]) holds n + 127 in its low mantissa
+    // bits, which the shift moves into the exponent field.
+    let y = p * f32::from_bits((n + (127.0 + 8_388_608.0)).to_bits() << 23);
     if tiny {
         0.0
     } else {
@@ -68,7 +73,8 @@ fn padded(l: usize, d: usize) -> (usize, usize, usize) {
 
 /// One frame × head: `src` the frame's [L, 3, H, d] block, `dst` its [L, H, d] block.
 /// Register-blocked: QB queries × LB keys of scores, and QB queries × LB dimensions of context,
-/// stay in registers across their inner loops. `d` must be a multiple of LB.
+/// stay in registers across their inner loops. `d` must be a multiple of LB. `scratch` must
+/// have been zeroed when made (its padding is only ever read).
 #[inline(always)]
 fn head_body<T: Elem, const F: bool, const A512: bool>(
     src: &[f32],
@@ -89,18 +95,30 @@ fn head_body<T: Elem, const F: bool, const A512: bool>(
     let (kt, rest) = rest.split_at_mut(d * lk);
     let (v, rest) = rest.split_at_mut(l * d);
     let p = &mut rest[..lq * lk];
-    // Queries [Lq, d] (zero padding rows), keys transposed [d, Lk] (zero padding columns),
-    // values [L, d].
-    q[l * d..].iter_mut().for_each(|x| *x = 0.0);
-    kt.iter_mut().for_each(|x| *x = 0.0);
+    // Queries [Lq, d], keys transposed [d, Lk], values [L, d]. The padding rows of the
+    // queries and columns of the keys are never written: they hold the zeros the scratch
+    // buffer was made with, for every head and frame of the same shape.
     for j in 0..l {
         let base = j * row + h * d;
         q[j * d..(j + 1) * d].copy_from_slice(&src[base..base + d]);
-        for (c, &x) in src[base + heads * d..][..d].iter().enumerate() {
-            kt[c * lk + j] = x;
-        }
         v[j * d..(j + 1) * d].copy_from_slice(&src[base + 2 * heads * d..][..d]);
     }
+    let keys = Keys {
+        l,
+        lk,
+        row,
+        offset: heads * d + h * d,
+        d,
+    };
+    #[cfg(target_arch = "x86_64")]
+    if A512 {
+        // SAFETY: as for the scores below.
+        unsafe { transpose_keys_avx512(src, kt, keys) };
+    } else {
+        transpose_keys(src, kt, keys);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    transpose_keys(src, kt, keys);
     // Scores.
     #[cfg(target_arch = "x86_64")]
     if A512 {
@@ -111,17 +129,17 @@ fn head_body<T: Elem, const F: bool, const A512: bool>(
     }
     #[cfg(not(target_arch = "x86_64"))]
     scores_plain::<F>(q, kt, p, lq, lk, d);
-    // Softmax over the L real keys of each row (padding columns get probability 0).
-    for prow in p.chunks_exact_mut(lk) {
-        let (real, pad) = prow.split_at_mut(l);
-        let max = max16(real);
-        for s in real.iter_mut() {
-            *s = exp_nonpositive(*s - max);
-        }
-        let inv = 1.0 / sum16_of(real, |v| v);
-        real.iter_mut().for_each(|s| *s *= inv);
-        pad.iter_mut().for_each(|s| *s = 0.0);
+    // Softmax over the L real keys of each real row (padding columns get probability 0; the
+    // padding rows' context is never stored).
+    #[cfg(target_arch = "x86_64")]
+    if A512 {
+        // SAFETY: as for the scores.
+        unsafe { softmax_rows_avx512(p, l, lk) };
+    } else {
+        softmax_rows(p, l, lk);
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    softmax_rows(p, l, lk);
     // Context.
     #[cfg(target_arch = "x86_64")]
     if A512 {
@@ -153,6 +171,148 @@ impl Head {
             heads,
             d,
             h,
+        }
+    }
+}
+
+/// Softmax of the first `l` rows of `p` [·, Lk] over their first `l` columns; the other
+/// columns become 0.
+#[inline(always)]
+fn softmax_rows(p: &mut [f32], l: usize, lk: usize) {
+    for prow in p.chunks_exact_mut(lk).take(l) {
+        let (real, pad) = prow.split_at_mut(l);
+        let max = max16(real);
+        for s in real.iter_mut() {
+            *s = exp_nonpositive(*s - max);
+        }
+        let inv = 1.0 / sum16_of(real, |v| v);
+        real.iter_mut().for_each(|s| *s *= inv);
+        pad.iter_mut().for_each(|s| *s = 0.0);
+    }
+}
+
+/// The lanes of 16-lane vector `v` of a row whose first `l` values are real.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+fn real_lanes(l: usize, v: usize) -> u16 {
+    match l.saturating_sub(16 * v) {
+        0 => 0,
+        n if n >= 16 => u16::MAX,
+        n => (1u16 << n) - 1,
+    }
+}
+
+/// [`exp_nonpositive`] on 16 lanes (the same polynomial, with fused multiply-adds).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp_nonpositive_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+    use std::arch::x86_64::*;
+    let tiny = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(-80.0));
+    let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(_mm512_fmadd_ps(
+        x,
+        _mm512_set1_ps(std::f32::consts::LOG2_E),
+        _mm512_set1_ps(0.5),
+    ));
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
+    let mut p = _mm512_set1_ps(1.0 / 720.0);
+    for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+    }
+    let pow2 = _mm512_slli_epi32::<23>(_mm512_castps_si512(_mm512_add_ps(
+        n,
+        _mm512_set1_ps(127.0 + 8_388_608.0),
+    )));
+    _mm512_maskz_mul_ps(!tiny, p, _mm512_castsi512_ps(pow2))
+}
+
+/// [`softmax_rows`] on whole 16-lane vectors of each row (`lk` a multiple of 16), the
+/// padding lanes masked.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn softmax_rows_avx512(p: &mut [f32], l: usize, lk: usize) {
+    use std::arch::x86_64::*;
+    assert!(lk.is_multiple_of(16) && l <= lk && p.len() >= l * lk);
+    let vecs = lk / 16;
+    for r in 0..l {
+        let row = p.as_mut_ptr().add(r * lk);
+        let mut m = _mm512_set1_ps(f32::NEG_INFINITY);
+        for v in 0..vecs {
+            m = _mm512_mask_max_ps(m, real_lanes(l, v), m, _mm512_loadu_ps(row.add(16 * v)));
+        }
+        let max = _mm512_set1_ps(_mm512_reduce_max_ps(m));
+        let mut sum = _mm512_setzero_ps();
+        for v in 0..vecs {
+            let x = _mm512_sub_ps(_mm512_loadu_ps(row.add(16 * v)), max);
+            let e = _mm512_maskz_mov_ps(real_lanes(l, v), exp_nonpositive_avx512(x));
+            sum = _mm512_add_ps(sum, e);
+            _mm512_storeu_ps(row.add(16 * v), e);
+        }
+        let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(sum));
+        for v in 0..vecs {
+            let o = row.add(16 * v);
+            _mm512_storeu_ps(o, _mm512_mul_ps(_mm512_loadu_ps(o), inv));
+        }
+    }
+}
+
+/// Where one head's keys are in a frame's [L, 3, H, d] block: key j's d values start at
+/// `j · row + offset`; transposed into [d, Lk].
+#[derive(Clone, Copy)]
+struct Keys {
+    l: usize,
+    lk: usize,
+    row: usize,
+    offset: usize,
+    d: usize,
+}
+
+/// The keys transposed into `kt` [d, Lk] (columns ≥ L untouched), column by column: strided
+/// loads, contiguous stores.
+#[inline(always)]
+fn transpose_keys(src: &[f32], kt: &mut [f32], at: Keys) {
+    let Keys {
+        l,
+        lk,
+        row,
+        offset,
+        d,
+    } = at;
+    for (c, col) in kt.chunks_exact_mut(lk).take(d).enumerate() {
+        for (x, k) in col[..l]
+            .iter_mut()
+            .zip(src[offset + c..].iter().step_by(row))
+        {
+            *x = *k;
+        }
+    }
+}
+
+/// [`transpose_keys`] with AVX-512 gathers: 16 keys' value c per instruction.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transpose_keys_avx512(src: &[f32], kt: &mut [f32], at: Keys) {
+    use std::arch::x86_64::*;
+    let Keys {
+        l,
+        lk,
+        row,
+        offset,
+        d,
+    } = at;
+    assert!(l > 0 && (l - 1) * row + offset + d <= src.len() && lk >= l && kt.len() >= d * lk);
+    assert!(16 * row <= i32::MAX as usize);
+    let lanes: [i32; 16] = std::array::from_fn(|i| (i * row) as i32);
+    let index = _mm512_loadu_si512(lanes.as_ptr() as *const _);
+    for j0 in (0..l).step_by(16) {
+        let n = (l - j0).min(16);
+        let mask: __mmask16 = if n == 16 { u16::MAX } else { (1u16 << n) - 1 };
+        let keys = src.as_ptr().add(j0 * row + offset);
+        for c in 0..d {
+            let x =
+                _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, index, keys.add(c) as _);
+            _mm512_mask_storeu_ps(kt.as_mut_ptr().add(c * lk + j0), mask, x);
         }
     }
 }
@@ -282,12 +442,15 @@ unsafe fn context_avx512<T: Elem>(p: &[f32], v: &[f32], dst: &mut [T], at: Head)
             for r in 0..QB {
                 let i = i0 + r;
                 if i < l {
-                    let mut tmp = [0f32; LB];
-                    _mm512_storeu_ps(tmp.as_mut_ptr(), a[2 * r]);
-                    _mm512_storeu_ps(tmp.as_mut_ptr().add(16), a[2 * r + 1]);
-                    let o = &mut dst[i * heads * d + h * d + c0..][..LB];
-                    for (o, &x) in o.iter_mut().zip(&tmp) {
-                        *o = T::from_f32(x);
+                    let o = dst[i * heads * d + h * d + c0..][..LB].as_mut_ptr();
+                    if T::BF16 {
+                        let o = o as *mut half::bf16;
+                        store_bf16_avx512(o, a[2 * r]);
+                        store_bf16_avx512(o.add(16), a[2 * r + 1]);
+                    } else {
+                        let o = o as *mut f32;
+                        _mm512_storeu_ps(o, a[2 * r]);
+                        _mm512_storeu_ps(o.add(16), a[2 * r + 1]);
                     }
                 }
             }
@@ -331,7 +494,8 @@ fn head_plain<T: Elem, const F: bool>(
     }
 }
 
-/// One frame: its heads in turn, through `scratch` (at least `padded(l, d).2` values).
+/// One frame: its heads in turn, through `scratch` (at least `padded(l, d).2` values, made
+/// zeroed and used only for frames of this shape).
 #[inline(always)]
 fn frame_body<T: Elem, const F: bool, const A512: bool>(
     src: &[f32],
@@ -399,11 +563,16 @@ impl CustomOp1 for FusedAttention {
 /// Attention over `src` [B·L, 3·H·d] (q, k, v, each head-major; q scaled) into `dst`
 /// [B·L, H·d], frames in parallel.
 pub fn attention_into<T: Elem>(src: &[f32], dst: &mut [T], b: usize, l: usize, heads: usize) {
+    attention_with(isa(), src, dst, b, l, heads)
+}
+
+/// [`attention_into`] with the vector code `isa` (which the CPU must have).
+fn attention_with<T: Elem>(isa: Isa, src: &[f32], dst: &mut [T], b: usize, l: usize, heads: usize) {
     let three_hd = src.len() / (b * l).max(1);
     let d = three_hd / (3 * heads);
     assert_eq!(src.len(), b * l * 3 * heads * d, "attention input");
     assert_eq!(dst.len(), b * l * heads * d, "attention output");
-    let (isa, shape) = (isa(), (l, heads, d));
+    let shape = (l, heads, d);
     let scratch_len = padded(l, d).2.max(l);
     // A few frames per task, one scratch buffer per task.
     const FRAMES_PER_TASK: usize = 4;
@@ -428,6 +597,7 @@ pub fn attention_into<T: Elem>(src: &[f32], dst: &mut [T], b: usize, l: usize, h
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::kernels::to_bf16;
     use candle_core::{Device, D};
 
     #[test]
@@ -443,9 +613,40 @@ mod tests {
         assert_eq!(exp_nonpositive(f32::NEG_INFINITY), 0.0);
     }
 
-    fn matches_unfused(d: usize) {
+    /// The 16-lane exponential against the exact one, on the same grid.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_vector_exponential_is_accurate() {
+        use std::arch::x86_64::*;
+        if !std::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        let xs: Vec<f32> = (0..2000)
+            .map(|i| -(i as f32) * 0.05)
+            .chain([f32::NEG_INFINITY; 16])
+            .collect();
+        for chunk in xs.chunks(16) {
+            let mut lanes = [0f32; 16];
+            lanes[..chunk.len()].copy_from_slice(chunk);
+            let mut out = [0f32; 16];
+            // SAFETY: AVX-512F was detected above.
+            unsafe {
+                let y = exp_nonpositive_avx512(_mm512_loadu_ps(lanes.as_ptr()));
+                _mm512_storeu_ps(out.as_mut_ptr(), y);
+            }
+            for (&x, &ours) in lanes.iter().zip(&out) {
+                let exact = x.exp();
+                assert!(
+                    (ours - exact).abs() <= 4e-7 * exact + 2e-35,
+                    "{x}: {ours} vs {exact}"
+                );
+            }
+        }
+    }
+
+    fn matches_unfused(d: usize, l: usize) {
         let dev = Device::Cpu;
-        let (b, l, h) = (3usize, 13usize, 2usize);
+        let (b, h) = (3usize, 2usize);
         // Fixed values of unit scale, the query scaled by 1/√d as the inference layers do (a
         // random draw with unscaled queries gave near-one-hot softmaxes whose rounding once
         // passed the bound).
@@ -463,7 +664,7 @@ mod tests {
                 }
             })
             .collect();
-        let qkv = Tensor::from_vec(values, (b, l, 3 * h * d), &dev).expect("qkv");
+        let qkv = Tensor::from_vec(values.clone(), (b, l, 3 * h * d), &dev).expect("qkv");
         let ours = fused_attention(&qkv, h).expect("fused");
         let p = qkv
             .reshape((b, l, 3, h, d))
@@ -484,20 +685,52 @@ mod tests {
             .and_then(|c| c.transpose(1, 2))
             .and_then(|c| c.reshape((b, l, h * d)))
             .expect("ctx");
-        let diff = (ours - theirs)
+        let diff = (ours - &theirs)
             .and_then(|t| t.abs())
             .and_then(|t| t.flatten_all())
             .and_then(|t| t.max(0))
             .and_then(|t| t.to_scalar::<f32>())
             .expect("diff");
         assert!(diff < 1e-5, "max diff {diff}");
+        // Each vector code this CPU has, not only the one chosen at run time.
+        let theirs: Vec<f32> = theirs.flatten_all().and_then(|t| t.to_vec1()).expect("v");
+        let mut codes = vec![Isa::Plain];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                codes.push(Isa::Avx2);
+            }
+            if std::is_x86_feature_detected!("avx512f") {
+                codes.push(Isa::Avx512);
+            }
+        }
+        for code in codes {
+            let mut out = vec![0f32; b * l * h * d];
+            attention_with(code, &values, &mut out, b, l, h);
+            let diff = out
+                .iter()
+                .zip(&theirs)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(diff < 1e-5, "{code:?}, d = {d}, L = {l}: max diff {diff}");
+            // bf16 output: the same values, rounded as `to_bf16` rounds.
+            let mut out16 = vec![half::bf16::ZERO; b * l * h * d];
+            attention_with(code, &values, &mut out16, b, l, h);
+            let rounded: Vec<u16> = out.iter().map(|&x| to_bf16(x).to_bits()).collect();
+            let got: Vec<u16> = out16.iter().map(|x| x.to_bits()).collect();
+            assert_eq!(got, rounded, "{code:?}, d = {d}, L = {l}: bf16 output");
+        }
     }
 
-    /// Head sizes of 64 (register-blocked) and 24 (the plain loop) give the unfused result.
+    /// Head sizes of 64 (register-blocked) and 24 (the plain loop) give the unfused result,
+    /// with a partial block of keys (13, 17: under and just over one 16-key gather) and the
+    /// frame encoder's 49 tokens.
     #[test]
     fn matches_the_unfused_composition() {
         for d in [64usize, 24] {
-            matches_unfused(d);
+            for l in [13usize, 17, 49] {
+                matches_unfused(d, l);
+            }
         }
     }
 }

@@ -8,10 +8,13 @@ use super::parallel::for_each_chunk_mut;
 
 /// A matmul input element: f32, or bf16 rounded to nearest even.
 pub trait Elem: Copy + Default + Send + Sync + 'static {
+    /// bf16 (16 bits, stored as [`to_bf16`] rounds); f32 otherwise.
+    const BF16: bool;
     fn from_f32(x: f32) -> Self;
 }
 
 impl Elem for f32 {
+    const BF16: bool = false;
     #[inline(always)]
     fn from_f32(x: f32) -> Self {
         x
@@ -19,6 +22,7 @@ impl Elem for f32 {
 }
 
 impl Elem for bf16 {
+    const BF16: bool = true;
     #[inline(always)]
     fn from_f32(x: f32) -> Self {
         to_bf16(x)
@@ -32,6 +36,27 @@ pub fn to_bf16(x: f32) -> bf16 {
     let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
     let nan = ((b >> 16) as u16) | 0x40;
     bf16::from_bits(if x.is_nan() { nan } else { rounded })
+}
+
+/// 16 lanes rounded to bf16 as [`to_bf16`] does, stored at `dst` (16 values, unaligned).
+///
+/// # Safety
+/// AVX-512F must be available and `dst` valid for 16 writes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn store_bf16_avx512(dst: *mut half::bf16, v: std::arch::x86_64::__m512) {
+    use std::arch::x86_64::*;
+    let b = _mm512_castps_si512(v);
+    let high = _mm512_srli_epi32::<16>(b);
+    let lsb = _mm512_and_si512(high, _mm512_set1_epi32(1));
+    let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(
+        b,
+        _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)),
+    ));
+    let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v);
+    let quiet = _mm512_or_si512(high, _mm512_set1_epi32(0x40));
+    let r = _mm512_mask_mov_epi32(rounded, nan, quiet);
+    _mm256_storeu_si256(dst as *mut __m256i, _mm512_cvtepi32_epi16(r));
 }
 
 /// Rows per parallel task.
@@ -96,7 +121,7 @@ unsafe fn norm_rows_avx512<T: Elem>(x: &[f32], g: &[f32], b: &[f32], eps: f32, d
 }
 
 /// The vector code the kernels run, chosen once per call from the CPU's features.
-#[derive(Clone, Copy, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(crate) enum Isa {
     Avx512,
     Avx2,
@@ -154,6 +179,49 @@ mod tests {
             assert_eq!(to_bf16(x), bf16::from_f32(x), "{x}");
         }
         assert!(to_bf16(f32::NAN).is_nan());
+    }
+
+    /// The 16-lane rounding gives `to_bf16`'s bits: ties both ways, overflow to infinity,
+    /// subnormals, NaN, and a spread of other values.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vector_rounding_to_bf16_matches_the_scalar_one() {
+        use std::arch::x86_64::*;
+        if !std::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        let mut xs = vec![
+            1.0f32,
+            -2.5,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            3.0e38,
+            f32::MAX,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e-40,
+            -0.0,
+            f32::NAN,
+            -f32::NAN,
+        ];
+        let mut bits = 0x1234_5678u32;
+        while xs.len() < 16 * 64 {
+            bits = bits.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            xs.push(f32::from_bits(bits));
+        }
+        for chunk in xs.chunks(16) {
+            let mut out = [half::bf16::ZERO; 16];
+            // SAFETY: AVX-512F was detected above; `out` holds 16 values.
+            unsafe { store_bf16_avx512(out.as_mut_ptr(), _mm512_loadu_ps(chunk.as_ptr())) };
+            for (&x, o) in chunk.iter().zip(&out) {
+                assert_eq!(
+                    o.to_bits(),
+                    to_bf16(x).to_bits(),
+                    "{x:e} ({:#x})",
+                    x.to_bits()
+                );
+            }
+        }
     }
 
     #[test]

@@ -10,6 +10,7 @@ oracle from the simulator state (a floor and a ceiling for every table).
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import queue
 import threading
 import time
@@ -162,6 +163,9 @@ class PlanConfig:
     """With a :class:`StreamingServerReward`, send the candidates in chunks of this many over
     ``StreamScores`` as they are rendered, so scoring overlaps simulation (0: one request once
     all are rendered)."""
+    workers_chunk: int = 0
+    """With a :class:`RolloutPool`, candidates per worker task when not streaming (0: the
+    candidates split into four tasks per worker)."""
     cem_iterations: int = 0
     cem_elite_fraction: float = 0.1
     action_scale: float = 1.0
@@ -172,11 +176,69 @@ class PlanConfig:
 class Timing:
     """Seconds spent simulating, rendering and scoring. With streaming, ``scoring`` is the wall
     time of the round not spent simulating or rendering: the wait for the server's answers
-    beyond what overlapped the rendering."""
+    beyond what overlapped the rendering. With a :class:`RolloutPool`, ``simulation`` and
+    ``rendering`` are summed over the workers (they overlap in wall time), and a streamed
+    round's ``scoring`` is the wait for the last answers after the last candidate arrived."""
 
     simulation: float = 0.0
     rendering: float = 0.0
     scoring: float = 0.0
+
+    def add(self, other: Timing) -> None:
+        self.simulation += other.simulation
+        self.rendering += other.rendering
+        self.scoring += other.scoring
+
+
+# The worker process's environment (RolloutPool).
+_WORKER_ENV: list[PlanningEnv] = []
+
+
+def _init_rollout_worker(make_env: Callable[[], PlanningEnv]) -> None:
+    _WORKER_ENV.append(make_env())
+
+
+Chunk = tuple[list[np.ndarray], list[float], list[bool], Timing]
+"""A chunk of rolled-out candidates: videos, oracle scores, successes, and the time it took."""
+
+
+def _roll_chunk(args: tuple[Any, np.ndarray, list[int], int]) -> Chunk:
+    state, batch, frame_ids, steps_per_frame = args
+    env, t = _WORKER_ENV[0], Timing()
+    out = [rollout(env, state, a, frame_ids, steps_per_frame, t) for a in batch]
+    return [v for v, _, _ in out], [o for _, o, _ in out], [ok for _, _, ok in out], t
+
+
+class RolloutPool:
+    """Candidates rolled out in ``workers`` processes, each with its own environment from
+    ``make_env``: a picklable callable (e.g. ``functools.partial(MetaWorldTaskEnv, task,
+    variant, scene_seed=s)``) that builds the planner's scene, since a saved state holds the
+    physics, not the camera or colours. Chunks come back in order, so results equal a serial
+    rollout's. Workers are spawned, not forked: rendering contexts do not survive a fork."""
+
+    def __init__(self, make_env: Callable[[], PlanningEnv], workers: int) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be at least 1, got {workers}")
+        ctx = mp.get_context("spawn")
+        self.workers = workers
+        self._pool = ctx.Pool(workers, initializer=_init_rollout_worker, initargs=(make_env,))
+
+    def chunks(
+        self, state: Any, batches: Sequence[np.ndarray], frame_ids: Sequence[int], steps: int
+    ) -> Iterator[Chunk]:
+        """The rollouts of each batch of candidates from ``state``, in order, as they finish."""
+        args = [(state, b, list(frame_ids), steps) for b in batches]
+        return self._pool.imap(_roll_chunk, args)
+
+    def close(self) -> None:
+        self._pool.close()
+        self._pool.join()
+
+    def __enter__(self) -> RolloutPool:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
 
 
 @dataclass
@@ -233,9 +295,14 @@ def proposals(rng: np.random.Generator, cfg: PlanConfig, shape: tuple[int, int, 
 
 
 def plan_and_execute(
-    env: PlanningEnv, instruction: str, reward: RewardSource, cfg: PlanConfig
+    env: PlanningEnv,
+    instruction: str,
+    reward: RewardSource,
+    cfg: PlanConfig,
+    pool: RolloutPool | None = None,
 ) -> PlanResult:
-    """One visual-MPC trial from the environment's current state."""
+    """One visual-MPC trial from the environment's current state; with ``pool`` the candidates
+    are rolled out in its worker processes (same results), the chosen one here."""
     rng = np.random.default_rng(cfg.seed)
     state = env.save_state()
     frame_ids = sample_indices(cfg.sampling, cfg.frames, cfg.frames_per_video)
@@ -261,6 +328,20 @@ def plan_and_execute(
             wins.append(ok)
         return out
 
+    # The time the last chunk of a pooled, streamed round arrived.
+    last_chunk = [0.0]
+
+    def pooled(cands: np.ndarray, chunk: int) -> Iterator[list[np.ndarray]]:
+        """The candidates rolled out by ``pool`` in chunks of ``chunk``, in order."""
+        assert pool is not None
+        batches = [cands[s : s + chunk] for s in range(0, len(cands), chunk)]
+        for videos, o, ok, t in pool.chunks(state, batches, render_ids, cfg.steps_per_frame):
+            oracles.extend(o)
+            wins.extend(ok)
+            timing.add(t)
+            last_chunk[0] = time.perf_counter()
+            yield videos
+
     for it in range(cfg.cem_iterations + 1):
         if it == 0:
             cands = proposals(rng, cfg, shape)
@@ -270,7 +351,11 @@ def plan_and_execute(
         oracles.clear()
         wins.clear()
 
-        if cfg.stream_chunk > 0 and isinstance(reward, StreamingServerReward) and cfg.render:
+        streamed = isinstance(reward, StreamingServerReward) and cfg.render
+        if cfg.stream_chunk > 0 and streamed and pool is not None:
+            r = reward.stream(instruction, pooled(cands, cfg.stream_chunk))
+            timing.scoring += max(0.0, time.perf_counter() - last_chunk[0])
+        elif cfg.stream_chunk > 0 and streamed:
             chunk = cfg.stream_chunk
             before = timing.simulation + timing.rendering
             t0 = time.perf_counter()
@@ -280,7 +365,11 @@ def plan_and_execute(
             produced = timing.simulation + timing.rendering - before
             timing.scoring += max(0.0, wall - produced)
         else:
-            videos = roll(cands)
+            if pool is not None:
+                chunk = cfg.workers_chunk or -(-len(cands) // (4 * pool.workers))
+                videos = [v for part in pooled(cands, max(1, chunk)) for v in part]
+            else:
+                videos = roll(cands)
             t0 = time.perf_counter()
             r = np.asarray(reward(instruction, videos, oracles), dtype=np.float64)
             timing.scoring += time.perf_counter() - t0

@@ -4,16 +4,26 @@ writes its tables and resumes; the reward service is reached through the Python 
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
-from adapt2reward_sim.vmpc import PlanConfig, oracle_reward, plan_and_execute, proposals, rollout
+from adapt2reward_sim.vmpc import (
+    PlanConfig,
+    RewardSource,
+    RolloutPool,
+    oracle_reward,
+    plan_and_execute,
+    proposals,
+    rollout,
+)
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(_CLIENT_TESTS))
@@ -128,3 +138,34 @@ def test_streamed_candidates_get_the_rewards_of_one_request(tmp_path: Path) -> N
         assert streamed.timing.rendering > 0 and streamed.timing.scoring >= 0
     finally:
         stop_server(server)
+
+
+def test_pooled_rollouts_give_the_serial_plan() -> None:
+    """Candidates rolled out in 2 worker processes (their own environments, the state sent to
+    them) give the same videos, oracle scores and choice as in this process."""
+    seen: dict[str, list[float]] = {}
+
+    def pixels_and_oracle(name: str) -> RewardSource:
+        def score(_i: str, videos: Sequence[np.ndarray], oracle: Sequence[float]) -> np.ndarray:
+            # A reward that depends on every pixel of every video, and on the oracle.
+            r = np.array([float(v.astype(np.float64).mean()) for v in videos]) + np.asarray(oracle)
+            seen.setdefault(name, []).extend(r.tolist())
+            return r
+
+        return score
+
+    results = []
+    with RolloutPool(functools.partial(MetaWorldTaskEnv, "close_drawer", "train"), 2) as pool:
+        for name, p in (("serial", None), ("pooled", pool)):
+            env = MetaWorldTaskEnv("close_drawer", "train", scene_seed=0)
+            env.reset(5)
+            cfg = PlanConfig(candidates=9, seed=4, cem_iterations=1, workers_chunk=2)
+            results.append(plan_and_execute(env, "closing drawer", pixels_and_oracle(name), cfg, p))
+            env.close()
+    serial, pooled = results
+    assert len(seen["pooled"]) == 18  # two rounds of 9
+    assert seen["pooled"] == seen["serial"]
+    assert pooled.rewards == serial.rewards and pooled.best_reward == serial.best_reward
+    assert pooled.success == serial.success
+    assert pooled.candidate_success_rate == serial.candidate_success_rate
+    assert pooled.timing.simulation > 0 and pooled.timing.rendering > 0

@@ -1,17 +1,26 @@
 """``python -m adapt2reward_sim.metaworld.bench_vmpc``: seconds per visual-MPC step (one plan:
 G candidates rolled out from the saved state, their frames rendered and scored, the best
-executed), split into simulation, rendering and scoring. Prints one JSON line per repeat."""
+executed), split into simulation, rendering and scoring (with ``--workers N`` the candidates are
+rolled out in N processes, and simulation and rendering are summed over them). Prints one JSON
+line per repeat."""
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
 
 from adapt2reward_client import RewardClient
 
-from ..vmpc import PlanConfig, StreamingServerReward, oracle_reward, plan_and_execute
+from ..vmpc import (
+    PlanConfig,
+    RolloutPool,
+    StreamingServerReward,
+    oracle_reward,
+    plan_and_execute,
+)
 from .env import MetaWorldTaskEnv
 from .tasks import get_task
 
@@ -29,9 +38,19 @@ def main(argv: list[str] | None = None) -> int:
         default=0,
         help="send candidates over StreamScores in chunks of this many as they are rendered",
     )
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="roll the candidates out in this many worker processes (1: in this one)",
+    )
     args = ap.parse_args(argv)
     spec = get_task(args.task)
     env = MetaWorldTaskEnv(spec.key, args.variant)
+    pool = None
+    if args.workers > 1:
+        make_env = functools.partial(MetaWorldTaskEnv, spec.key, args.variant)
+        pool = RolloutPool(make_env, args.workers)
     client = None
     model_id = "oracle"
     frames_per_video, sampling = 4, 1
@@ -54,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             stream_chunk=args.stream_chunk,
         )
         t0 = time.perf_counter()
-        res = plan_and_execute(env, spec.instruction, reward, cfg)
+        res = plan_and_execute(env, spec.instruction, reward, cfg, pool)
         total = time.perf_counter() - t0
         t = res.timing
         print(
@@ -63,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                     "task": spec.key,
                     "candidates": args.candidates,
                     "stream_chunk": args.stream_chunk,
+                    "workers": args.workers,
                     "model_id": model_id,
                     "seconds": round(total, 2),
                     "simulation_s": round(t.simulation, 2),
@@ -73,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
             ),
             flush=True,
         )
+    if pool is not None:
+        pool.close()
     if client is not None:
         client.close()
     return 0
