@@ -320,6 +320,8 @@ fn trainer_learns_clusters_reloads_and_resumes() {
     })
     .expect("train");
     assert_eq!(summary.epochs_run, 6);
+    // Its last 2 frame blocks were trained: the training graph ran them, not inference layers.
+    assert_eq!(summary.frame_encoder_backend, None);
     let after = auc(&summary.model_dir, &held_out);
     eprintln!("held-out AUC: untrained {before:.3} -> trained {after:.3}");
     assert!(
@@ -412,6 +414,12 @@ fn frozen_encoder_caches_frame_features() {
         .path();
     let files = std::fs::read_dir(&cache).expect("cache dir").count();
     assert_eq!(files, 16 + 4, "one cached token file per video");
+    // The frozen encoder ran on the f32 inference layers, not the training graph.
+    let backend = s.frame_encoder_backend.clone().expect("inference layers");
+    assert!(
+        backend.starts_with("oneDNN") || backend == "candle",
+        "{backend}"
+    );
     // The model references the backbone frame encoder by hash and loads.
     let m: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(s.model_dir.join("model.json")).expect("manifest"),

@@ -346,6 +346,9 @@ pub struct TrainSummary {
     pub epochs_run: usize,
     pub steps: usize,
     pub last: Option<StepLog>,
+    /// What ran the frame encoder's layers: `oneDNN <kernel>` or `candle` for a frozen
+    /// encoder (the f32 inference layers); None when its last blocks were trained.
+    pub frame_encoder_backend: Option<String>,
 }
 
 /// Trains; `resume` continues from the latest checkpoint in `cfg.out`. `stop_after_epochs`
@@ -381,6 +384,7 @@ pub fn train(
                 epochs_run: ran,
                 steps: run.opt.step,
                 last,
+                frame_encoder_backend: run.model.frame_encoder.inference_backend(),
             });
         }
         // Deterministic per epoch, so a resumed run draws what the uninterrupted one would.
@@ -409,5 +413,6 @@ pub fn train(
         epochs_run: ran,
         steps: run.opt.step,
         last,
+        frame_encoder_backend: run.model.frame_encoder.inference_backend(),
     })
 }

@@ -59,7 +59,15 @@ impl Run {
         let n_layers = mcfg.frame_encoder.num_hidden_layers;
         let train_blocks = cfg.train_frame_blocks.min(n_layers);
         let (frame_encoder, frame_vars) = if train_blocks == 0 {
-            (backbones.load_frame_encoder(&mcfg, &device)?, None)
+            // Frozen whole: its tokens (cached once) come from the f32 inference layers
+            // (oneDNN where it is loaded), 2-3x the training graph's speed.
+            let mut f = backbones.load_frame_encoder(&mcfg, &device)?;
+            f.prepare_inference(adapt2reward::config::Precision::F32)?;
+            tracing::info!(
+                backend = f.inference_backend().unwrap_or_default(),
+                "frozen frame encoder on the f32 inference layers"
+            );
+            (f, None)
         } else {
             let vm = varmap_from(load_tensors(&backbones.frame_encoder)?)?;
             let vb = VarBuilder::from_varmap(&vm, DType::F32, &device);
