@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .plots import grouped_bars
-from .vmpc import PlanConfig, PlanningEnv, RewardSource, plan_and_execute
+from .vmpc import PlanConfig, PlanningEnv, RewardSource, RolloutPool, plan_and_execute
 
 
 @dataclass(frozen=True)
@@ -71,8 +71,10 @@ def run_trials(
     cfg: PlanConfig,
     results_path: Path,
     progress: Callable[[int, int, TrialResult], None] | None = None,
+    pool_of: Callable[[Trial], RolloutPool | None] | None = None,
 ) -> list[TrialResult]:
-    """Runs the trials not yet in `results_path`, appending each result as it finishes."""
+    """Runs the trials not yet in `results_path`, appending each result as it finishes;
+    `pool_of` gives a trial's candidates a :class:`RolloutPool` of its scene (or None)."""
     done = {
         Trial(r.task, r.variant, r.seed, r.trial).key
         for r in load_results(results_path)
@@ -83,7 +85,8 @@ def run_trials(
     for i, t in enumerate(pending):
         env = make_env(t.task, t.variant, t.seed, t.trial)
         trial_cfg = replace(cfg, seed=cfg.seed * 1_000_003 + hash_trial(t))
-        res = plan_and_execute(env, instruction_of(t.task), reward, trial_cfg)
+        pool = pool_of(t) if pool_of is not None else None
+        res = plan_and_execute(env, instruction_of(t.task), reward, trial_cfg, pool)
         r = TrialResult(
             t.task,
             t.variant,

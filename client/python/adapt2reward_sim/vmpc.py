@@ -241,6 +241,30 @@ class RolloutPool:
         self.close()
 
 
+class RolloutPools:
+    """One :class:`RolloutPool` at a time for a sequence of scenes: ``get(key, make_env)``
+    returns the pool of ``key``, replacing (and closing) the previous one when the key changes,
+    so trials of one scene share their workers. ``workers`` below 2 gives no pool."""
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self._key: object = None
+        self._pool: RolloutPool | None = None
+
+    def get(self, key: object, make_env: Callable[[], PlanningEnv]) -> RolloutPool | None:
+        if self.workers < 2:
+            return None
+        if self._pool is None or key != self._key:
+            self.close()
+            self._pool, self._key = RolloutPool(make_env, self.workers), key
+        return self._pool
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+
 @dataclass
 class PlanResult:
     success: bool

@@ -96,6 +96,10 @@ def test_evaluate_command_writes_tables_and_resumes(tmp_path: Path) -> None:
     # A rerun finds both trials done and appends nothing.
     _evaluate(out, *args)
     assert len((out / "trials.jsonl").read_text().splitlines()) == 2
+    # With the candidates rolled out in 2 worker processes per scene: the same trials.
+    pooled = tmp_path / "eval-pooled"
+    _evaluate(pooled, *args, "--workers", "2")
+    assert (pooled / "trials.jsonl").read_text() == (out / "trials.jsonl").read_text()
 
 
 def test_server_reward_source_through_the_client(tmp_path: Path) -> None:

@@ -10,16 +10,19 @@ recorded with every trial.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
 from adapt2reward_client import RewardClient
 
-from ..evaluate import run_trials, table, trials, write_tables
+from ..evaluate import Trial, run_trials, table, trials, write_tables
 from ..vmpc import (
     PlanConfig,
     PlanningEnv,
     RewardSource,
+    RolloutPool,
+    RolloutPools,
     oracle_reward,
     random_reward,
     server_reward,
@@ -57,6 +60,12 @@ def main(argv: list[str] | None = None) -> int:
         help="what the planner maximises (--source server)",
     )
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="roll each plan's candidates out in this many worker processes (1: in this one)",
+    )
     args = ap.parse_args(argv)
 
     model_id = args.source
@@ -90,17 +99,28 @@ def main(argv: list[str] | None = None) -> int:
     def progress(i: int, n: int, r: object) -> None:
         print(f"[{i}/{n}] {r}", file=sys.stderr, flush=True)
 
-    results = run_trials(
-        todo,
-        make_env,
-        lambda t: get_task(t).instruction,
-        reward,
-        args.source,
-        model_id,
-        cfg,
-        args.out / "trials.jsonl",
-        progress,
-    )
+    pools = RolloutPools(args.workers)
+
+    def pool_of(t: Trial) -> RolloutPool | None:
+        # The workers' environments: the trial's scene (its seed); each plan sends its state.
+        scene = functools.partial(MetaWorldTaskEnv, t.task, t.variant, scene_seed=t.seed)
+        return pools.get((t.task, t.variant, t.seed), scene)
+
+    try:
+        results = run_trials(
+            todo,
+            make_env,
+            lambda t: get_task(t).instruction,
+            reward,
+            args.source,
+            model_id,
+            cfg,
+            args.out / "trials.jsonl",
+            progress,
+            pool_of,
+        )
+    finally:
+        pools.close()
     rows = table(results)
     write_tables(rows, args.out)
     print((args.out / "success.md").read_text())
