@@ -8,7 +8,8 @@
 #   3. `a2r eval` of each on $DATA/heldout, and the camera sweep (sweep.py score) of each, the
 #      committed paper-protocol model (models/adapt2reward-metaworld-paper) included.
 # Output: runs/<name>/ (model, eval), runs/sweep/<name>/ (auc.csv, auc.md, auc.png).
-# SKIP_HELDOUT=1 skips step 1 (collected elsewhere); TRAIN_ONLY=1 stops after step 2.
+# SKIP_HELDOUT=1 skips step 1 (collected elsewhere); TRAIN_ONLY=1 stops after step 2;
+# SKIP_COMMITTED=1 measures only the trained models.
 # MODELS="name …" trains and measures only those models (default: all); the committed models
 # (paper protocol, and the default) are measured too.
 set -euo pipefail
@@ -44,8 +45,12 @@ fi
 
 w=${SIZE%x*}; h=${SIZE#*x}
 targs=(); for t in "${INSTR[@]}"; do targs+=(--task "$t"); done
-models=("paper=models/adapt2reward-metaworld-paper")
-models+=("default=models/adapt2reward-metaworld")
+models=()
+# SKIP_COMMITTED=1 leaves the committed models out of the measurements (measured before).
+if [ -z "${SKIP_COMMITTED:-}" ]; then
+  models+=("paper=models/adapt2reward-metaworld-paper")
+  models+=("default=models/adapt2reward-metaworld")
+fi
 # train NAME RULE AUG EPOCHS [GRID] [VARIANTS] [DATA_DIR]: a model on the randomised scenes
 # ($DATA/randomized, or DATA_DIR), AUG cached
 # augmented copies, EPOCHS x STEPS steps; GRID (e.g. 4x3) adds region tokens
@@ -58,6 +63,8 @@ train() {
   case " ${MODELS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
   local vargs=(); for v in $variants; do vargs+=(--variant "$v"); done
   local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}" cache="$RUNS/cache-rand${grid:+-regions}"
+  # Region tokens are pooled per grid: another grid than 4x3 has its own cache.
+  if [ -n "$grid" ] && [ "$grid" != 4x3 ]; then cache+="$grid"; fi
   [ -f "$base/model.json" ] || "$A2R" init-model --out "$base" --image-width "$w" --image-height "$h" \
     --sampling "$rule" ${grid:+--region-grid "$grid"} --model-id "dinov2-s-minilm-$SIZE-untrained"
   local run="$RUNS/$name"
@@ -74,6 +81,8 @@ train() {
 train rand-a2r-112x84-aug2-segment-middle segment-middle 2 8
 train rand-a2r-112x84-aug0-regions segment-middle 0 4 4x3
 train mix-a2r-112x84-aug2-regions segment-middle 2 8 4x3 "randomized train"
+# The same with one region per patch (8x6 at 112x84): the faucet's handle covers few patches.
+train mix-a2r-112x84-aug2-regions8x6 segment-middle 2 8 8x6 "randomized train"
 # Twice the randomised scenes: $DATA/randomized and a second seed's 1,600 episodes
 # (`DATA=data/metaworld-extra SEED=1 scripts/experiments/collect_randomized.sh`), merged.
 EXTRA=${EXTRA:-data/metaworld-extra}
@@ -88,7 +97,12 @@ for m in "${models[@]}"; do
   name=${m%%=*}; dir=${m#*=}
   out="$RUNS/eval9-$name"
   if [ ! -f "$out/report.json" ]; then
-    cache="$RUNS/cache-heldout"; grep -q region_grid "$dir/model.json" && cache="$RUNS/cache-heldout-regions"
+    # Region tokens are pooled per grid: 4x3 in cache-heldout-regions, another grid in its own.
+    grid=$("$PY" -c 'import json, sys
+g = json.load(open(sys.argv[1]))["config"]["temporal"].get("region_grid")
+print("%dx%d" % (g["columns"], g["rows"]) if g else "")' "$dir/model.json")
+    cache="$RUNS/cache-heldout${grid:+-regions}"
+    if [ -n "$grid" ] && [ "$grid" != 4x3 ]; then cache+="$grid"; fi
     "$A2R" eval --model-dir "$dir" --data "$DATA/heldout" --out "$out" \
       --cache-dir "$cache" > "$out.log" 2>&1
     echo "evaluated $name"
