@@ -7,8 +7,6 @@
 //! head sizes that are not a multiple of [`LB`] take a plain loop.
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
-#[cfg(target_arch = "x86_64")]
-use super::kernels::store_bf16_avx512;
 use super::kernels::{isa, max16, sum16_of, Elem, Isa};
 use super::parallel::for_each_chunk_mut;
 
@@ -21,16 +19,23 @@ struct FusedAttention {
     heads: usize,
 }
 
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+/// ln 2 in two parts (the high part exact in few bits), for the range reduction.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// Below this the result (< 2e-35) is flushed to 0: no subnormal products downstream.
+const EXP_FLUSH_BELOW: f32 = -80.0;
+/// Inputs are clamped here first, so that 2^n stays a normal number.
+const EXP_CLAMP: f32 = -87.0;
+/// 127 + 2^23: added to the integer n, it leaves n + 127 in the low mantissa bits.
+const POW2_BIAS: f32 = 127.0 + 8_388_608.0;
+
 /// e^x for x ≤ 0 (scores minus their maximum), to about 2 ulp: 2^n · p(r) with a degree-6
 /// polynomial on |r| ≤ ln2/2; plain arithmetic, so the loops around it vectorise.
 #[inline(always)]
 fn exp_nonpositive(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    // Below -80 the result (< 2e-35) is flushed to 0: no subnormal products downstream.
-    let tiny = x < -80.0;
-    let x = x.max(-87.0);
+    let tiny = x < EXP_FLUSH_BELOW;
+    let x = x.max(EXP_CLAMP);
     let n = (x * LOG2E + 0.5).floor();
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0
@@ -40,7 +45,7 @@ fn exp_nonpositive(x: f32) -> f32 {
     // 2^n without a float → int conversion (Rust's saturating `as i32` kept the loop scalar):
     // n + 127 + 2^23 (exact: n is an integer in [-126, 0]) holds n + 127 in its low mantissa
     // bits, which the shift moves into the exponent field.
-    let y = p * f32::from_bits((n + (127.0 + 8_388_608.0)).to_bits() << 23);
+    let y = p * f32::from_bits((n + POW2_BIAS).to_bits() << 23);
     if tiny {
         0.0
     } else {
@@ -69,6 +74,27 @@ fn padded(l: usize, d: usize) -> (usize, usize, usize) {
     let lq = l.div_ceil(QB) * QB;
     let lk = l.div_ceil(LB) * LB;
     (lq, lk, lq * d + d * lk + l * d + lq * lk)
+}
+
+/// `$avx512` (a call of an AVX-512 function) where `$a512` is set, `$plain` otherwise (and
+/// always off x86-64).
+macro_rules! avx512_or {
+    ($a512:expr, $avx512:expr, $plain:expr) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if $a512 {
+                // SAFETY: A512 is set only by `frame_avx512`, which runs where AVX-512F was
+                // detected.
+                unsafe { $avx512 }
+            } else {
+                $plain
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $plain
+        }
+    }};
 }
 
 /// One frame × head: `src` the frame's [L, 3, H, d] block, `dst` its [L, H, d] block.
@@ -110,44 +136,24 @@ fn head_body<T: Elem, const F: bool, const A512: bool>(
         offset: heads * d + h * d,
         d,
     };
-    #[cfg(target_arch = "x86_64")]
-    if A512 {
-        // SAFETY: as for the scores below.
-        unsafe { transpose_keys_avx512(src, kt, keys) };
-    } else {
-        transpose_keys(src, kt, keys);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    transpose_keys(src, kt, keys);
-    // Scores.
-    #[cfg(target_arch = "x86_64")]
-    if A512 {
-        // SAFETY: A512 is set only by `frame_avx512`, which runs where AVX-512F was detected.
-        unsafe { scores_avx512(q, kt, p, lq, lk, d) };
-    } else {
-        scores_plain::<F>(q, kt, p, lq, lk, d);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    scores_plain::<F>(q, kt, p, lq, lk, d);
+    avx512_or!(
+        A512,
+        transpose_keys_avx512(src, kt, keys),
+        transpose_keys(src, kt, keys)
+    );
+    avx512_or!(
+        A512,
+        scores_avx512(q, kt, p, lq, lk, d),
+        scores_plain::<F>(q, kt, p, lq, lk, d)
+    );
     // Softmax over the L real keys of each real row (padding columns get probability 0; the
     // padding rows' context is never stored).
-    #[cfg(target_arch = "x86_64")]
-    if A512 {
-        // SAFETY: as for the scores.
-        unsafe { softmax_rows_avx512(p, l, lk) };
-    } else {
-        softmax_rows(p, l, lk);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    softmax_rows(p, l, lk);
-    // Context.
-    #[cfg(target_arch = "x86_64")]
-    if A512 {
-        // SAFETY: as for the scores.
-        unsafe { context_avx512(p, v, dst, at) };
-        return;
-    }
-    context_plain::<T, F>(p, v, dst, at);
+    avx512_or!(A512, softmax_rows_avx512(p, l, lk), softmax_rows(p, l, lk));
+    avx512_or!(
+        A512,
+        context_avx512(p, v, dst, at),
+        context_plain::<T, F>(p, v, dst, at)
+    );
 }
 
 /// One head of a frame: L tokens (Lq, Lk padded), head `h` of `heads` of size d.
@@ -207,22 +213,22 @@ fn real_lanes(l: usize, v: usize) -> u16 {
 #[target_feature(enable = "avx512f")]
 unsafe fn exp_nonpositive_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
-    let tiny = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(-80.0));
-    let x = _mm512_max_ps(x, _mm512_set1_ps(-87.0));
+    let tiny = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(EXP_FLUSH_BELOW));
+    let x = _mm512_max_ps(x, _mm512_set1_ps(EXP_CLAMP));
     let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC }>(_mm512_fmadd_ps(
         x,
-        _mm512_set1_ps(std::f32::consts::LOG2_E),
+        _mm512_set1_ps(LOG2E),
         _mm512_set1_ps(0.5),
     ));
-    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
-    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
     let mut p = _mm512_set1_ps(1.0 / 720.0);
     for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
     let pow2 = _mm512_slli_epi32::<23>(_mm512_castps_si512(_mm512_add_ps(
         n,
-        _mm512_set1_ps(127.0 + 8_388_608.0),
+        _mm512_set1_ps(POW2_BIAS),
     )));
     _mm512_maskz_mul_ps(!tiny, p, _mm512_castsi512_ps(pow2))
 }
@@ -306,8 +312,7 @@ unsafe fn transpose_keys_avx512(src: &[f32], kt: &mut [f32], at: Keys) {
     let lanes: [i32; 16] = std::array::from_fn(|i| (i * row) as i32);
     let index = _mm512_loadu_si512(lanes.as_ptr() as *const _);
     for j0 in (0..l).step_by(16) {
-        let n = (l - j0).min(16);
-        let mask: __mmask16 = if n == 16 { u16::MAX } else { (1u16 << n) - 1 };
+        let mask = real_lanes(l, j0 / 16);
         let keys = src.as_ptr().add(j0 * row + offset);
         for c in 0..d {
             let x =
@@ -443,15 +448,8 @@ unsafe fn context_avx512<T: Elem>(p: &[f32], v: &[f32], dst: &mut [T], at: Head)
                 let i = i0 + r;
                 if i < l {
                     let o = dst[i * heads * d + h * d + c0..][..LB].as_mut_ptr();
-                    if T::BF16 {
-                        let o = o as *mut half::bf16;
-                        store_bf16_avx512(o, a[2 * r]);
-                        store_bf16_avx512(o.add(16), a[2 * r + 1]);
-                    } else {
-                        let o = o as *mut f32;
-                        _mm512_storeu_ps(o, a[2 * r]);
-                        _mm512_storeu_ps(o.add(16), a[2 * r + 1]);
-                    }
+                    T::store16_avx512(o, a[2 * r]);
+                    T::store16_avx512(o.add(16), a[2 * r + 1]);
                 }
             }
         }

@@ -8,24 +8,39 @@ use super::parallel::for_each_chunk_mut;
 
 /// A matmul input element: f32, or bf16 rounded to nearest even.
 pub trait Elem: Copy + Default + Send + Sync + 'static {
-    /// bf16 (16 bits, stored as [`to_bf16`] rounds); f32 otherwise.
-    const BF16: bool;
     fn from_f32(x: f32) -> Self;
+
+    /// 16 lanes stored at `dst` in this type, rounded as `from_f32` rounds (unaligned).
+    ///
+    /// # Safety
+    /// AVX-512F must be available and `dst` valid for 16 writes.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn store16_avx512(dst: *mut Self, v: std::arch::x86_64::__m512);
 }
 
 impl Elem for f32 {
-    const BF16: bool = false;
     #[inline(always)]
     fn from_f32(x: f32) -> Self {
         x
     }
+
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn store16_avx512(dst: *mut Self, v: std::arch::x86_64::__m512) {
+        std::arch::x86_64::_mm512_storeu_ps(dst, v)
+    }
 }
 
 impl Elem for bf16 {
-    const BF16: bool = true;
     #[inline(always)]
     fn from_f32(x: f32) -> Self {
         to_bf16(x)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn store16_avx512(dst: *mut Self, v: std::arch::x86_64::__m512) {
+        store_bf16_avx512(dst, v)
     }
 }
 
@@ -44,7 +59,7 @@ pub fn to_bf16(x: f32) -> bf16 {
 /// AVX-512F must be available and `dst` valid for 16 writes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn store_bf16_avx512(dst: *mut half::bf16, v: std::arch::x86_64::__m512) {
+unsafe fn store_bf16_avx512(dst: *mut bf16, v: std::arch::x86_64::__m512) {
     use std::arch::x86_64::*;
     let b = _mm512_castps_si512(v);
     let high = _mm512_srli_epi32::<16>(b);
@@ -212,7 +227,9 @@ mod tests {
         for chunk in xs.chunks(16) {
             let mut out = [half::bf16::ZERO; 16];
             // SAFETY: AVX-512F was detected above; `out` holds 16 values.
-            unsafe { store_bf16_avx512(out.as_mut_ptr(), _mm512_loadu_ps(chunk.as_ptr())) };
+            unsafe {
+                half::bf16::store16_avx512(out.as_mut_ptr(), _mm512_loadu_ps(chunk.as_ptr()))
+            };
             for (&x, o) in chunk.iter().zip(&out) {
                 assert_eq!(
                     o.to_bits(),

@@ -60,7 +60,8 @@ impl Run {
         let train_blocks = cfg.train_frame_blocks.min(n_layers);
         let (frame_encoder, frame_vars) = if train_blocks == 0 {
             // Frozen whole: its tokens (cached once) come from the f32 inference layers
-            // (oneDNN where it is loaded), 2-3x the training graph's speed.
+            // (oneDNN where it is loaded) rather than the training graph; `a2r bench
+            // --precision reference,f32` compares the two (README § Measured).
             let mut f = backbones.load_frame_encoder(&mcfg, &device)?;
             f.prepare_inference(adapt2reward::config::Precision::F32)?;
             tracing::info!(
