@@ -72,6 +72,10 @@ pub struct TrainArgs {
     /// Continue from the latest checkpoint in the run directory.
     #[arg(long)]
     resume: bool,
+    /// Start from the base model's trained adapter instead of a seeded one (fine-tuning a
+    /// trained model on more data; its failure-prompt tasks must be the run's).
+    #[arg(long)]
+    init_adapter_from_base: bool,
 }
 
 /// `a2r eval`.
@@ -183,6 +187,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     }
     if a.model_id.is_some() {
         cfg.model_id = a.model_id;
+    }
+    if a.init_adapter_from_base {
+        cfg.init_adapter_from_base = true;
     }
     anyhow::ensure!(
         !cfg.robot_data.as_os_str().is_empty(),

@@ -91,6 +91,14 @@ if [ -d "$EXTRA/randomized" ]; then
     "$EXTRA/randomized" | tail -n 1
   train mix2x-a2r-112x84-aug2-regions segment-middle 2 8 4x3 "randomized train" "$DATA/randomized-2x"
 fi
+# The same as the 8x6 model with the planner's candidates added (collect_planner.sh: uniform
+# random actions, what a visual-MPC plan proposes, 600 episodes), merged.
+PLANNER=${PLANNER:-$DATA/planner}
+if [ -d "$PLANNER" ]; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-planner" "$DATA/randomized" \
+    "$PLANNER" | tail -n 1
+  train mixp-a2r-112x84-aug2-regions8x6 segment-middle 2 8 8x6 "randomized train" "$DATA/randomized-planner"
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

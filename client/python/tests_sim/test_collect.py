@@ -15,7 +15,9 @@ sys.path.insert(0, str(_CLIENT_TESTS))
 from helpers import find_binary  # noqa: E402
 
 
-def _collect(out: Path, successes: int, failures: int) -> subprocess.CompletedProcess[str]:
+def _collect(
+    out: Path, successes: int, failures: int, *extra: str
+) -> subprocess.CompletedProcess[str]:
     cmd = [
         sys.executable,
         "-m",
@@ -32,6 +34,7 @@ def _collect(out: Path, successes: int, failures: int) -> subprocess.CompletedPr
         "2",
         "--out",
         str(out),
+        *extra,
     ]
     cwd = Path(__file__).resolve().parents[1]
     return subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
@@ -66,3 +69,24 @@ def test_collect_is_balanced_labelled_and_resumable(tmp_path: Path) -> None:
     }
     ds2 = EpisodeDataset.open(out)
     assert rust == {r.id: frames_sha256(ds2.load_frames(r)) for r in ds2.records}
+
+
+def test_planner_kind_replays_what_the_planner_proposes(tmp_path: Path) -> None:
+    """``--kinds planner`` episodes are an independent uniform action per frame, as the
+    visual-MPC planner proposes; labelled by the criterion like every other kind."""
+    out = tmp_path / "data"
+    _collect(out, 1, 2, "--kinds", "planner")
+    recs = list(EpisodeDataset.open(out).records)
+    assert sum(r.success for r in recs) == 1 and sum(not r.success for r in recs) == 2
+    assert {r.metadata["generator"] for r in recs} == {"planner"}
+    assert {r.source for r in recs} == {"random"}
+    assert all(r.metadata["criterion"] for r in recs)
+    # An unknown kind is refused with the known ones named.
+    cmd = [sys.executable, "-m", "adapt2reward_sim.metaworld.collect", "--task", "close_drawer"]
+    bad = subprocess.run(
+        [*cmd, "--out", str(tmp_path / "bad"), "--kinds", "flailing"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode != 0 and "unknown kinds ['flailing']" in bad.stderr

@@ -173,3 +173,38 @@ def test_pooled_rollouts_give_the_serial_plan() -> None:
     assert pooled.success == serial.success
     assert pooled.candidate_success_rate == serial.candidate_success_rate
     assert pooled.timing.simulation > 0 and pooled.timing.rendering > 0
+
+
+def test_ranking_scores_the_candidate_sets_the_planner_sees(tmp_path: Path) -> None:
+    """``metaworld.ranking`` rolls out each trial's first-round candidates as
+    ``metaworld.evaluate`` does: its set's top-1 outcome is the trial's success, its share of
+    successes the trial's candidate success rate, its best reward the trial's."""
+    model = init_tiny_model(tmp_path / "tiny", seed=3)
+    server = start_server(model, tmp_path / "server")
+    try:
+        common = ("--addr", server.address, "--tasks", "close_drawer", "--variants", "train")
+        common += ("--seeds", "0", "--trials", "2", "--candidates", "6")
+        _evaluate(tmp_path / "eval", "--source", "server", *common)
+        out = tmp_path / "ranking"
+        cmd = [sys.executable, "-m", "adapt2reward_sim.metaworld.ranking", *common]
+        cmd += ["--sheet", "1", "--out", str(out)]
+        cwd = Path(__file__).resolve().parents[1]
+        subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+        trials = [
+            json.loads(x) for x in (tmp_path / "eval" / "trials.jsonl").read_text().splitlines()
+        ]
+        sets = [json.loads(x) for x in (out / "sets.jsonl").read_text().splitlines()]
+        assert [s["trial"] for s in sets] == [0, 1]
+        for t, s in zip(sorted(trials, key=lambda t: t["trial"]), sets, strict=True):
+            assert len(s["rewards"]) == 6 and len(s["success"]) == 6
+            best = int(np.argmax(s["rewards"]))
+            assert s["success"][best] == t["success"]
+            assert float(np.mean(s["success"])) == pytest.approx(t["candidate_success_rate"])
+            assert max(s["rewards"]) == pytest.approx(t["best_reward"], abs=1e-6)
+        assert "| close_drawer | train | 2 |" in (out / "ranking.md").read_text()
+        assert (out / "sheet-close_drawer-train-s0-t0.png").stat().st_size > 0
+        # A rerun finds both sets done.
+        subprocess.run(cmd, cwd=cwd, check=True, capture_output=True, text=True, timeout=600)
+        assert len((out / "sets.jsonl").read_text().splitlines()) == 2
+    finally:
+        stop_server(server)

@@ -122,6 +122,10 @@ pub struct TrainConfig {
     pub cluster_iters: usize,
     pub seed: u64,
     pub model_id: Option<String>,
+    /// Start from the base model's trained adapter (temporal encoder, projections, prompts,
+    /// temperature) instead of a seeded one: fine-tuning a trained model on more data. The
+    /// base's failure-prompt tasks must be the run's.
+    pub init_adapter_from_base: bool,
 }
 
 impl Default for TrainConfig {
@@ -156,6 +160,7 @@ impl Default for TrainConfig {
             cluster_iters: 50,
             seed: 0,
             model_id: None,
+            init_adapter_from_base: false,
         }
     }
 }

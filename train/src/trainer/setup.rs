@@ -77,11 +77,13 @@ impl Run {
             (f, Some(vm))
         };
         let (text_encoder, tokenizer) = backbones.load_text(&mcfg, &device)?;
-        let adapter_vars = varmap_from(
-            adapt2reward::init::seeded_adapter(&mcfg, tasks.len(), cfg.seed)?
-                .into_iter()
-                .collect(),
-        )?;
+        let seeded = adapt2reward::init::seeded_adapter(&mcfg, tasks.len(), cfg.seed)?;
+        let initial = if cfg.init_adapter_from_base {
+            base_adapter(&cfg.base_model, &base, &tasks, seeded)?
+        } else {
+            seeded.into_iter().collect()
+        };
+        let adapter_vars = varmap_from(initial)?;
         let adapter = Adapter::load(
             &mcfg,
             tasks.len(),
@@ -189,4 +191,54 @@ impl Run {
             device,
         })
     }
+}
+
+/// The base model's trained adapter, checked key by key against a seeded one of the run's
+/// shapes (`expected`): same keys, same shapes, and the same failure-prompt tasks in the same
+/// order, so that fine-tuning starts from exactly what the base model serves.
+fn base_adapter(
+    dir: &Path,
+    base: &Manifest,
+    tasks: &[String],
+    expected: BTreeMap<String, Tensor>,
+) -> Result<HashMap<String, Tensor>> {
+    let path = dir.join(&base.files.adapter.file);
+    if !base.adapter_trained {
+        return Err(Error::Manifest {
+            path: dir.join(adapt2reward::manifest::MANIFEST),
+            message: "init_adapter_from_base: the base model's adapter is untrained".into(),
+        });
+    }
+    let base_tasks: Vec<String> = base
+        .failure_prompt_tasks
+        .iter()
+        .map(|t| normalize(t))
+        .collect();
+    if base_tasks != tasks {
+        return Err(Error::InvalidInput(format!(
+            "init_adapter_from_base: the base model has failure prompts for {base_tasks:?}, \
+             the run's data for {tasks:?}"
+        )));
+    }
+    let mut loaded = load_tensors(&path)?;
+    let mut out = HashMap::new();
+    for (key, want) in expected {
+        let t = loaded.remove(&key).ok_or_else(|| Error::MissingKey {
+            path: path.clone(),
+            key: key.clone(),
+        })?;
+        if t.dims() != want.dims() {
+            return Err(Error::ShapeMismatch {
+                path: path.clone(),
+                key,
+                expected: want.dims().to_vec(),
+                found: t.dims().to_vec(),
+            });
+        }
+        out.insert(key, t.to_dtype(DType::F32)?);
+    }
+    if let Some(key) = loaded.into_keys().next() {
+        return Err(Error::UnexpectedKey { path, key });
+    }
+    Ok(out)
 }

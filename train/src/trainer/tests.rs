@@ -100,3 +100,62 @@ fn gradients_reach_what_trains_and_never_the_frozen_parts() {
     assert!(!emb.is_variable());
     assert!(!has(emb));
 }
+
+/// The adapter's tensors by name, as plain values.
+fn adapter_values(run: &Run) -> BTreeMap<String, Vec<f32>> {
+    let data = run.adapter_vars.data().lock().expect("lock");
+    data.iter()
+        .map(|(k, v)| {
+            let t = v.as_tensor().flatten_all().and_then(|t| t.to_vec1::<f32>());
+            (k.clone(), t.expect("values"))
+        })
+        .collect()
+}
+
+/// `init_adapter_from_base` starts from every tensor of the base model's trained adapter
+/// (a seeded start has none of them), and refuses an untrained base.
+#[test]
+fn fine_tuning_starts_from_the_trained_adapter() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let first = tiny_run(tmp.path(), |c| {
+        c.epochs = 1;
+        c.steps_per_epoch = Some(2);
+    });
+    let cfg = first.cfg.clone();
+    drop(first);
+    train(cfg.clone(), false, None, |_, _| {}).expect("train");
+    let trained = cfg.out.join("model");
+    let saved = load_tensors(&trained.join("adapter.safetensors")).expect("adapter");
+    let dir2 = tmp.path().join("second");
+    let tuned = tiny_run(&dir2, |c| {
+        c.base_model = trained.clone();
+        c.init_adapter_from_base = true;
+    });
+    let seeded = tiny_run(&tmp.path().join("third"), |c| {
+        c.base_model = trained.clone()
+    });
+    let (tuned, seeded) = (adapter_values(&tuned), adapter_values(&seeded));
+    assert_eq!(tuned.len(), saved.len());
+    let mut differs = 0;
+    for (k, t) in &saved {
+        let want: Vec<f32> = t.flatten_all().and_then(|t| t.to_vec1()).expect("values");
+        assert_eq!(tuned[k], want, "{k} is not the trained adapter's");
+        differs += usize::from(seeded[k] != want);
+    }
+    assert!(
+        differs * 2 > saved.len(),
+        "a seeded start matched the trained adapter in most keys"
+    );
+
+    // An untrained base (init-model's) has nothing to fine-tune from.
+    let base = tmp.path().join("untrained");
+    init_model(&base, BackboneSource::Tiny, &[], 1, None).expect("tiny");
+    let mut c = cfg.clone();
+    c.base_model = base;
+    c.init_adapter_from_base = true;
+    let err = Run::new(c)
+        .err()
+        .expect("an untrained base is refused")
+        .to_string();
+    assert!(err.contains("untrained"), "{err}");
+}

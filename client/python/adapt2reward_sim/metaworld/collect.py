@@ -37,6 +37,10 @@ from .tasks import CupPushExpert, TaskSpec, get_task
 from .variants import VARIANTS, SceneVariant
 
 KINDS = ("scripted", "random", "noisy_expert", "truncated_expert", "undo_expert")
+PLANNER = "planner"
+"""What a visual-MPC plan proposes (``vmpc.proposals``, ``uniform``): an independent uniform
+action in [-1, 1] per frame. Not among the default kinds; asked for with ``--kinds planner``, so
+that the reward also learns to rank the candidates a planner will ask it about."""
 CUP_PUSH_KINDS = (*KINDS, "wrong_direction", "short_push", "high_push")
 """Cup-pushing tasks add hard near-successes: the cup pushed another way (90° to 180° off),
 not far enough, or pushed high so that it may tip. Labels stay the criterion's."""
@@ -49,11 +53,14 @@ SOURCE = {
     "wrong_direction": "near_success",
     "short_push": "near_success",
     "high_push": "near_success",
+    PLANNER: "random",
 }
 
 
 def kinds_for(task: TaskSpec) -> tuple[str, ...]:
-    """The attempt kinds of ``task``, cycled by attempt index."""
+    """The attempt kinds of ``task``, cycled by attempt index (``--kinds`` overrides them)."""
+    if _KINDS[0]:
+        return _KINDS[0]
     return CUP_PUSH_KINDS if isinstance(task.expert, CupPushExpert) else KINDS
 
 
@@ -88,6 +95,8 @@ RANDOMIZED = "randomized"
 
 
 _ENV_TASK: list[Any] = [None]
+_KINDS: list[tuple[str, ...]] = [()]
+"""The worker's attempt kinds when ``--kinds`` names them (empty: the task's own)."""
 """The worker's task as named (randomised scenes re-orient it per attempt)."""
 
 
@@ -99,8 +108,15 @@ class FixedScene:
     lighting: Lighting | None = None
 
 
-def _init(task: str, variant: str, scene_seed: int, scene: FixedScene | None = None) -> None:
+def _init(
+    task: str,
+    variant: str,
+    scene_seed: int,
+    scene: FixedScene | None = None,
+    kinds: tuple[str, ...] = (),
+) -> None:
     global _ENV, _SCENE
+    _KINDS[0] = kinds
     base = variant if variant in VARIANTS else "train"
     _ENV = MetaWorldTaskEnv(task, base, scene_seed=scene_seed)
     _SCENE = scene
@@ -131,6 +147,14 @@ def _expert_actions(
         out.append(a)
         env.step(a)
     return out
+
+
+def parse_kinds(text: str) -> tuple[str, ...]:
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+    unknown = [k for k in kinds if k not in SOURCE]
+    if unknown or not kinds:
+        raise argparse.ArgumentTypeError(f"unknown kinds {unknown}; known: {sorted(SOURCE)}")
+    return kinds
 
 
 def parse_offsets(text: str) -> list[int]:
@@ -190,6 +214,9 @@ def attempt(index: int, base_seed: int, render: tuple[int, ...] | None = None) -
         ep = env.run_expert(seed, render=ids, noise=0.03)
     elif kind == "noisy_expert":
         ep = env.run_expert(seed, render=ids, noise=float(rng.uniform(0.3, 0.8)))
+    elif kind == PLANNER:
+        env.reset(seed)
+        ep = env.run(rng.uniform(-1.0, 1.0, (n, 4)).astype(np.float32), render=ids)
     elif kind == "random":
         env.reset(seed)
         # Smoothed random exploration: a random walk in action space.
@@ -305,6 +332,13 @@ def main(argv: list[str] | None = None) -> int:
         help="a random scene per attempt (appearance.random_scene: camera outside the held-out "
         "band, colours, lighting, object shift); cup directions follow the camera",
     )
+    ap.add_argument(
+        "--kinds",
+        type=parse_kinds,
+        default=(),
+        help=f"attempt kinds to cycle through, comma-separated (default: the task's own); "
+        f"{PLANNER!r} is what a visual-MPC plan proposes",
+    )
     args = ap.parse_args(argv)
     scene = FixedScene(None) if args.randomize else None
     if args.randomize and args.variant == "train":
@@ -329,7 +363,9 @@ def run(args: argparse.Namespace, scene: FixedScene | None) -> int:
     )
     ctx = mp.get_context("spawn")
     with ctx.Pool(
-        args.workers, initializer=_init, initargs=(spec.key, args.variant, args.scene_seed, scene)
+        args.workers,
+        initializer=_init,
+        initargs=(spec.key, args.variant, args.scene_seed, scene, getattr(args, "kinds", ())),
     ) as pool:
         if args.segment_frames:
             ids = tuple(stored_frames_at(60, args.segments, args.segment_frames))
