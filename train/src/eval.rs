@@ -123,6 +123,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             pre.width as usize,
             pre.height as usize,
             Some((rule, t)),
+            model.config.temporal.region_grid,
         )
     });
     // Video features, in chunks.

@@ -11,20 +11,27 @@ use adapt2reward::weights::{load_tensors, save_tensors};
 /// The one naming scheme of cache directories, shared by the trainer and the evaluator:
 /// `frame-tokens-<frame encoder sha256, 12 hex>-<W>x<H>`, then `-<rule tag><T>` when the cache
 /// holds only the T frames a sampling rule picks (e.g. `-mid4`), nothing when it holds every
-/// frame of each video.
+/// frame of each video; then `-r<C>x<R>` when the tokens are pooled into a region grid
+/// (`temporal.region_grid`): grids with as many regions (4x3, 3x4, 6x2) hold different tokens
+/// of the same shape, which the loader's shape check cannot tell apart.
 pub fn dir(
     root: &Path,
     frame_encoder_sha256: &str,
     width: usize,
     height: usize,
     sampled: Option<(adapt2reward::sampling::SamplingRule, usize)>,
+    regions: Option<adapt2reward::config::RegionGrid>,
 ) -> PathBuf {
     let sha = &frame_encoder_sha256[..frame_encoder_sha256.len().min(12)];
     let frames = match sampled {
         Some((rule, t)) => format!("-{}{t}", rule.tag()),
         None => String::new(),
     };
-    root.join(format!("frame-tokens-{sha}-{width}x{height}{frames}"))
+    let grid = match regions {
+        Some(g) => format!("-r{}x{}", g.columns, g.rows),
+        None => String::new(),
+    };
+    root.join(format!("frame-tokens-{sha}-{width}x{height}{frames}{grid}"))
 }
 
 /// The cache key of a robot episode (the trainer's and the evaluator's, so that evaluating a
@@ -55,4 +62,45 @@ pub fn store(path: &Path, tokens: &Tensor) -> Result<()> {
         &HashMap::from([("tokens".to_string(), tokens.clone())]),
         path,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use adapt2reward::config::RegionGrid;
+    use adapt2reward::sampling::SamplingRule;
+
+    /// Region grids with the same number of regions get their own directories; no grid keeps
+    /// the name of caches written before grids were named.
+    #[test]
+    fn region_grids_of_equal_size_do_not_share_a_cache() {
+        let g = |columns, rows| Some(RegionGrid { columns, rows });
+        let d = |r| {
+            dir(
+                Path::new("c"),
+                "0123456789abcdef",
+                112,
+                84,
+                Some((SamplingRule::SegmentMiddle, 4)),
+                r,
+            )
+        };
+        let names: Vec<PathBuf> = [g(4, 3), g(3, 4), g(6, 2), None]
+            .into_iter()
+            .map(d)
+            .collect();
+        for (i, a) in names.iter().enumerate() {
+            for b in &names[i + 1..] {
+                assert_ne!(a, b);
+            }
+        }
+        assert_eq!(
+            names[3],
+            Path::new("c/frame-tokens-0123456789ab-112x84-mid4")
+        );
+        assert_eq!(
+            names[0],
+            Path::new("c/frame-tokens-0123456789ab-112x84-mid4-r4x3")
+        );
+    }
 }

@@ -168,6 +168,7 @@ impl Run {
                 mcfg.image_width,
                 mcfg.image_height,
                 (!cfg.temporal_jitter).then_some((mcfg.sampling, mcfg.frames)),
+                mcfg.temporal.region_grid,
             )
         });
         let input = InputBuilder::new(&mcfg);
