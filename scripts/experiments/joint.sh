@@ -62,13 +62,12 @@ if has eval; then
     name=${m%%=*}; dir=${m#*=}
     [ -f "$dir/model.json" ] || { echo "skipped $name: no $dir/model.json yet"; continue; }
     out=$RUNS/joint-eval/$name; mkdir -p "$out"
-    # Frame tokens are cached per dataset; region-token models keep more positions per frame.
-    r=""; grep -q region_grid "$dir/model.json" && r=-regions
+    # Frame tokens are cached per dataset (the cache's directories name each model's pooling).
     [ -f "$out/metaworld/report.json" ] || "$A2R" eval --model-dir "$dir" \
       --data data/metaworld/heldout --out "$out/metaworld" \
-      --cache-dir "$RUNS/cache-heldout$r" > "$out/metaworld.log" 2>&1
+      --cache-dir "$RUNS/cache-heldout" > "$out/metaworld.log" 2>&1
     [ -f "$out/c2r/report.json" ] || "$A2R" eval --model-dir "$dir" --data data/c2r/heldout \
-      --out "$out/c2r" --cache-dir "$RUNS/cache-c2r-heldout$r" > "$out/c2r.log" 2>&1
+      --out "$out/c2r" --cache-dir "$RUNS/cache-c2r-heldout" > "$out/c2r.log" 2>&1
     [ -f "$out/sweep/run.json" ] || sweep_score "$dir" data/sweep "$out/sweep" "$name" \
       "$out/sweep" || exit 1
     echo "evaluated $name"

@@ -56,15 +56,14 @@ fi
 # augmented copies, EPOCHS x STEPS steps; GRID (e.g. 4x3) adds region tokens
 # (temporal.region_grid); VARIANTS (default "randomized") are the variants of $DATA/randomized
 # it trains on ("randomized train" adds the training-camera episodes of TRAIN_CAMERA=M).
-# Region models keep their frame tokens in their own caches (more positions per frame).
+# All models share one frame-token cache root: the cache's directory names the image size,
+# sampling rule and region grid (train/src/token_cache.rs), so their tokens never mix.
 train() {
   local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-} variants=${6:-randomized}
   local data=${7:-$DATA/randomized}
   case " ${MODELS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
   local vargs=(); for v in $variants; do vargs+=(--variant "$v"); done
-  local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}" cache="$RUNS/cache-rand${grid:+-regions}"
-  # Region tokens are pooled per grid: another grid than 4x3 has its own cache.
-  if [ -n "$grid" ] && [ "$grid" != 4x3 ]; then cache+="$grid"; fi
+  local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}" cache="$RUNS/cache-rand"
   [ -f "$base/model.json" ] || "$A2R" init-model --out "$base" --image-width "$w" --image-height "$h" \
     --sampling "$rule" ${grid:+--region-grid "$grid"} --model-id "dinov2-s-minilm-$SIZE-untrained"
   local run="$RUNS/$name"
@@ -105,14 +104,8 @@ for m in "${models[@]}"; do
   name=${m%%=*}; dir=${m#*=}
   out="$RUNS/eval9-$name"
   if [ ! -f "$out/report.json" ]; then
-    # Region tokens are pooled per grid: 4x3 in cache-heldout-regions, another grid in its own.
-    grid=$("$PY" -c 'import json, sys
-g = json.load(open(sys.argv[1]))["config"]["temporal"].get("region_grid")
-print("%dx%d" % (g["columns"], g["rows"]) if g else "")' "$dir/model.json")
-    cache="$RUNS/cache-heldout${grid:+-regions}"
-    if [ -n "$grid" ] && [ "$grid" != 4x3 ]; then cache+="$grid"; fi
     "$A2R" eval --model-dir "$dir" --data "$DATA/heldout" --out "$out" \
-      --cache-dir "$cache" > "$out.log" 2>&1
+      --cache-dir "$RUNS/cache-heldout" > "$out.log" 2>&1
     echo "evaluated $name"
   fi
   if [ ! -f "$RUNS/sweep/$name/run.json" ] || [ -n "${RESCORE:-}" ]; then

@@ -84,7 +84,7 @@ def run_trials(
     pending = [t for t in todo if t.key not in done]
     for i, t in enumerate(pending):
         env = make_env(t.task, t.variant, t.seed, t.trial)
-        trial_cfg = replace(cfg, seed=cfg.seed * 1_000_003 + hash_trial(t))
+        trial_cfg = trial_config(cfg, t)
         pool = pool_of(t) if pool_of is not None else None
         res = plan_and_execute(env, instruction_of(t.task), reward, trial_cfg, pool)
         r = TrialResult(
@@ -103,6 +103,11 @@ def run_trials(
         if progress is not None:
             progress(i + 1, len(pending), r)
     return load_results(results_path)
+
+
+def trial_config(cfg: PlanConfig, t: Trial) -> PlanConfig:
+    """The plan configuration of trial `t`: `cfg` with the trial's own seed."""
+    return replace(cfg, seed=cfg.seed * 1_000_003 + hash_trial(t))
 
 
 def hash_trial(t: Trial) -> int:

@@ -1,6 +1,7 @@
 //! Building a run: the base model and its trainable parts, the datasets and the split, the
 //! text features, the optimiser and its parameter groups.
 use super::*;
+use adapt2reward::weights::CheckedWeights;
 
 impl Run {
     pub(super) fn new(cfg: TrainConfig) -> Result<Self> {
@@ -79,7 +80,14 @@ impl Run {
         let (text_encoder, tokenizer) = backbones.load_text(&mcfg, &device)?;
         let seeded = adapt2reward::init::seeded_adapter(&mcfg, tasks.len(), cfg.seed)?;
         let initial = if cfg.init_adapter_from_base {
-            base_adapter(&cfg.base_model, &base, &tasks, seeded)?
+            base_adapter(
+                &cfg.base_model,
+                &cfg.backbones,
+                &base,
+                &tasks,
+                &seeded,
+                &device,
+            )?
         } else {
             seeded.into_iter().collect()
         };
@@ -194,16 +202,19 @@ impl Run {
     }
 }
 
-/// The base model's trained adapter, checked key by key against a seeded one of the run's
-/// shapes (`expected`): same keys, same shapes, and the same failure-prompt tasks in the same
-/// order, so that fine-tuning starts from exactly what the base model serves.
+/// The base model's trained adapter, found and hash-checked as a served model's is, and loaded
+/// through the same checked reader against a seeded adapter of the run's shapes (`expected`):
+/// a missing, extra or misshapen key is an error naming the file and the key. Its failure-prompt
+/// tasks must be the run's, in the same order, so that fine-tuning starts from exactly what the
+/// base model serves.
 fn base_adapter(
     dir: &Path,
+    search: &[PathBuf],
     base: &Manifest,
     tasks: &[String],
-    expected: BTreeMap<String, Tensor>,
+    expected: &BTreeMap<String, Tensor>,
+    device: &Device,
 ) -> Result<HashMap<String, Tensor>> {
-    let path = dir.join(&base.files.adapter.file);
     if !base.adapter_trained {
         return Err(Error::Manifest {
             path: dir.join(adapt2reward::manifest::MANIFEST),
@@ -221,25 +232,11 @@ fn base_adapter(
              the run's data for {tasks:?}"
         )));
     }
-    let mut loaded = load_tensors(&path)?;
-    let mut out = HashMap::new();
-    for (key, want) in expected {
-        let t = loaded.remove(&key).ok_or_else(|| Error::MissingKey {
-            path: path.clone(),
-            key: key.clone(),
-        })?;
-        if t.dims() != want.dims() {
-            return Err(Error::ShapeMismatch {
-                path: path.clone(),
-                key,
-                expected: want.dims().to_vec(),
-                found: t.dims().to_vec(),
-            });
-        }
-        out.insert(key, t.to_dtype(DType::F32)?);
-    }
-    if let Some(key) = loaded.into_keys().next() {
-        return Err(Error::UnexpectedKey { path, key });
-    }
-    Ok(out)
+    let path = adapt2reward::manifest::checked_path(dir, search, &base.files.adapter)?;
+    CheckedWeights::open(&path)?.load(device, &[], |vb| {
+        expected
+            .iter()
+            .map(|(key, t)| Ok((key.clone(), vb.get(t.shape().clone(), key)?)))
+            .collect()
+    })
 }

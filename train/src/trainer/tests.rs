@@ -112,19 +112,26 @@ fn adapter_values(run: &Run) -> BTreeMap<String, Vec<f32>> {
         .collect()
 }
 
-/// `init_adapter_from_base` starts from every tensor of the base model's trained adapter
-/// (a seeded start has none of them), and refuses an untrained base.
-#[test]
-fn fine_tuning_starts_from_the_trained_adapter() {
-    let tmp = tempfile::tempdir().expect("tmp");
-    let first = tiny_run(tmp.path(), |c| {
+/// A tiny model trained for `steps` steps in `dir`: its run's configuration and its model
+/// directory.
+fn trained_tiny_model(dir: &std::path::Path, steps: usize) -> (TrainConfig, PathBuf) {
+    let first = tiny_run(dir, |c| {
         c.epochs = 1;
-        c.steps_per_epoch = Some(2);
+        c.steps_per_epoch = Some(steps);
     });
     let cfg = first.cfg.clone();
     drop(first);
     train(cfg.clone(), false, None, |_, _| {}).expect("train");
     let trained = cfg.out.join("model");
+    (cfg, trained)
+}
+
+/// `init_adapter_from_base` starts from every tensor of the base model's trained adapter
+/// (a seeded start has none of them), and refuses an untrained base.
+#[test]
+fn fine_tuning_starts_from_the_trained_adapter() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (cfg, trained) = trained_tiny_model(tmp.path(), 2);
     let saved = load_tensors(&trained.join("adapter.safetensors")).expect("adapter");
     let dir2 = tmp.path().join("second");
     let tuned = tiny_run(&dir2, |c| {
@@ -158,4 +165,38 @@ fn fine_tuning_starts_from_the_trained_adapter() {
         .expect("an untrained base is refused")
         .to_string();
     assert!(err.contains("untrained"), "{err}");
+}
+
+/// `init_adapter_from_base` refuses a base whose failure-prompt tasks are not the run's, and
+/// one whose adapter file no longer matches its manifest's hash (the file is named).
+#[test]
+fn fine_tuning_refuses_other_tasks_and_a_changed_adapter() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (cfg, trained) = trained_tiny_model(tmp.path(), 1);
+    let mut c = cfg.clone();
+    c.base_model = trained.clone();
+    c.init_adapter_from_base = true;
+
+    // Without failure prompts the run has no prompt tasks; the base has some.
+    let mut other = c.clone();
+    other.failure_prompts = false;
+    let err = Run::new(other)
+        .err()
+        .expect("other tasks are refused")
+        .to_string();
+    assert!(err.contains("failure prompts for"), "{err}");
+
+    let adapter = trained.join("adapter.safetensors");
+    let mut bytes = std::fs::read(&adapter).expect("read");
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&adapter, bytes).expect("write");
+    let err = Run::new(c)
+        .err()
+        .expect("a changed adapter is refused")
+        .to_string();
+    assert!(
+        err.contains("adapter.safetensors") && err.contains("sha256"),
+        "{err}"
+    );
 }

@@ -95,9 +95,9 @@ RANDOMIZED = "randomized"
 
 
 _ENV_TASK: list[Any] = [None]
+"""The worker's task as named (randomised scenes re-orient it per attempt)."""
 _KINDS: list[tuple[str, ...]] = [()]
 """The worker's attempt kinds when ``--kinds`` names them (empty: the task's own)."""
-"""The worker's task as named (randomised scenes re-orient it per attempt)."""
 
 
 @dataclass(frozen=True)
@@ -150,6 +150,7 @@ def _expert_actions(
 
 
 def parse_kinds(text: str) -> tuple[str, ...]:
+    """``--kinds`` ("planner" or "random,planner"): attempt kinds, each one of ``SOURCE``'s."""
     kinds = tuple(k.strip() for k in text.split(",") if k.strip())
     unknown = [k for k in kinds if k not in SOURCE]
     if unknown or not kinds:
@@ -365,7 +366,7 @@ def run(args: argparse.Namespace, scene: FixedScene | None) -> int:
     with ctx.Pool(
         args.workers,
         initializer=_init,
-        initargs=(spec.key, args.variant, args.scene_seed, scene, getattr(args, "kinds", ())),
+        initargs=(spec.key, args.variant, args.scene_seed, scene, args.kinds),
     ) as pool:
         if args.segment_frames:
             ids = tuple(stored_frames_at(60, args.segments, args.segment_frames))

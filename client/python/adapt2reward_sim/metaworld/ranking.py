@@ -9,8 +9,8 @@ outcome (``sets.jsonl``, resumable), and per task and variant (``ranking.csv``/`
 - ``top1``: the share of sets whose best-scored candidate succeeds (what the planner gets);
 - ``floor``: the share of successful candidates (what a random pick gets on average);
 - ``auc``: the mean over sets with both outcomes of the ROC-AUC within the set;
-- ``top_failure_kind``: what the best-scored failed candidates did, by their oracle score
-  (how close the object came: the same quantity as the task's criterion).
+
+each by the reward and by the success probability.
 
 With ``--sheet`` it also saves, for the first trials, a contact sheet of the best-scored
 candidates beside the set's successes (PNG), to see what the reward prefers.
@@ -31,7 +31,7 @@ import numpy as np
 from adapt2reward_client import RewardClient
 from adapt2reward_client.sampling import sample_indices
 
-from ..evaluate import Trial, hash_trial
+from ..evaluate import Trial, trial_config
 from ..vmpc import PlanConfig, proposals, rollout
 from .evaluate import make_env
 from .sweep import roc_auc
@@ -53,16 +53,23 @@ class CandidateSet:
         return (self.task, self.variant, self.seed, self.trial)
 
 
-def top1(s: CandidateSet, field: str = "rewards") -> bool:
-    values: list[float] = getattr(s, field)
-    return bool(s.success[int(np.argmax(values))])
+def top1(values: Sequence[float], success: Sequence[bool]) -> bool:
+    """Whether the best-scored candidate succeeds."""
+    return bool(success[int(np.argmax(values))])
 
 
-def within_auc(s: CandidateSet, field: str = "rewards") -> float:
-    values: list[float] = getattr(s, field)
-    pos = [v for v, ok in zip(values, s.success, strict=True) if ok]
-    neg = [v for v, ok in zip(values, s.success, strict=True) if not ok]
+def within_auc(values: Sequence[float], success: Sequence[bool]) -> float:
+    """ROC-AUC of `values` over one set's successes and failures (NaN without both)."""
+    pos = [v for v, ok in zip(values, success, strict=True) if ok]
+    neg = [v for v, ok in zip(values, success, strict=True) if not ok]
     return roc_auc(pos, neg)
+
+
+def _mean_auc(group: Sequence[CandidateSet], field: str) -> tuple[float, int]:
+    """The mean within-set AUC of a score field over the sets that have both outcomes."""
+    aucs = [within_auc(getattr(s, field), s.success) for s in group]
+    aucs = [a for a in aucs if not np.isnan(a)]
+    return (float(np.mean(aucs)) if aucs else float("nan")), len(aucs)
 
 
 def summarise(sets: Sequence[CandidateSet]) -> list[dict[str, object]]:
@@ -71,21 +78,21 @@ def summarise(sets: Sequence[CandidateSet]) -> list[dict[str, object]]:
     rows: list[dict[str, object]] = []
     for task, variant in sorted({(s.task, s.variant) for s in sets}):
         group = [s for s in sets if s.task == task and s.variant == variant]
-        aucs = [a for a in (within_auc(s) for s in group) if not np.isnan(a)]
-        pauc = [a for a in (within_auc(s, "success_probability") for s in group) if not np.isnan(a)]
+        auc_reward, both = _mean_auc(group, "rewards")
+        auc_prob, _ = _mean_auc(group, "success_probability")
         rows.append(
             {
                 "task": task,
                 "variant": variant,
                 "sets": len(group),
-                "top1_reward": float(np.mean([top1(s) for s in group])),
+                "top1_reward": float(np.mean([top1(s.rewards, s.success) for s in group])),
                 "top1_success_probability": float(
-                    np.mean([top1(s, "success_probability") for s in group])
+                    np.mean([top1(s.success_probability, s.success) for s in group])
                 ),
                 "floor": float(np.mean([np.mean(s.success) for s in group])),
-                "auc_reward": float(np.mean(aucs)) if aucs else float("nan"),
-                "auc_success_probability": float(np.mean(pauc)) if pauc else float("nan"),
-                "sets_with_both": len(aucs),
+                "auc_reward": auc_reward,
+                "auc_success_probability": auc_prob,
+                "sets_with_both": both,
             }
         )
     return rows
@@ -122,10 +129,8 @@ def candidate_set(
 ) -> tuple[CandidateSet, list[np.ndarray]]:
     """The first round of ``metaworld.evaluate``'s plan for this trial, scored."""
     env = make_env(task, variant, seed, trial)
-    # The plan's seed of this trial, as run_trials gives it.
-    rng = np.random.default_rng(
-        cfg.seed * 1_000_003 + hash_trial(Trial(task, variant, seed, trial))
-    )
+    # The plan's first draws of this trial, as run_trials and plan_and_execute make them.
+    rng = np.random.default_rng(trial_config(cfg, Trial(task, variant, seed, trial)).seed)
     state = env.save_state()
     frame_ids = sample_indices(cfg.sampling, cfg.frames, cfg.frames_per_video)
     cands = np.clip(proposals(rng, cfg, (cfg.frames, cfg.steps_per_frame, env.action_dim)), -1, 1)
@@ -215,8 +220,8 @@ def main(argv: list[str] | None = None) -> int:
                 sheets += 1
             print(
                 f"[{n + 1}/{len(todo)}] {t} {v} seed {sd} trial {i}: top-1 "
-                f"{'success' if top1(s) else 'failure'}, floor {np.mean(s.success):.2f}, "
-                f"AUC {within_auc(s):.2f}",
+                f"{'success' if top1(s.rewards, s.success) else 'failure'}, "
+                f"floor {np.mean(s.success):.2f}, AUC {within_auc(s.rewards, s.success):.2f}",
                 file=sys.stderr,
                 flush=True,
             )
