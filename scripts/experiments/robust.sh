@@ -5,6 +5,7 @@
 #   2. models trained on the randomised scenes ($DATA/randomized, collect_randomized.sh): the
 #      [CLS, mean patch] model with 2 cached augmented copies (crop, colour, perspective warp +
 #      rotation), and a region-token model (4x3 regions, no augmented copies);
+#      Also (finetune): the 8x6 model fine-tuned on the training camera's episodes alone.
 #   3. `a2r eval` of each on $DATA/heldout, and the camera sweep (sweep.py score) of each, the
 #      committed paper-protocol model (models/adapt2reward-metaworld-paper) included.
 # Output: runs/<name>/ (model, eval), runs/sweep/<name>/ (auc.csv, auc.md, auc.png).
@@ -98,6 +99,30 @@ if [ -d "$PLANNER" ]; then
     "$PLANNER" | tail -n 1
   train mixp-a2r-112x84-aug2-regions8x6 segment-middle 2 8 8x6 "randomized train" "$DATA/randomized-planner"
 fi
+# finetune NAME FROM VARIANTS EPOCHS: the trained model $RUNS/FROM fine-tuned from its own
+# adapter (`--init-adapter-from-base`) on VARIANTS of $DATA/randomized, EPOCHS x STEPS steps,
+# the same cache, augmented copies and seed.
+finetune() {
+  local name=$1 from=$2 variants=$3 epochs=$4
+  case " ${MODELS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
+  local vargs=(); for v in $variants; do vargs+=(--variant "$v"); done
+  local run="$RUNS/$name"
+  if [ ! -f "$run/model/model.json" ]; then
+    [ -f "$RUNS/$from/model/model.json" ] || { echo "finetune $name: train $from first" >&2; exit 1; }
+    s=$SECONDS
+    "$A2R" train --base-model "$RUNS/$from/model" --init-adapter-from-base \
+      --robot-data "$DATA/randomized" "${targs[@]}" "${vargs[@]}" --out "$run" \
+      --cache-dir "$RUNS/cache-rand" --no-temporal-jitter --epochs "$epochs" \
+      --steps-per-epoch "$STEPS" --seed 0 --cached-augmentations "$AUG" \
+      --model-id "a2r-metaworld-$name" --resume > "$run.train.log" 2>&1
+    echo "trained $run in $((SECONDS - s)) s"
+  fi
+  models+=("$name=$run/model")
+}
+# The 8x6 model fine-tuned on the training camera's episodes only (variant `train`, 240 per
+# task), 200 steps: does the paper protocol's drawer ranking for the planner come back, and at
+# what cost to the other cameras?
+finetune ft86-traincam-a2r-112x84 mix-a2r-112x84-aug2-regions8x6 train 2
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

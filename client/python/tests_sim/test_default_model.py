@@ -22,13 +22,14 @@ from helpers import DEFAULT_MODEL, ServerProcess, start_server, stop_server  # n
 from served import fresh_metaworld, served_auc  # noqa: E402
 
 # (task, variant, minimum AUC on 8 + 8 fresh episodes; the offline tables report 48 per cell).
-# The episodes are seeded, so the figures are fixed. Measured with the committed default (the
-# region-token model trained on randomised scenes): 0.797, 1.000, 0.906 (more than the 0.75
-# floor for the drawer at the training camera's neighbourhood: README, Results).
+# The episodes are seeded, so the figures are fixed. Measured with the committed default (region
+# tokens, one per patch (8x6), trained on randomised scenes and the training camera) through the
+# server in bf16 on 2026-12-16: 0.781, 0.969, 0.859 (the previous 4x3 default: 0.797, 1.000,
+# 0.906). The drawer's floor of 0.75 at a new viewpoint: README, Results.
 CASES = [
     ("close_drawer", "test2", 0.75),
-    ("push_cup_away", "test1", 0.85),
-    ("move_faucet_handle", "test3", 0.85),
+    ("push_cup_away", "test1", 0.9),
+    ("move_faucet_handle", "test3", 0.8),
 ]
 
 
@@ -50,14 +51,15 @@ def test_committed_model_separates_fresh_successes_and_failures(
 
 # (task, sweep cell, minimum AUC on 8 + 8 fresh episodes from cameras far from the training
 # one, where the paper-protocol model (models/adapt2reward-metaworld-paper) fails: its sweep AUCs
-# there are 0.62, 0.20, 0.20 and 0.14; the committed default's on these fresh episodes: at least
-# 0.85, 0.797, 0.938 and 0.688. The held-out azimuth band (+60°) was in no training scene.
+# there are 0.62, 0.20, 0.20 and 0.14; the committed default's on these fresh episodes (bf16,
+# 2026-12-16): 0.969, 0.891, 1.000 and 0.875 (the previous 4x3 default: at least 0.85, 0.797,
+# 0.938 and 0.688). The held-out azimuth band (+60°) was in no training scene.
 # Seed base 7000: episodes unlike the sweep's (1000) and the training data's.
 CAMERA_CASES = [
-    ("close_drawer", "cam_azp060_elm040", 0.85),
-    ("close_drawer", "cam_azm090_elm040", 0.75),
-    ("move_faucet_handle", "cam_azp120_elm015", 0.85),
-    ("move_faucet_handle", "cam_azm090_elm015", 0.6),
+    ("close_drawer", "cam_azp060_elm040", 0.9),
+    ("close_drawer", "cam_azm090_elm040", 0.8),
+    ("move_faucet_handle", "cam_azp120_elm015", 0.9),
+    ("move_faucet_handle", "cam_azm090_elm015", 0.8),
 ]
 
 
