@@ -91,6 +91,11 @@ if [ -d "$EXTRA/randomized" ]; then
     "$EXTRA/randomized" | tail -n 1
   train mix2x-a2r-112x84-aug2-regions segment-middle 2 8 4x3 "randomized train" "$DATA/randomized-2x"
 fi
+# A diagnostic for the drawer's planner ranking: the 4x3 default's data ("randomized train")
+# without region tokens ([CLS, mean patch], as the paper-protocol model) and without augmented
+# copies, 300 steps: does a randomised model without region tokens rank the planner's drawer
+# candidates the right way round?
+train mix-a2r-112x84-aug0-cls segment-middle 0 3 "" "randomized train"
 # The same as the 8x6 model with the planner's candidates added (collect_planner.sh: uniform
 # random actions, what a visual-MPC plan proposes, 600 episodes), merged.
 PLANNER=${PLANNER:-$DATA/planner}
