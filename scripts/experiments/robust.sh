@@ -96,6 +96,8 @@ fi
 # copies, 300 steps: does a randomised model without region tokens rank the planner's drawer
 # candidates the right way round?
 train mix-a2r-112x84-aug0-cls segment-middle 0 3 "" "randomized train"
+# The same at the default's budget: 2 augmented copies, 800 steps.
+train mix-a2r-112x84-aug2-cls segment-middle 2 8 "" "randomized train"
 # The same as the 8x6 model with the planner's candidates added (collect_planner.sh: uniform
 # random actions, what a visual-MPC plan proposes, 600 episodes), merged.
 PLANNER=${PLANNER:-$DATA/planner}
