@@ -4,8 +4,9 @@
 #      attempt seeds 100 + scene seed), frames 3, 8, 15 of each segment ($DATA/heldout);
 #   2. models trained on the randomised scenes ($DATA/randomized, collect_randomized.sh): the
 #      [CLS, mean patch] model with 2 cached augmented copies (crop, colour, perspective warp +
-#      rotation), and a region-token model (4x3 regions, no augmented copies);
-#      Also (finetune): the 8x6 model fine-tuned on the training camera's episodes alone.
+#      rotation), region-token models (4x3 and 8x6 regions), the drawer-ranking diagnostics
+#      without region tokens, and (finetune) the 8x6 model fine-tuned on the training camera's
+#      episodes alone;
 #   3. `a2r eval` of each on $DATA/heldout, and the camera sweep (sweep.py score) of each, the
 #      committed paper-protocol model (models/adapt2reward-metaworld-paper) included.
 # Output: runs/<name>/ (model, eval), runs/sweep/<name>/ (auc.csv, auc.md, auc.png).
@@ -59,24 +60,35 @@ fi
 # it trains on ("randomized train" adds the training-camera episodes of TRAIN_CAMERA=M).
 # All models share one frame-token cache root: the cache's directory names the image size,
 # sampling rule and region grid (train/src/token_cache.rs), so their tokens never mix.
-train() {
-  local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-} variants=${6:-randomized}
-  local data=${7:-$DATA/randomized}
-  case " ${MODELS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
+CACHE="$RUNS/cache-rand"
+# wanted NAME: whether MODELS names the model (or is unset / "all").
+wanted() { case " ${MODELS:-all} " in *" all "*|*" $1 "*) return 0 ;; *) return 1 ;; esac; }
+# fit NAME VARIANTS DATA AUG EPOCHS A2R-TRAIN-ARGS…: `a2r train` of $RUNS/NAME (unless its
+# model exists) on VARIANTS of DATA with the settings every model here shares (the instructions,
+# the frame-token cache, fixed sampling, STEPS per epoch, seed 0, resumable), then adds the
+# model to the measured ones.
+fit() {
+  local name=$1 variants=$2 data=$3 aug=$4 epochs=$5; shift 5
   local vargs=(); for v in $variants; do vargs+=(--variant "$v"); done
-  local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}" cache="$RUNS/cache-rand"
-  [ -f "$base/model.json" ] || "$A2R" init-model --out "$base" --image-width "$w" --image-height "$h" \
-    --sampling "$rule" ${grid:+--region-grid "$grid"} --model-id "dinov2-s-minilm-$SIZE-untrained"
   local run="$RUNS/$name"
   if [ ! -f "$run/model/model.json" ]; then
     s=$SECONDS
-    "$A2R" train --base-model "$base" --robot-data "$data" "${targs[@]}" \
-      "${vargs[@]}" --out "$run" --cache-dir "$cache" --no-temporal-jitter \
-      --epochs "$epochs" --steps-per-epoch "$STEPS" --seed 0 --cached-augmentations "$aug" \
-      --model-id "a2r-metaworld-$name" --resume > "$run.train.log" 2>&1
+    "$A2R" train "$@" --robot-data "$data" "${targs[@]}" "${vargs[@]}" --out "$run" \
+      --cache-dir "$CACHE" --no-temporal-jitter --epochs "$epochs" --steps-per-epoch "$STEPS" \
+      --seed 0 --cached-augmentations "$aug" --model-id "a2r-metaworld-$name" --resume \
+      > "$run.train.log" 2>&1
     echo "trained $run in $((SECONDS - s)) s"
   fi
   models+=("$name=$run/model")
+}
+train() {
+  local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-} variants=${6:-randomized}
+  local data=${7:-$DATA/randomized}
+  wanted "$name" || return 0
+  local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}"
+  [ -f "$base/model.json" ] || "$A2R" init-model --out "$base" --image-width "$w" --image-height "$h" \
+    --sampling "$rule" ${grid:+--region-grid "$grid"} --model-id "dinov2-s-minilm-$SIZE-untrained"
+  fit "$name" "$variants" "$data" "$aug" "$epochs" --base-model "$base"
 }
 train rand-a2r-112x84-aug2-segment-middle segment-middle 2 8
 train rand-a2r-112x84-aug0-regions segment-middle 0 4 4x3
@@ -111,20 +123,11 @@ fi
 # the same cache, augmented copies and seed.
 finetune() {
   local name=$1 from=$2 variants=$3 epochs=$4
-  case " ${MODELS:-all} " in *" all "*|*" $name "*) ;; *) return 0 ;; esac
-  local vargs=(); for v in $variants; do vargs+=(--variant "$v"); done
-  local run="$RUNS/$name"
-  if [ ! -f "$run/model/model.json" ]; then
-    [ -f "$RUNS/$from/model/model.json" ] || { echo "finetune $name: train $from first" >&2; exit 1; }
-    s=$SECONDS
-    "$A2R" train --base-model "$RUNS/$from/model" --init-adapter-from-base \
-      --robot-data "$DATA/randomized" "${targs[@]}" "${vargs[@]}" --out "$run" \
-      --cache-dir "$RUNS/cache-rand" --no-temporal-jitter --epochs "$epochs" \
-      --steps-per-epoch "$STEPS" --seed 0 --cached-augmentations "$AUG" \
-      --model-id "a2r-metaworld-$name" --resume > "$run.train.log" 2>&1
-    echo "trained $run in $((SECONDS - s)) s"
-  fi
-  models+=("$name=$run/model")
+  wanted "$name" || return 0
+  [ -f "$RUNS/$from/model/model.json" ] || [ -f "$RUNS/$name/model/model.json" ] \
+    || { echo "finetune $name: train $from first" >&2; exit 1; }
+  fit "$name" "$variants" "$DATA/randomized" "$AUG" "$epochs" \
+    --base-model "$RUNS/$from/model" --init-adapter-from-base
 }
 # The 8x6 model fine-tuned on the training camera's episodes only (variant `train`, 240 per
 # task), 200 steps: does the paper protocol's drawer ranking for the planner come back, and at

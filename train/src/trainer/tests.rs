@@ -112,6 +112,14 @@ fn adapter_values(run: &Run) -> BTreeMap<String, Vec<f32>> {
         .collect()
 }
 
+/// The error with which `Run::new` refuses `cfg` (`what` names the refusal in the panic).
+fn refusal(cfg: TrainConfig, what: &str) -> String {
+    match Run::new(cfg) {
+        Ok(_) => panic!("{what}: the run was built"),
+        Err(e) => e.to_string(),
+    }
+}
+
 /// A tiny model trained for `steps` steps in `dir`: its run's configuration and its model
 /// directory.
 fn trained_tiny_model(dir: &std::path::Path, steps: usize) -> (TrainConfig, PathBuf) {
@@ -160,10 +168,7 @@ fn fine_tuning_starts_from_the_trained_adapter() {
     let mut c = cfg.clone();
     c.base_model = base;
     c.init_adapter_from_base = true;
-    let err = Run::new(c)
-        .err()
-        .expect("an untrained base is refused")
-        .to_string();
+    let err = refusal(c, "an untrained base is refused");
     assert!(err.contains("untrained"), "{err}");
 }
 
@@ -180,10 +185,7 @@ fn fine_tuning_refuses_other_tasks_and_a_changed_adapter() {
     // Without failure prompts the run has no prompt tasks; the base has some.
     let mut other = c.clone();
     other.failure_prompts = false;
-    let err = Run::new(other)
-        .err()
-        .expect("other tasks are refused")
-        .to_string();
+    let err = refusal(other, "other tasks are refused");
     assert!(err.contains("failure prompts for"), "{err}");
 
     let adapter = trained.join("adapter.safetensors");
@@ -191,10 +193,7 @@ fn fine_tuning_refuses_other_tasks_and_a_changed_adapter() {
     let last = bytes.len() - 1;
     bytes[last] ^= 1;
     std::fs::write(&adapter, bytes).expect("write");
-    let err = Run::new(c)
-        .err()
-        .expect("a changed adapter is refused")
-        .to_string();
+    let err = refusal(c, "a changed adapter is refused");
     assert!(
         err.contains("adapter.safetensors") && err.contains("sha256"),
         "{err}"
