@@ -16,7 +16,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -40,6 +40,19 @@ class PlanningEnv(Protocol):
     def success(self) -> bool: ...
 
     def oracle_score(self) -> float: ...
+
+
+@runtime_checkable
+class BatchRolloutEnv(Protocol):
+    """A :class:`PlanningEnv` that can also roll many candidates out at once (MetaWorld's
+    drawer and faucet through MuJoCo's C rollout): the same frames and outcomes as
+    :func:`rollout` over each, faster."""
+
+    def can_rollout_batch(self) -> bool: ...
+
+    def rollout_batch(
+        self, state: Any, actions: np.ndarray, frame_ids: Sequence[int], timing: Any = None
+    ) -> list[tuple[np.ndarray, float, bool]]: ...
 
 
 # A reward source scores rendered candidate videos (G, T, H, W, 3) for an instruction; it may
@@ -205,7 +218,7 @@ Chunk = tuple[list[np.ndarray], list[float], list[bool], Timing]
 def _roll_chunk(args: tuple[Any, np.ndarray, list[int], int]) -> Chunk:
     state, batch, frame_ids, steps_per_frame = args
     env, t = _WORKER_ENV[0], Timing()
-    out = [rollout(env, state, a, frame_ids, steps_per_frame, t) for a in batch]
+    out = rollout_many(env, state, batch, frame_ids, steps_per_frame, t)
     return [v for v, _, _ in out], [o for _, o, _ in out], [ok for _, _, ok in out], t
 
 
@@ -306,6 +319,25 @@ def rollout(
     return video, oracle, success
 
 
+def rollout_many(
+    env: PlanningEnv,
+    state: Any,
+    batch: np.ndarray,
+    frame_ids: Sequence[int],
+    steps_per_frame: int,
+    timing: Timing | None = None,
+) -> list[tuple[np.ndarray, float, bool]]:
+    """:func:`rollout` of every candidate of ``batch`` (G x frames x steps x dim): at once where
+    the env can (:class:`BatchRolloutEnv`), one at a time otherwise."""
+    if isinstance(env, BatchRolloutEnv) and env.can_rollout_batch():
+        if batch.shape[2] != steps_per_frame:
+            raise ValueError(
+                f"candidates have {batch.shape[2]} steps per frame, not {steps_per_frame}"
+            )
+        return env.rollout_batch(state, batch, frame_ids, timing)
+    return [rollout(env, state, a, frame_ids, steps_per_frame, timing) for a in batch]
+
+
 def proposals(rng: np.random.Generator, cfg: PlanConfig, shape: tuple[int, int, int]) -> np.ndarray:
     """The first round's ``cfg.candidates`` action sequences of ``shape`` (see ``proposal``)."""
     s = cfg.action_scale
@@ -345,8 +377,7 @@ def plan_and_execute(
 
     def roll(batch: np.ndarray) -> list[np.ndarray]:
         out = []
-        for a in batch:
-            v, o, ok = rollout(env, state, a, render_ids, cfg.steps_per_frame, timing)
+        for v, o, ok in rollout_many(env, state, batch, render_ids, cfg.steps_per_frame, timing):
             out.append(v)
             oracles.append(o)
             wins.append(ok)

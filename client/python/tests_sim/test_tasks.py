@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -86,6 +87,32 @@ def test_criteria_on_synthetic_states() -> None:
     assert not poke.evaluate(_measures(start), _measures(start), shoved).success
     near = EpisodeTrack(min_gripper_cup_distance=0.005)
     assert poke.evaluate(_measures(start), _measures(start), near).success
+
+
+def test_cup_oracle_score_puts_every_success_above_every_failure() -> None:
+    # The oracle planner maximises the score: a cup thrown far and toppled, or pushed far
+    # sideways, must not outscore a modest clean push (it did before: distance minus a small
+    # toppling penalty picked thrown cups over successes).
+    away = CupMoved(direction=AWAY_XY, min_distance=0.1, max_lateral=0.05)
+    start = (0.0, 0.0)
+    u = np.asarray(AWAY_XY)
+
+    def at(dist: float, upright: float = 1.0) -> Measures:
+        m = _measures((float(u[0] * dist), float(u[1] * dist)))
+        return dataclasses.replace(m, cup_upright=upright)
+
+    track = EpisodeTrack(touched_cup=True)
+    clean = away.score(_measures(start), at(0.11), track)
+    thrown = away.score(_measures(start), at(0.6, upright=0.2), track)
+    short = away.score(_measures(start), at(0.05), track)
+    far_clean = away.score(_measures(start), at(0.6), track)
+    assert away.evaluate(_measures(start), at(0.11), track).success
+    assert not away.evaluate(_measures(start), at(0.6, upright=0.2), track).success
+    assert clean > short > thrown
+    assert thrown <= 0.0
+    # Progress saturates at twice the distance: further is no better, and still a success.
+    assert far_clean == pytest.approx(away.score(_measures(start), at(0.2), track))
+    assert far_clean > clean
 
 
 @pytest.mark.parametrize("task", list(TASKS))

@@ -1,8 +1,10 @@
 """``python -m adapt2reward_sim.metaworld.bench_vmpc``: seconds per visual-MPC step (one plan:
 G candidates rolled out from the saved state, their frames rendered and scored, the best
 executed), split into simulation, rendering and scoring (with ``--workers N`` the candidates are
-rolled out in N processes, and simulation and rendering are summed over them). Prints one JSON
-line per repeat."""
+rolled out in N processes, and simulation and rendering are summed over them). The drawer and
+the faucet are rolled out in MuJoCo's C rollout (``metaworld.batch_rollout``) unless
+``--rollout serial``; ``--rollout batch serial`` alternates the two in one run. Prints one JSON
+line per repeat and rollout mode."""
 
 from __future__ import annotations
 
@@ -44,13 +46,33 @@ def main(argv: list[str] | None = None) -> int:
         default=1,
         help="roll the candidates out in this many worker processes (1: in this one)",
     )
+    ap.add_argument(
+        "--rollout",
+        choices=("batch", "serial"),
+        nargs="+",
+        default=["batch"],
+        help="candidates rolled out in MuJoCo's C rollout where the task allows (batch) or one "
+        "env.step at a time (serial); several: alternated, one line each per repeat",
+    )
+    ap.add_argument(
+        "--rollout-threads",
+        type=int,
+        default=1,
+        help="threads of the C rollout in this process (with --workers, each worker has 1)",
+    )
     args = ap.parse_args(argv)
     spec = get_task(args.task)
-    env = MetaWorldTaskEnv(spec.key, args.variant)
-    pool = None
-    if args.workers > 1:
-        make_env = functools.partial(MetaWorldTaskEnv, spec.key, args.variant)
-        pool = RolloutPool(make_env, args.workers)
+    envs, pools = {}, {}
+    for mode in args.rollout:
+        batch = mode == "batch"
+        envs[mode] = MetaWorldTaskEnv(
+            spec.key, args.variant, rollout_threads=args.rollout_threads, batch_rollout=batch
+        )
+        if args.workers > 1:
+            make_env = functools.partial(
+                MetaWorldTaskEnv, spec.key, args.variant, batch_rollout=batch
+            )
+            pools[mode] = RolloutPool(make_env, args.workers)
     client = None
     model_id = "oracle"
     frames_per_video, sampling = 4, 1
@@ -63,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
         reward = StreamingServerReward(client)
     else:
         reward = oracle_reward()
-    for r in range(args.repeats):
+    for r, mode in ((r, mode) for r in range(args.repeats) for mode in args.rollout):
+        env, pool = envs[mode], pools.get(mode)
         env.reset(r)
         cfg = PlanConfig(
             candidates=args.candidates,
@@ -83,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
                     "candidates": args.candidates,
                     "stream_chunk": args.stream_chunk,
                     "workers": args.workers,
+                    "rollout": mode,
+                    "rollout_threads": args.rollout_threads,
                     "model_id": model_id,
                     "seconds": round(total, 2),
                     "simulation_s": round(t.simulation, 2),
@@ -93,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             ),
             flush=True,
         )
-    if pool is not None:
+    for pool in pools.values():
         pool.close()
     if client is not None:
         client.close()

@@ -44,6 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from adapt2reward_sim.metaworld.appearance import Lighting
+from adapt2reward_sim.metaworld.batch_rollout import BatchRollout
 from adapt2reward_sim.metaworld.tasks import (
     CUP_HALF_HEIGHT,
     CUP_RADIUS,
@@ -330,6 +331,8 @@ class MetaWorldTaskEnv:
         steps_per_frame: int = DEFAULT_STEPS_PER_FRAME,
         frames_per_episode: int = DEFAULT_FRAMES_PER_EPISODE,
         jitter: float = DEFAULT_JITTER,
+        rollout_threads: int = 1,
+        batch_rollout: bool = True,
     ) -> None:
         self.task = get_task(task)
         self.variant = (
@@ -385,6 +388,12 @@ class MetaWorldTaskEnv:
         self._start: Measures | None = None
         self._cup_start: FloatArray | None = None
         self._track = EpisodeTrack()
+        self.rollout_threads = rollout_threads
+        """Threads of :meth:`rollout_batch`'s C rollout."""
+        self.batch_rollout = batch_rollout
+        """Whether planners may use :meth:`rollout_batch` (False: always one ``step`` at a
+        time, e.g. to compare the two)."""
+        self._batch: BatchRollout | None = None
 
     # ---------------------------------------------------------------- scene
 
@@ -502,7 +511,8 @@ class MetaWorldTaskEnv:
 
     # ---------------------------------------------------------------- stepping
 
-    def _touching_cup(self) -> bool:
+    def touching_cup(self) -> bool:
+        """Whether a robot geom touches the cup in the current contacts."""
         d = self.data
         n = d.ncon
         if n == 0:
@@ -520,7 +530,7 @@ class MetaWorldTaskEnv:
         disp = float(np.hypot(xy[0] - self._cup_start[0], xy[1] - self._cup_start[1]))
         if disp > self._track.max_cup_displacement:
             self._track.max_cup_displacement = disp
-        if not self._track.touched_cup and self._touching_cup():
+        if not self._track.touched_cup and self.touching_cup():
             self._track.touched_cup = True
 
     def _update_frame_track(self, m: Measures) -> None:
@@ -550,10 +560,46 @@ class MetaWorldTaskEnv:
             env.do_simulation(ctrl, n_frames=env.frame_skip)
             env.curr_path_length += 1
             self._update_step_track()
+        # Positions and everything derived from them for this frame's observations, measures
+        # and render (mj_step leaves them one physics step behind). mj_forward also rewrites
+        # the constraint solver's warm start; put the one the physics left back, so that the
+        # frames of an episode are one uninterrupted simulation, as MetaWorld's own steps and
+        # MuJoCo's C rollout of all of them at once (batch_rollout) are.
+        warm = self.data.qacc_warmstart.copy()
         mujoco.mj_forward(self.model, self.data)
+        self.data.qacc_warmstart[:] = warm
         env._prev_obs = env._get_curr_obs_combined_no_goal()
         self._frame += 1
         self._update_frame_track(self.measures())
+
+    @property
+    def tracks_every_step(self) -> bool:
+        """Whether the task's criterion reads quantities accumulated after every MetaWorld
+        step (the cup tasks), not only the start and end state."""
+        return self._cup_adr >= 0
+
+    @property
+    def cup_qpos_address(self) -> int:
+        """Where the cup's free joint starts in ``qpos`` (-1 without a cup)."""
+        return self._cup_adr
+
+    def can_rollout_batch(self) -> bool:
+        """Whether planners should use :meth:`rollout_batch` (``batch_rollout``)."""
+        return self.batch_rollout
+
+    def rollout_batch(
+        self,
+        state: SimState,
+        actions: npt.NDArray[np.float64],
+        frame_ids: Sequence[int],
+        timing: Any = None,
+    ) -> list[tuple[Frame, float, bool]]:
+        """Candidates ``actions`` (G, frames, steps, 4) rolled out from ``state`` in MuJoCo's C
+        rollout (``batch_rollout``): each candidate's frames ``frame_ids``, oracle score and
+        success, as ``vmpc.rollout`` gives them one at a time."""
+        if self._batch is None:
+            self._batch = BatchRollout(self, self.rollout_threads)
+        return self._batch.run(state, actions, frame_ids, timing)
 
     # ---------------------------------------------------------------- state
 
@@ -568,7 +614,7 @@ class MetaWorldTaskEnv:
         if self._cup_body >= 0:
             kwargs["cup_pos"] = d.xpos[self._cup_body].copy()
             kwargs["cup_upright"] = float(d.xmat[self._cup_body][8])
-            kwargs["gripper_cup_distance"] = self._gripper_cup_distance()
+            kwargs["gripper_cup_distance"] = self.gripper_cup_distance()
         return Measures(
             tcp=np.array(env.tcp_center, dtype=np.float64),
             hand=d.body("hand").xpos.copy(),
@@ -576,7 +622,8 @@ class MetaWorldTaskEnv:
             **kwargs,
         )
 
-    def _gripper_cup_distance(self, distmax: float = 0.2) -> float:
+    def gripper_cup_distance(self, distmax: float = 0.2) -> float:
+        """Smallest distance between the gripper's collision geoms and the cup now."""
         m, d = self.model, self.data
         best = distmax
         for g in self._gripper_geoms:
@@ -685,6 +732,9 @@ class MetaWorldTaskEnv:
         """Free the renderer's GL context (the env stays usable; a later render makes a new
         one)."""
         self._close_renderer()
+        if self._batch is not None:
+            self._batch.close()
+            self._batch = None
         self._env.close()
 
     def __enter__(self) -> MetaWorldTaskEnv:

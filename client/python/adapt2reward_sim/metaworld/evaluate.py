@@ -31,8 +31,10 @@ from .env import MetaWorldTaskEnv
 from .tasks import TARGET_TASKS, get_task
 
 
-def make_env(task: str, variant: str, seed: int, trial: int) -> PlanningEnv:
-    env = MetaWorldTaskEnv(task, variant, scene_seed=seed)
+def make_env(
+    task: str, variant: str, seed: int, trial: int, rollout_threads: int = 1
+) -> PlanningEnv:
+    env = MetaWorldTaskEnv(task, variant, scene_seed=seed, rollout_threads=rollout_threads)
     env.reset(seed * 10_000 + trial)
     return env
 
@@ -65,6 +67,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=1,
         help="roll each plan's candidates out in this many worker processes (1: in this one)",
+    )
+    ap.add_argument(
+        "--rollout-threads",
+        type=int,
+        default=1,
+        help="threads of MuJoCo's C rollout of the candidates in this process (batch_rollout)",
     )
     args = ap.parse_args(argv)
 
@@ -109,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         results = run_trials(
             todo,
-            make_env,
+            functools.partial(make_env, rollout_threads=args.rollout_threads),
             lambda t: get_task(t).instruction,
             reward,
             args.source,

@@ -234,12 +234,19 @@ class CupMoved:
         )
 
     def score(self, start: Measures, end: Measures, track: EpisodeTrack) -> float:
-        values = self.evaluate(start, end, track).values
-        score = float(values["along"])
+        """Progress along ``direction``, up to twice ``min_distance`` (a cup thrown further
+        is no better), less the lateral excess; a toppled cup scores at most 0 (no better
+        than not having moved it); every success scores above every failure (+1), so an
+        oracle planner picks a success whenever its candidates hold one."""
+        result = self.evaluate(start, end, track)
+        values = result.values
+        score = min(float(values["along"]), 2.0 * self.min_distance)
         if self.max_lateral is not None:
             score -= max(0.0, float(values["lateral"]) - self.max_lateral)
         if self.min_upright is not None and end.cup_upright < self.min_upright:
-            score -= self.min_distance  # toppled: no better than not having moved it
+            score -= 2.0 * self.min_distance
+        if result.success:
+            score += 1.0
         return score
 
     def describe(self) -> str:
