@@ -79,7 +79,17 @@ def main() -> int:
     ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=None, help="write the figures here (JSON)")
+    ap.add_argument(
+        "--service-precisions",
+        default="f32,bf16",
+        help="the service's paths to time (f32 alone on CPUs without AVX512-BF16 or AMX-BF16, "
+        "where `a2r bench` refuses bf16)",
+    )
     args = ap.parse_args()
+    paths = [p for p in args.service_precisions.split(",") if p]
+    if not paths or any(p not in ("f32", "bf16") for p in paths):
+        ap.error(f"--service-precisions takes f32 and/or bf16, got {args.service_precisions!r}")
+    full_path = "bf16" if "bf16" in paths else "f32"
     torch.set_num_threads(args.threads)
     cfg = json.loads((args.model_dir / "model.json").read_text())["config"]
     h, w = cfg["image_height"], cfg["image_width"]
@@ -92,7 +102,7 @@ def main() -> int:
         a2r_bench(
             args.model_dir,
             [
-                *("--trajectories", "2", "--repeats", "1", "--precision", "f32,bf16"),
+                *("--trajectories", "2", "--repeats", "1", "--precision", ",".join(paths)),
                 *("--frame-encoder-only", "--dump-tokens", str(dump)),
             ],
         )
@@ -101,7 +111,7 @@ def main() -> int:
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 ref16 = model(x[:8]).float().numpy()
         parity = {}
-        for name in ("f32", "bf16"):
+        for name in paths:
             ours = np.fromfile(dump.with_suffix("." + name), dtype="<f4").reshape(ref.shape)
             parity[f"service {name} vs torch fp32"] = float(np.abs(ours - ref).max())
         parity["torch bf16 autocast vs torch fp32"] = float(np.abs(ref16 - ref).max())
@@ -114,12 +124,12 @@ def main() -> int:
     for r in range(args.repeats):
         runs.setdefault("torch fp32", []).append(time_torch(model, x, args.chunk, False))
         runs.setdefault("torch bf16 autocast", []).append(time_torch(model, x, args.chunk, True))
-        encoder_only = [*common, "--precision", "f32,bf16", "--frame-encoder-only"]
+        encoder_only = [*common, "--precision", ",".join(paths), "--frame-encoder-only"]
         ours = a2r_bench(args.model_dir, encoder_only)
-        runs.setdefault("service f32", []).append(ours["f32"])
-        runs.setdefault("service bf16", []).append(ours["bf16"])
-        full = a2r_bench(args.model_dir, [*common, "--precision", "bf16"])
-        runs.setdefault("service bf16, full model", []).append(full["bf16"])
+        for name in paths:
+            runs.setdefault(f"service {name}", []).append(ours[name])
+        full = a2r_bench(args.model_dir, [*common, "--precision", full_path])
+        runs.setdefault(f"service {full_path}, full model", []).append(full[full_path])
         print(f"repeat {r}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in runs.items()))
     med = {k: statistics.median(v) for k, v in runs.items()}
     print(
@@ -128,10 +138,13 @@ def main() -> int:
     )
     for k, v in med.items():
         print(f"  {k:<28} {v:7.2f} s  {n / v:7.1f} frames/s")
-    ratios = {
-        "service f32 vs torch fp32": med["torch fp32"] / med["service f32"],
-        "service bf16 vs torch bf16 autocast": med["torch bf16 autocast"] / med["service bf16"],
-    }
+    ratios = {}
+    if "f32" in paths:
+        ratios["service f32 vs torch fp32"] = med["torch fp32"] / med["service f32"]
+    if "bf16" in paths:
+        ratios["service bf16 vs torch bf16 autocast"] = (
+            med["torch bf16 autocast"] / med["service bf16"]
+        )
     for k, v in ratios.items():
         print(f"  speed-up, {k}: {v:.2f}x")
     if args.out:
