@@ -45,8 +45,8 @@ class PlanningEnv(Protocol):
 @runtime_checkable
 class BatchRolloutEnv(Protocol):
     """A :class:`PlanningEnv` that can also roll many candidates out at once (MetaWorld's
-    drawer and faucet through MuJoCo's C rollout): the same frames and outcomes as
-    :func:`rollout` over each, faster."""
+    tasks through MuJoCo's C rollout): the same frames and outcomes as :func:`rollout` over
+    each, faster."""
 
     def can_rollout_batch(self) -> bool: ...
 

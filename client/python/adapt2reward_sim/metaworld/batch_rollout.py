@@ -83,17 +83,17 @@ class BatchRollout:
         # As env.step: float32 rounding and clipping, then steps_per_frame MetaWorld steps each.
         a = np.clip(actions.astype(np.float32).reshape(g, -1, 4), -1.0, 1.0).astype(np.float64)
         a = np.repeat(a, env.steps_per_frame, axis=1)
-        n = a.shape[1]
-        out = np.empty((g, n, self._ninputs))
+        out = np.empty((g, a.shape[1], self._ninputs))
+        out[..., 0] = a[..., 3]
+        out[..., 1] = -a[..., 3]
+        out[..., 5:9] = _MOCAP_QUAT
         pos = np.repeat(np.array(env.data.mocap_pos[0], dtype=np.float64)[None], g, axis=0)
         lo, hi, scale = mw.mocap_low, mw.mocap_high, mw.action_scale
-        for k in range(n):
-            # set_xyz_action: clip, scale, add, clip to the mocap box.
+        for k in range(a.shape[1]):
+            # set_xyz_action: clip, scale, add, clip to the mocap box (sequential: each step
+            # starts from the last one's clipped target).
             pos = np.clip(pos + np.clip(a[:, k, :3], -1, 1) * scale, lo, hi)
-            out[:, k, 0] = a[:, k, 3]
-            out[:, k, 1] = -a[:, k, 3]
             out[:, k, 2:5] = pos
-            out[:, k, 5:9] = _MOCAP_QUAT
         return np.repeat(out, mw.frame_skip, axis=1)
 
     def run(
@@ -181,8 +181,7 @@ class BatchRollout:
             for end in ends:
                 # The contacts mj_step left after the step's last physics step: those of the
                 # state it started from, with the step's inputs.
-                mujoco.mj_setState(m, d, states[end - 1] if end > 0 else x0, _FULL)
-                mujoco.mj_setState(m, d, inputs[end], _INPUTS)
+                self._load(states[end - 1] if end > 0 else x0, inputs[end])
                 mujoco.mj_kinematics(m, d)
                 mujoco.mj_collision(m, d)
                 if env.touching_cup():
@@ -190,19 +189,22 @@ class BatchRollout:
                     break
         for i in range(per_frame - 1, states.shape[0], per_frame):
             # The closest approach, measured after each frame.
-            mujoco.mj_setState(m, d, states[i], _FULL)
-            mujoco.mj_setState(m, d, inputs[i], _INPUTS)
+            self._load(states[i], inputs[i])
             mujoco.mj_kinematics(m, d)
             track.min_gripper_cup_distance = min(
                 track.min_gripper_cup_distance, env.gripper_cup_distance()
             )
 
-    def _set(self, physics: npt.NDArray[np.float64], inputs: npt.NDArray[np.float64]) -> None:
-        """The env's data at a rolled-out state, positions and everything derived computed."""
+    def _load(self, physics: npt.NDArray[np.float64], inputs: npt.NDArray[np.float64]) -> None:
+        """The env's data at a rolled-out state and its step's inputs (nothing derived yet)."""
         m, d = self._env.model, self._env.data
         mujoco.mj_setState(m, d, physics, _FULL)
         mujoco.mj_setState(m, d, inputs, _INPUTS)
-        mujoco.mj_forward(m, d)
+
+    def _set(self, physics: npt.NDArray[np.float64], inputs: npt.NDArray[np.float64]) -> None:
+        """The env's data at a rolled-out state, positions and everything derived computed."""
+        self._load(physics, inputs)
+        mujoco.mj_forward(self._env.model, self._env.data)
 
     def close(self) -> None:
         self._pool.close()

@@ -1,9 +1,9 @@
 """``python -m adapt2reward_sim.metaworld.bench_vmpc``: seconds per visual-MPC step (one plan:
 G candidates rolled out from the saved state, their frames rendered and scored, the best
 executed), split into simulation, rendering and scoring (with ``--workers N`` the candidates are
-rolled out in N processes, and simulation and rendering are summed over them). The drawer and
-the faucet are rolled out in MuJoCo's C rollout (``metaworld.batch_rollout``) unless
-``--rollout serial``; ``--rollout batch serial`` alternates the two in one run. Prints one JSON
+rolled out in N processes, and simulation and rendering are summed over them). The candidates
+are rolled out in MuJoCo's C rollout (``metaworld.batch_rollout``) unless ``--rollout
+serial``; ``--rollout batch serial`` alternates the two in one run. Prints one JSON
 line per repeat and rollout mode."""
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         choices=("batch", "serial"),
         nargs="+",
         default=["batch"],
-        help="candidates rolled out in MuJoCo's C rollout where the task allows (batch) or one "
-        "env.step at a time (serial); several: alternated, one line each per repeat",
+        help="candidates rolled out in MuJoCo's C rollout (batch) or one env.step at a time "
+        "(serial); several: alternated, one line each per repeat",
     )
     ap.add_argument(
         "--rollout-threads",

@@ -32,7 +32,7 @@ from adapt2reward_client import RewardClient
 from adapt2reward_client.sampling import sample_indices
 
 from ..evaluate import Trial, trial_config
-from ..vmpc import PlanConfig, proposals, rollout
+from ..vmpc import PlanConfig, proposals, rollout_many
 from .evaluate import make_env
 from .sweep import roc_auc
 from .tasks import get_task
@@ -134,12 +134,10 @@ def candidate_set(
     state = env.save_state()
     frame_ids = sample_indices(cfg.sampling, cfg.frames, cfg.frames_per_video)
     cands = np.clip(proposals(rng, cfg, (cfg.frames, cfg.steps_per_frame, env.action_dim)), -1, 1)
-    videos, oracle, success = [], [], []
-    for a in cands:
-        v, o, ok = rollout(env, state, a, frame_ids, cfg.steps_per_frame)
-        videos.append(v)
-        oracle.append(float(o))
-        success.append(bool(ok))
+    out = rollout_many(env, state, cands, frame_ids, cfg.steps_per_frame)
+    videos = [v for v, _, _ in out]
+    oracle = [float(o) for _, o, _ in out]
+    success = [bool(ok) for _, _, ok in out]
     scores = client.score(get_task(task).instruction, videos, sample=False)
     s = CandidateSet(
         task=task,
