@@ -3,7 +3,9 @@
 //! rows) and at a large square shape (the peak: the best of them), then the whole frame encoder in f32 and bf16
 //! on the default model's weights if they are fetched (random weights otherwise), as GFLOP/s
 //! and as a share of the peak, and the fused attention kernel alone at the same shape (its time
-//! for the 12 layers as a share of the whole encoder's). Run: `cargo bench --bench gemm_peak`
+//! for the 12 layers as a share of the whole encoder's); last, the default model's temporal
+//! encoder over 300 trajectories' frame tokens at several block sizes (rows per block of its
+//! inference path, alternating) and its video projection. Run: `cargo bench --bench gemm_peak`
 //! (libdnnl2 installed).
 use std::time::Instant;
 
@@ -152,6 +154,72 @@ fn main() {
             (2 * 2 * l * l * d * frames) as f64 / a / 1e9,
             a / frames as f64 * 1e6,
             100.0 * a * layers / s
+        );
+    }
+    temporal_blocks(&dev, &types);
+}
+
+/// The temporal encoder's inference path over 300 trajectories of the default model at several
+/// block sizes, alternating (medians of 3 rounds), then the video projection.
+fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
+    let dir =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/adapt2reward-metaworld");
+    let search = [adapt2reward::paths::backbones_dir()];
+    for &ty in types {
+        let mut model = match adapt2reward::load_model(&dir, &search, dev) {
+            Ok(m) => m.model,
+            Err(e) => {
+                println!("temporal encoder: default model not loadable ({e}); fetch the backbones");
+                return;
+            }
+        };
+        let precision = match ty {
+            MatmulType::F32 => Precision::F32,
+            MatmulType::Bf16 => Precision::Bf16,
+        };
+        model.prepare_inference(precision).expect("prepare");
+        let temporal = &model.adapter.temporal;
+        let (n, t) = (300usize, model.config.frames);
+        let p = model.config.temporal.positions_per_frame();
+        let d = model.config.frame_encoder.hidden_size;
+        let tokens = Tensor::randn(0f32, 1.0, (n, t, p, d), dev).expect("tokens");
+        let rows = [512usize, 1024, 2048, 4096, n * t * p];
+        let mut times: Vec<Vec<f64>> = vec![Vec::new(); rows.len()];
+        temporal.forward_inference(&tokens, None).expect("warm-up");
+        for _ in 0..3 {
+            for (i, &r) in rows.iter().enumerate() {
+                let block = (r / (t * p)).max(1);
+                let s = Instant::now();
+                temporal
+                    .forward_inference(&tokens, Some(block))
+                    .expect("temporal");
+                times[i].push(s.elapsed().as_secs_f64());
+            }
+        }
+        // 2 FLOPs per multiply-add of the four projections (12·D² per row and layer).
+        let layers = model.config.temporal.num_layers as f64;
+        let flop = 2.0 * 12.0 * (d * d) as f64 * (n * t * p) as f64 * layers;
+        for (i, &r) in rows.iter().enumerate() {
+            times[i].sort_by(f64::total_cmp);
+            let label = if r == n * t * p {
+                "all at once".to_string()
+            } else {
+                format!("{r} rows")
+            };
+            println!(
+                "{ty:?} temporal encoder, {n} trajectories x {t} frames x {p} positions, {label:<12} {:>7.3} s ({:>5.0} GFLOP/s)",
+                times[i][1],
+                flop / times[i][1] / 1e9
+            );
+        }
+        let v = temporal.forward_inference(&tokens, None).expect("temporal");
+        let s = median(3, || {
+            candle_nn::Module::forward(&model.adapter.video_proj, &v).expect("projection");
+        });
+        println!(
+            "video projection [{n}x{}] -> {}           {s:>8.3} s",
+            v.dim(1).expect("dim"),
+            model.config.embed_dim
         );
     }
 }

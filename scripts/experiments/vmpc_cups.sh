@@ -9,6 +9,8 @@
 # Output: $RUNS/vmpc-cups/<row>/{trials.jsonl,success.md,success.csv,success.png}.
 # ROWS="oracle random" picks the baseline rows (default both); MODEL_TRIALS (default TRIALS)
 # the trials of the model rows, which render and score every candidate (minutes per plan here).
+# REWARD_FIELD=success_probability has the model rows plan by the success probability instead of
+# the reward (v·t); their output directory is then <model>-success_probability.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 RUNS=${RUNS:-runs}
@@ -21,6 +23,7 @@ TRIALS=${TRIALS:-2}
 MODEL_TRIALS=${MODEL_TRIALS:-$TRIALS}
 PORT=${PORT:-50183}
 THREADS=${THREADS:-2}
+REWARD_FIELD=${REWARD_FIELD:-reward}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 TASKS=(push_cup_away push_cup_left_to_right)
 common=(--tasks "${TASKS[@]}" --variants test1 test2 test3 --seeds $SEEDS --candidates "$G"
@@ -35,12 +38,14 @@ for row in ${ROWS-oracle random}; do
 done
 for dir in "$@"; do
   name=$(basename "$dir")
+  [ "$REWARD_FIELD" = reward ] || name="$name-$REWARD_FIELD"
   A2R_METRICS_ADDR=off "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$dir" \
     > "$out/$name.server.log" 2>&1 &
   pid=$!
   s=$SECONDS
   "$PY" -m adapt2reward_sim.metaworld.evaluate --source server --addr "127.0.0.1:$PORT" \
-    --trials "$MODEL_TRIALS" "${common[@]}" --out "$out/$name" > "$out/$name.log" 2>&1 \
+    --trials "$MODEL_TRIALS" --reward-field "$REWARD_FIELD" "${common[@]}" --out "$out/$name" \
+    > "$out/$name.log" 2>&1 \
     || { kill "$pid"; wait "$pid" || true; exit 1; }
   kill "$pid"; wait "$pid" || true
   echo "$name: $((SECONDS - s)) s"; tail -n 8 "$out/$name/success.md"

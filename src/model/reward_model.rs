@@ -120,14 +120,19 @@ impl RewardModel {
 
     /// Rewrites the frame encoder for inference at `precision` (fused projections; see
     /// [`FrameEncoder::prepare_inference`]), and, where oneDNN is here, the temporal encoder
-    /// onto its f32 matmuls (f32 whatever `precision`: it is a few percent of the work, and its
-    /// output is the video feature itself). Never on a model being trained.
+    /// onto its matmuls in the same precision (bf16 inputs, f32 accumulation and residual
+    /// stream; with region tokens its 2 layers over every position of every frame are about a
+    /// sixth of a trajectory's FLOPs, a third of its time when they stayed in f32). Never on a
+    /// model being trained.
     pub fn prepare_inference(&mut self, precision: crate::config::Precision) -> Result<()> {
+        use super::onednn::MatmulType;
         self.frame_encoder.prepare_inference(precision)?;
         if super::onednn::f32_support().is_ok() {
-            self.adapter
-                .temporal
-                .prepare_inference(super::onednn::MatmulType::F32)?;
+            let ty = match precision {
+                crate::config::Precision::Bf16 => MatmulType::Bf16,
+                crate::config::Precision::F32 => MatmulType::F32,
+            };
+            self.adapter.temporal.prepare_inference(ty)?;
         }
         Ok(())
     }

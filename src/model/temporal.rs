@@ -12,12 +12,32 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder};
 
+use super::kernels::layer_norm_into;
 use super::layers::{gelu_erf, layer_norm, linear, weight_and_bias, LayerNorm, SelfAttention};
-use super::onednn::{run_layers_on, LayerWeights, MatmulType, OnednnLayer};
+use super::onednn::{run_layers_with, LayerWeights, MatmulType, OnednnLayer, Scratch};
 use crate::config::TemporalConfig;
 
 /// Global token positions per frame ([CLS], mean patch); region tokens follow them.
 pub const POSITIONS_PER_FRAME: usize = 2;
+
+/// Rows (token positions × frames) per block of the inference path: whole trajectories whose
+/// layer intermediates stay in cache. All 300 × 4 frames' 60,000 rows at once put 0.5 GB of
+/// intermediates through memory (and page faults) per layer. Chosen by measurement
+/// (`cargo bench --bench gemm_peak`, its temporal-encoder lines, 2026-12-16): in bf16 512,
+/// 1,024, 2,048 and 4,096 rows took 0.91, 0.73, 0.63 and 0.64 s for 300 trajectories, all
+/// at once 1.11 s; in f32 the block hardly matters (2.2-2.6 s). `A2R_TEMPORAL_ROWS` overrides it.
+pub const INFERENCE_BLOCK_ROWS: usize = 2048;
+
+fn inference_block_rows() -> usize {
+    static B: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *B.get_or_init(|| {
+        std::env::var("A2R_TEMPORAL_ROWS")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&v| v > 0)
+            .unwrap_or(INFERENCE_BLOCK_ROWS)
+    })
+}
 
 #[derive(Debug, Clone)]
 struct Layer {
@@ -107,6 +127,92 @@ impl TemporalEncoder {
         self.inference.is_some()
     }
 
+    /// The inference forward on oneDNN's layers, `block` trajectories at a time (about
+    /// [`INFERENCE_BLOCK_ROWS`] rows unless `block` is given): each block's rows are built
+    /// straight from the frame tokens (region tokens relative to their mean, plus the time
+    /// embeddings, in [position, time] order), run through the layers with one scratch kept
+    /// across blocks, normed and written back in [time, position] order. The same operations
+    /// as the generic path; every row's result is independent of the block it ran in. Public
+    /// for the benchmark of the block size (`benches/gemm_peak.rs`); an error before
+    /// [`Self::prepare_inference`].
+    pub fn forward_inference(&self, tokens: &Tensor, block: Option<usize>) -> Result<Tensor> {
+        match &self.inference {
+            Some(layers) => self.forward_blocked(layers, tokens, block),
+            None => candle_core::bail!("the temporal encoder is not prepared for inference"),
+        }
+    }
+
+    fn forward_blocked(
+        &self,
+        layers: &[OnednnLayer],
+        tokens: &Tensor,
+        block: Option<usize>,
+    ) -> Result<Tensor> {
+        let (n, t, p, d) = tokens.dims4()?;
+        let src: Vec<f32> = tokens.flatten_all()?.to_vec1()?;
+        let time: Vec<f32> = self.time_embeddings.flatten_all()?.to_vec1()?;
+        let (gamma, beta, eps) = self.norm.params();
+        let gamma: Vec<f32> = gamma.flatten_all()?.to_vec1()?;
+        let beta: Vec<f32> = beta.flatten_all()?.to_vec1()?;
+        let per_trajectory = t * p * d;
+        let block = block
+            .unwrap_or_else(|| inference_block_rows() / (t * p))
+            .clamp(1, n.max(1));
+        let mut out = vec![0f32; n * per_trajectory];
+        let mut x = vec![0f32; block * per_trajectory];
+        let mut normed = vec![0f32; block * per_trajectory];
+        let mut mean = vec![0f32; d];
+        let mut scratch = Scratch::default();
+        let inv_t = 1.0 / t as f32;
+        for b0 in (0..n).step_by(block) {
+            let nb = block.min(n - b0);
+            let x = &mut x[..nb * per_trajectory];
+            for j in 0..nb {
+                let traj = &src[(b0 + j) * per_trajectory..(b0 + j + 1) * per_trajectory];
+                for q in 0..p {
+                    let relative = q >= POSITIONS_PER_FRAME;
+                    if relative {
+                        mean.iter_mut().for_each(|m| *m = 0.0);
+                        for f in 0..t {
+                            let v = &traj[(f * p + q) * d..(f * p + q + 1) * d];
+                            mean.iter_mut().zip(v).for_each(|(m, v)| *m += v);
+                        }
+                        mean.iter_mut().for_each(|m| *m *= inv_t);
+                    }
+                    for f in 0..t {
+                        let v = &traj[(f * p + q) * d..(f * p + q + 1) * d];
+                        let e = &time[f * d..(f + 1) * d];
+                        let row = ((j * p + q) * t + f) * d;
+                        let dst = &mut x[row..row + d];
+                        if relative {
+                            for k in 0..d {
+                                dst[k] = (v[k] - mean[k]) + e[k];
+                            }
+                        } else {
+                            for k in 0..d {
+                                dst[k] = v[k] + e[k];
+                            }
+                        }
+                    }
+                }
+            }
+            run_layers_with(layers, x, nb * p, t, &mut scratch).map_err(candle_core::Error::Msg)?;
+            let normed = &mut normed[..nb * per_trajectory];
+            layer_norm_into(x, &gamma, &beta, eps as f32, normed);
+            for j in 0..nb {
+                let dst = &mut out[(b0 + j) * per_trajectory..(b0 + j + 1) * per_trajectory];
+                for q in 0..p {
+                    for f in 0..t {
+                        let row = ((j * p + q) * t + f) * d;
+                        dst[(f * p + q) * d..(f * p + q + 1) * d]
+                            .copy_from_slice(&normed[row..row + d]);
+                    }
+                }
+            }
+        }
+        Tensor::from_vec(out, (n, t * p * d), tokens.device())
+    }
+
     /// Width of the output feature.
     pub fn output_size(&self) -> usize {
         self.frames * self.positions * self.hidden
@@ -123,6 +229,11 @@ impl TemporalEncoder {
                 tokens.dims()
             );
         }
+        if let Some(layers) = &self.inference {
+            if tokens.device().is_cpu() {
+                return self.forward_blocked(layers, tokens, None);
+            }
+        }
         let tokens = if p > POSITIONS_PER_FRAME {
             // Region tokens relative to their mean over the frames: what changed where.
             let global = tokens.narrow(2, 0, POSITIONS_PER_FRAME)?;
@@ -138,13 +249,8 @@ impl TemporalEncoder {
             .permute((0, 2, 1, 3))?
             .contiguous()?
             .reshape((n * p, t, d))?;
-        match &self.inference {
-            Some(layers) if x.device().is_cpu() => x = run_layers_on(layers, &x)?,
-            _ => {
-                for layer in &self.layers {
-                    x = layer.forward(&x)?;
-                }
-            }
+        for layer in &self.layers {
+            x = layer.forward(&x)?;
         }
         // [N·P, T, D] → [N, P, T, D] → [N, T, P, D] → [N, T·P·D].
         let x = self
@@ -217,18 +323,73 @@ mod tests {
         assert!(pool_frame_tokens_with_regions(&tokens, (4, 2), Some(too_fine)).is_err());
     }
 
-    #[test]
-    fn region_tokens_carry_change_not_static_content() {
-        let cfg = TemporalConfig {
+    /// Two small layers with `columns` × 1 region tokens.
+    fn small_config(columns: usize) -> TemporalConfig {
+        TemporalConfig {
             num_layers: 2,
             num_heads: 2,
             mlp_ratio: 2,
             layer_norm_eps: 1e-6,
-            region_grid: Some(RegionGrid {
-                columns: 1,
-                rows: 1,
-            }),
-        };
+            region_grid: Some(RegionGrid { columns, rows: 1 }),
+        }
+    }
+
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().expect("flat").to_vec1().expect("vec")
+    }
+
+    #[test]
+    fn the_blocked_inference_path_gives_the_training_layers_features() {
+        let cfg = small_config(2);
+        let (n, t, d) = (5, 4, 16);
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let mut enc = TemporalEncoder::load(t, d, &cfg, vb).expect("encoder");
+        // Random values everywhere (time embeddings and norms included, not their zero/one init).
+        for (i, var) in vm.all_vars().iter().enumerate() {
+            let r = Tensor::randn(0f32, 0.3, var.shape(), &Device::Cpu).expect("randn");
+            let r = if i % 2 == 0 {
+                (r + 1.0).expect("shift")
+            } else {
+                r
+            };
+            var.set(&r).expect("set");
+        }
+        let p = cfg.positions_per_frame();
+        let x = Tensor::randn(0f32, 1.0, (n, t, p, d), &Device::Cpu).expect("tokens");
+        let reference = values(&enc.forward(&x).expect("forward"));
+        let prepared = enc.prepare_inference(MatmulType::F32);
+        if let Err(why) = super::super::onednn::f32_support() {
+            // Without oneDNN there is no inference path to compare, and preparing one says so.
+            assert!(prepared.is_err(), "prepared without oneDNN ({why})");
+            return;
+        }
+        prepared.expect("prepare");
+        let layers = enc.inference.clone().expect("layers");
+        // One trajectory per block, two (the last block short), all at once, and the default.
+        for block in [Some(1), Some(2), Some(n), None] {
+            let got = values(&enc.forward_blocked(&layers, &x, block).expect("blocked"));
+            assert_eq!(got.len(), reference.len());
+            let diff = got
+                .iter()
+                .zip(&reference)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(diff < 1e-4, "block {block:?}: differs by {diff}");
+        }
+        // And `forward` takes that path once prepared.
+        let via_forward = values(&enc.forward(&x).expect("forward"));
+        assert_ne!(
+            via_forward, reference,
+            "forward did not take the oneDNN path"
+        );
+        let spread = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(spread > 0.1, "features are all near zero: {spread}");
+    }
+
+    #[test]
+    fn region_tokens_carry_change_not_static_content() {
+        let cfg = small_config(1);
         let (t, d) = (4, 8);
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);

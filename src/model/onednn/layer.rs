@@ -44,9 +44,10 @@ pub struct OnednnLayer {
 }
 
 /// The intermediates of a forward through the layers, grown as needed and reused by every
-/// layer (one set per forward, not one per operation).
+/// layer (one set per forward, not one per operation; callers that run many blocks of rows
+/// keep one across them, [`run_layers_with`]).
 #[derive(Default)]
-struct Scratch {
+pub struct Scratch {
     h32: Vec<f32>,
     h16: Vec<bf16>,
     qkv: Vec<f32>,
@@ -154,9 +155,20 @@ pub fn run_layers(
     frames: usize,
     tokens: usize,
 ) -> Result<(), String> {
-    let mut scratch = Scratch::default();
+    run_layers_with(layers, x, frames, tokens, &mut Scratch::default())
+}
+
+/// [`run_layers`] with the caller's `scratch` (kept across calls, so that running many blocks
+/// of rows allocates, and page-faults, the intermediates once).
+pub fn run_layers_with(
+    layers: &[OnednnLayer],
+    x: &mut [f32],
+    frames: usize,
+    tokens: usize,
+    scratch: &mut Scratch,
+) -> Result<(), String> {
     for layer in layers {
-        layer.forward(x, frames, tokens, &mut scratch)?;
+        layer.forward(x, frames, tokens, scratch)?;
     }
     Ok(())
 }

@@ -9,7 +9,7 @@ mod ffi;
 mod layer;
 mod linear;
 
-pub use layer::{run_layers, run_layers_on, LayerWeights, OnednnLayer};
+pub use layer::{run_layers, run_layers_on, run_layers_with, LayerWeights, OnednnLayer, Scratch};
 pub use linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src, ROW_BLOCK, TAIL_ROWS};
 
 /// Whether the bf16 path can run here; `Err` says why not (no library, old version, no bf16
