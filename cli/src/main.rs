@@ -157,6 +157,8 @@ fn write_default_model(backbones: &std::path::Path, out: &std::path::Path) -> an
 }
 
 fn main() -> anyhow::Result<()> {
+    // Before any thread starts (adapt2reward::model::onednn::openmp): a short OpenMP spin.
+    adapt2reward::model::onednn::openmp::default_spin();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

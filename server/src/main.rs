@@ -1,6 +1,7 @@
 //! `a2r-server`: the adapt2reward gRPC server binary. Parses the flags, sets up logging, binds
 //! the port and runs [`a2r_server::run`] until SIGTERM/SIGINT; a model that cannot be loaded
-//! stops it with exit status 1 and a message naming the file and the key.
+//! stops it with exit status 1 and a message naming the file and the key. Before anything
+//! else it sets how oneDNN's OpenMP threads wait (`adapt2reward::model::onednn::openmp`).
 use std::path::Path;
 
 use a2r_server::{LogFormat, ServeError, ServerArgs};
@@ -48,10 +49,22 @@ async fn shutdown_signal() {
     }
 }
 
-#[tokio::main]
-async fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<()> {
+    // Before any thread starts: how oneDNN's OpenMP threads wait (a short spin unless the user
+    // set OMP_WAIT_POLICY or GOMP_SPINCOUNT; adapt2reward::model::onednn::openmp).
+    let spin = adapt2reward::model::onednn::openmp::default_spin();
     let args = ServerArgs::parse();
     init_tracing(args.log_format);
+    if let Some((k, v)) = spin {
+        tracing::debug!("{k}={v} (OpenMP threads spin briefly, then sleep)");
+    }
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?
+        .block_on(serve(args))
+}
+
+async fn serve(args: ServerArgs) -> anyhow::Result<()> {
     let listener = tokio::net::TcpListener::bind(args.addr).await?;
     if let Some(p) = &args.bound_addr_file {
         write_bound_addr(p, &listener.local_addr()?)?;

@@ -4,10 +4,11 @@
 //! (`linear.rs`), in f32 or in bf16 on this CPU's matrix units (AMX-BF16 tiles, or
 //! AVX512-BF16), and the transformer layer built from them on raw buffers (`layer.rs`).
 //!
-//! `ffi.rs` holds the oneDNN C API of both major versions.
+//! `ffi.rs` holds the oneDNN C API of both major versions; `openmp.rs` how its threads wait.
 mod ffi;
 mod layer;
 mod linear;
+pub mod openmp;
 
 pub use layer::{run_layers, run_layers_on, run_layers_with, LayerWeights, OnednnLayer, Scratch};
 pub use linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src, ROW_BLOCK, TAIL_ROWS};
