@@ -21,8 +21,8 @@ use crate::config::TemporalConfig;
 pub const POSITIONS_PER_FRAME: usize = 2;
 
 /// Rows (token positions × frames) per block of the inference path: whole trajectories whose
-/// layer intermediates stay in cache. All 300 × 4 frames' 60,000 rows at once put 0.5 GB of
-/// intermediates through memory (and page faults) per layer. Chosen by measurement
+/// layer intermediates stay in cache (all 300 × 4 frames' 60,000 rows at once put 0.5 GB of
+/// intermediates through memory per layer). Chosen by measurement
 /// (`cargo bench --bench gemm_peak`, its temporal-encoder lines, 2026-12-16): in bf16 512,
 /// 1,024, 2,048 and 4,096 rows took 0.91, 0.73, 0.63 and 0.64 s for 300 trajectories, all
 /// at once 1.11 s; in f32 the block hardly matters (2.2-2.6 s). `A2R_TEMPORAL_ROWS` overrides it.
@@ -70,10 +70,22 @@ impl Layer {
 
 /// Frames' tokens [N, T, P, D] → video feature [N, T·P·D] (outputs concatenated in time order);
 /// P = `TemporalConfig::positions_per_frame`.
+/// What the inference forward runs with, read out of the tensors once by
+/// [`TemporalEncoder::prepare_inference`]: the layers on oneDNN, the time embeddings [T·D] and
+/// the final LayerNorm.
+#[derive(Debug)]
+struct InferencePath {
+    layers: Vec<OnednnLayer>,
+    time: Vec<f32>,
+    norm_weight: Vec<f32>,
+    norm_bias: Vec<f32>,
+    eps: f32,
+}
+
 #[derive(Debug, Clone)]
 pub struct TemporalEncoder {
-    /// Set by [`TemporalEncoder::prepare_inference`]: the layers on oneDNN used from then on.
-    inference: Option<Arc<Vec<OnednnLayer>>>,
+    /// Set by [`TemporalEncoder::prepare_inference`]: what every later forward runs with.
+    inference: Option<Arc<InferencePath>>,
     time_embeddings: Tensor,
     layers: Vec<Layer>,
     norm: LayerNorm,
@@ -118,7 +130,15 @@ impl TemporalEncoder {
                 OnednnLayer::new(&w, ty).map_err(candle_core::Error::Msg)
             })
             .collect::<Result<Vec<_>>>()?;
-        self.inference = Some(Arc::new(layers));
+        let values = |t: &Tensor| -> Result<Vec<f32>> { t.flatten_all()?.to_vec1() };
+        let (weight, bias, eps) = self.norm.params();
+        self.inference = Some(Arc::new(InferencePath {
+            layers,
+            time: values(&self.time_embeddings)?,
+            norm_weight: values(weight)?,
+            norm_bias: values(bias)?,
+            eps: eps as f32,
+        }));
         Ok(())
     }
 
@@ -137,23 +157,18 @@ impl TemporalEncoder {
     /// [`Self::prepare_inference`].
     pub fn forward_inference(&self, tokens: &Tensor, block: Option<usize>) -> Result<Tensor> {
         match &self.inference {
-            Some(layers) => self.forward_blocked(layers, tokens, block),
+            Some(path) => Self::forward_blocked(path, tokens, block),
             None => candle_core::bail!("the temporal encoder is not prepared for inference"),
         }
     }
 
     fn forward_blocked(
-        &self,
-        layers: &[OnednnLayer],
+        path: &InferencePath,
         tokens: &Tensor,
         block: Option<usize>,
     ) -> Result<Tensor> {
         let (n, t, p, d) = tokens.dims4()?;
         let src: Vec<f32> = tokens.flatten_all()?.to_vec1()?;
-        let time: Vec<f32> = self.time_embeddings.flatten_all()?.to_vec1()?;
-        let (gamma, beta, eps) = self.norm.params();
-        let gamma: Vec<f32> = gamma.flatten_all()?.to_vec1()?;
-        let beta: Vec<f32> = beta.flatten_all()?.to_vec1()?;
         let per_trajectory = t * p * d;
         let block = block
             .unwrap_or_else(|| inference_block_rows() / (t * p))
@@ -163,51 +178,26 @@ impl TemporalEncoder {
         let mut normed = vec![0f32; block * per_trajectory];
         let mut mean = vec![0f32; d];
         let mut scratch = Scratch::default();
-        let inv_t = 1.0 / t as f32;
         for b0 in (0..n).step_by(block) {
             let nb = block.min(n - b0);
-            let x = &mut x[..nb * per_trajectory];
-            for j in 0..nb {
-                let traj = &src[(b0 + j) * per_trajectory..(b0 + j + 1) * per_trajectory];
-                for q in 0..p {
-                    let relative = q >= POSITIONS_PER_FRAME;
-                    if relative {
-                        mean.iter_mut().for_each(|m| *m = 0.0);
-                        for f in 0..t {
-                            let v = &traj[(f * p + q) * d..(f * p + q + 1) * d];
-                            mean.iter_mut().zip(v).for_each(|(m, v)| *m += v);
-                        }
-                        mean.iter_mut().for_each(|m| *m *= inv_t);
-                    }
-                    for f in 0..t {
-                        let v = &traj[(f * p + q) * d..(f * p + q + 1) * d];
-                        let e = &time[f * d..(f + 1) * d];
-                        let row = ((j * p + q) * t + f) * d;
-                        let dst = &mut x[row..row + d];
-                        if relative {
-                            for k in 0..d {
-                                dst[k] = (v[k] - mean[k]) + e[k];
-                            }
-                        } else {
-                            for k in 0..d {
-                                dst[k] = v[k] + e[k];
-                            }
-                        }
-                    }
-                }
+            let rows = nb * per_trajectory;
+            let (src, out) = (&src[b0 * per_trajectory..], &mut out[b0 * per_trajectory..]);
+            let x = &mut x[..rows];
+            for (traj, rows) in src
+                .chunks_exact(per_trajectory)
+                .zip(x.chunks_exact_mut(per_trajectory))
+            {
+                trajectory_rows(traj, &path.time, (t, p, d), &mut mean, rows);
             }
-            run_layers_with(layers, x, nb * p, t, &mut scratch).map_err(candle_core::Error::Msg)?;
-            let normed = &mut normed[..nb * per_trajectory];
-            layer_norm_into(x, &gamma, &beta, eps as f32, normed);
-            for j in 0..nb {
-                let dst = &mut out[(b0 + j) * per_trajectory..(b0 + j + 1) * per_trajectory];
-                for q in 0..p {
-                    for f in 0..t {
-                        let row = ((j * p + q) * t + f) * d;
-                        dst[(f * p + q) * d..(f * p + q + 1) * d]
-                            .copy_from_slice(&normed[row..row + d]);
-                    }
-                }
+            run_layers_with(&path.layers, x, nb * p, t, &mut scratch)
+                .map_err(candle_core::Error::Msg)?;
+            let normed = &mut normed[..rows];
+            layer_norm_into(x, &path.norm_weight, &path.norm_bias, path.eps, normed);
+            for (rows, dst) in normed
+                .chunks_exact(per_trajectory)
+                .zip(out.chunks_exact_mut(per_trajectory))
+            {
+                time_major(rows, (t, p, d), dst);
             }
         }
         Tensor::from_vec(out, (n, t * p * d), tokens.device())
@@ -229,9 +219,9 @@ impl TemporalEncoder {
                 tokens.dims()
             );
         }
-        if let Some(layers) = &self.inference {
+        if let Some(path) = &self.inference {
             if tokens.device().is_cpu() {
-                return self.forward_blocked(layers, tokens, None);
+                return Self::forward_blocked(path, tokens, None);
             }
         }
         let tokens = if p > POSITIONS_PER_FRAME {
@@ -259,6 +249,48 @@ impl TemporalEncoder {
             .reshape((n, p, t, d))?
             .permute((0, 2, 1, 3))?;
         x.contiguous()?.reshape((n, t * p * d))
+    }
+}
+
+/// One trajectory's layer input rows from its frame tokens `traj` [T, P, D]: in [position, time]
+/// order, each region token (positions from [`POSITIONS_PER_FRAME`] on) minus its mean over the
+/// frames, plus the frame's time embedding (`time` [T, D]). `mean` is a D-long scratch.
+fn trajectory_rows(
+    traj: &[f32],
+    time: &[f32],
+    (t, p, d): (usize, usize, usize),
+    mean: &mut [f32],
+    rows: &mut [f32],
+) {
+    let token = |f: usize, q: usize| &traj[(f * p + q) * d..(f * p + q + 1) * d];
+    let inv_t = 1.0 / t as f32;
+    for q in 0..p {
+        let relative = q >= POSITIONS_PER_FRAME;
+        mean.fill(0.0);
+        if relative {
+            for f in 0..t {
+                mean.iter_mut().zip(token(f, q)).for_each(|(m, v)| *m += v);
+            }
+            mean.iter_mut().for_each(|m| *m *= inv_t);
+        }
+        for f in 0..t {
+            let row = &mut rows[(q * t + f) * d..(q * t + f + 1) * d];
+            let e = &time[f * d..(f + 1) * d];
+            for (((o, v), m), e) in row.iter_mut().zip(token(f, q)).zip(&*mean).zip(e) {
+                *o = if relative { (v - m) + e } else { v + e };
+            }
+        }
+    }
+}
+
+/// One trajectory's output rows, [position, time] order, written to `dst` in [time, position]
+/// order.
+fn time_major(rows: &[f32], (t, p, d): (usize, usize, usize), dst: &mut [f32]) {
+    for q in 0..p {
+        for f in 0..t {
+            dst[(f * p + q) * d..(f * p + q + 1) * d]
+                .copy_from_slice(&rows[(q * t + f) * d..(q * t + f + 1) * d]);
+        }
     }
 }
 
@@ -365,10 +397,9 @@ mod tests {
             return;
         }
         prepared.expect("prepare");
-        let layers = enc.inference.clone().expect("layers");
         // One trajectory per block, two (the last block short), all at once, and the default.
         for block in [Some(1), Some(2), Some(n), None] {
-            let got = values(&enc.forward_blocked(&layers, &x, block).expect("blocked"));
+            let got = values(&enc.forward_inference(&x, block).expect("blocked"));
             assert_eq!(got.len(), reference.len());
             let diff = got
                 .iter()

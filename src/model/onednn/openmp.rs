@@ -5,8 +5,8 @@
 //! processes need. A short spin keeps the first and gives up the second: measured on the 2-core
 //! AMX machine (README, Measured), `GOMP_SPINCOUNT=10000` scores a lone 300 × 4 request as fast
 //! as the default (4.38 / 4.57 s against 4.49 / 4.38 s; `OMP_WAIT_POLICY=passive` 5.63 / 6.35 s)
-//! and a G = 300 visual-MPC step beside the simulator's workers in 15.2 / 14.5 s (default 16.5 /
-//! 18.5 s, passive 14.2 / 14.2 s).
+//! and a G = 300 visual-MPC step beside the simulator's workers in 14.1 / 14.8 s (default spin
+//! 16.6 / 18.9 s, passive 14.2 / 15.1 s).
 //!
 //! libgomp reads its settings when it is loaded (with oneDNN, at the first model load), so the
 //! binaries call [`default_spin`] first thing in `main`, before any thread starts.
