@@ -133,6 +133,17 @@ finetune() {
 # task), 200 steps: does the paper protocol's drawer ranking for the planner come back, and at
 # what cost to the other cameras?
 finetune ft86-traincam-a2r-112x84 mix-a2r-112x84-aug2-regions8x6 train 2
+# The default fine-tuned on hard examples from the planner's candidate sets
+# (scripts/experiments/mine_hard.sh: the failures the default scores highest and the successes
+# it scores lowest among 32 planner proposals, in randomised training scenes), merged into its
+# own data ("randomized train"), from its own adapter, EPOCHS_HARD x STEPS steps.
+HARD=${HARD:-$DATA/hard}
+if [ -d "$HARD" ] && wanted hard-ft-a2r-112x84; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
+    "$HARD" | tail -n 1
+  fit hard-ft-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" "${EPOCHS_HARD:-3}" \
+    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

@@ -1,0 +1,81 @@
+"""``metaworld.mine``: hard examples from a planner's candidate sets, scored by a real server."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from adapt2reward_client import RewardClient
+from adapt2reward_client.episodes import EpisodeDataset
+from adapt2reward_sim.metaworld import mine
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from helpers import init_tiny_model, start_server, stop_server
+
+
+def test_choose_keeps_the_best_scored_failures_and_the_worst_scored_successes() -> None:
+    scores = [0.9, 0.1, 0.5, 0.7, 0.3, 0.8]
+    success = [False, True, False, True, True, False]
+    picks = mine.choose(scores, success, keep=2)
+    assert [(p.index, p.success, p.rank) for p in picks] == [
+        (0, False, 0),
+        (5, False, 1),
+        (1, True, 5),
+        (4, True, 4),
+    ]
+    # Fewer successes than asked for: all of them.
+    assert [p.index for p in mine.choose(scores, [True] + [False] * 5, keep=3)] == [5, 3, 2, 0]
+
+
+def test_positions_names_a_missing_frame() -> None:
+    assert mine.positions([2, 7, 14, 17, 22], [7, 22]) == [1, 4]
+    with pytest.raises(ValueError, match=r"frames \[8\]"):
+        mine.positions([2, 7, 14], [7, 8])
+
+
+def test_mine_writes_the_sets_picks_with_their_stored_frames_and_resumes(tmp_path: Path) -> None:
+    """Two sets of 6 candidates: each kept episode is a candidate of its set with the label the
+    criterion gave it, the kept failures are the set's best-scored ones by the served reward
+    (rescored here from the stored frames at the sampled positions), and a rerun adds nothing."""
+    model = init_tiny_model(tmp_path / "tiny", seed=3)
+    server = start_server(model, tmp_path / "server")
+    out = tmp_path / "hard"
+    args = ["--addr", server.address, "--task", "close_drawer", "--sets", "2"]
+    args += ["--candidates", "6", "--keep", "2", "--out", str(out)]
+    try:
+        assert mine.main(args) == 0
+        sets = [json.loads(x) for x in (out / "sets-close_drawer.jsonl").read_text().splitlines()]
+        assert [s["seed"] for s in sets] == [mine.set_seed(0, 0), mine.set_seed(0, 1)]
+        data = EpisodeDataset.open(out)
+        records = data.records
+        assert len(records) == sum(len(s["picked"]) for s in sets) > 0
+        with RewardClient(server.address) as c:
+            for s in sets:
+                kept = [r for r in records if r.seed == s["seed"]]
+                assert sorted(r.metadata["candidate"] for r in kept) == sorted(s["picked"])
+                by_score = sorted(range(6), key=lambda i: -s["rewards"][i])
+                best_fails = [i for i in by_score if not s["success"][i]][:2]
+                worst_wins = [i for i in reversed(by_score) if s["success"][i]][:2]
+                assert sorted(r.metadata["candidate"] for r in kept if not r.success) == sorted(
+                    best_fails
+                )
+                assert sorted(r.metadata["candidate"] for r in kept if r.success) == sorted(
+                    worst_wins
+                )
+                for r in kept:
+                    assert r.success == s["success"][r.metadata["candidate"]]
+                    frames = data.load_frames(r)
+                    assert frames.shape[0] == 12 and r.source == mine.SOURCE
+                    assert r.metadata["frames_after_action"][:3] == [3, 8, 15]
+                    # Segment middles 8, 23, 38, 53 are stored frames 1, 4, 7, 10: the stored
+                    # frames rescore to the score the set was ranked by.
+                    score = c.score("closing drawer", [frames[[1, 4, 7, 10]]], sample=False)[0]
+                    assert score.reward == pytest.approx(r.metadata["score"], abs=1e-4)
+        assert mine.main(args) == 0
+        assert len(EpisodeDataset.open(out).records) == len(records)
+        assert len((out / "sets-close_drawer.jsonl").read_text().splitlines()) == 2
+    finally:
+        stop_server(server)

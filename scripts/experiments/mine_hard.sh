@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Issue 9: hard examples from the planner's own candidate sets (metaworld.mine): in randomised
+# training scenes (the held-out camera band and the test colour schemes excluded, as
+# collect_randomized.sh; start states apart from every evaluation's), G = 32 planner proposals
+# per set scored by MODEL served on 127.0.0.1:$PORT, the 3 best-scored failures and the 3
+# worst-scored successes of each set kept. The drawer and the faucet get uniform proposals (what
+# their closed loop uses), the cup tasks smooth ones. Resumable (rerun to continue).
+# Output: $OUT (default $DATA/hard); sets-<task>.jsonl has every set's scores and outcomes.
+# ROUND=r seeds another round (e.g. mined with the model fine-tuned on round 0).
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+DATA=${DATA:-data/metaworld}
+PY=${PY:-.venv/bin/python}
+BIN=${BIN:-./target/release}
+MODEL=${MODEL:-models/adapt2reward-metaworld}
+OUT=${OUT:-$DATA/hard}
+PORT=${PORT:-50199}
+ROUND=${ROUND:-0}
+SETS_DRAWER=${SETS_DRAWER:-100}
+SETS_OTHER=${SETS_OTHER:-40}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+A2R_METRICS_ADDR=off "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$MODEL" \
+  > "$OUT.server.log" 2>&1 &
+pid=$!
+trap 'kill $pid; wait $pid || true' EXIT
+mine() {
+  local task=$1 sets=$2 proposal=$3 s=$SECONDS
+  "$PY" -m adapt2reward_sim.metaworld.mine --addr "127.0.0.1:$PORT" --task "$task" \
+    --sets "$sets" --proposal "$proposal" --candidates 32 --keep 3 --seed "$ROUND" \
+    --out "$OUT" 2>&1 | tail -n 1
+  echo "mined $task: $((SECONDS - s)) s"
+}
+mkdir -p "$OUT"
+mine close_drawer "$SETS_DRAWER" uniform
+mine move_faucet_handle "$SETS_OTHER" uniform
+mine push_cup_away "$SETS_OTHER" smooth
+mine push_cup_left_to_right "$SETS_OTHER" smooth
