@@ -11,6 +11,7 @@ use std::time::Instant;
 
 use adapt2reward::config::{FrameEncoderConfig, Precision};
 use adapt2reward::model::attention::attention_into;
+use adapt2reward::model::attention_bf16;
 use adapt2reward::model::frame_encoder::FrameEncoder;
 use adapt2reward::model::onednn::{self, DnnlLinear, Dst, Epilogue, MatmulType, Src};
 use adapt2reward::weights::CheckedWeights;
@@ -148,6 +149,36 @@ fn main() {
                 median(20, || attention_into(&src, &mut dst, frames, l, heads))
             }
         };
+        if ty == MatmulType::Bf16 && attention_bf16::available() {
+            // The bf16 path's own kernels (bf16 in and out), as the layers run them: on AMX
+            // tiles where the CPU has them, and the AVX512-BF16 vector kernel.
+            let src16: Vec<bf16> = src.iter().map(|&v| bf16::from_f32(v)).collect();
+            let mut dst = vec![bf16::ZERO; frames * l * d];
+            let mut run = |vector: bool| {
+                if vector {
+                    std::env::set_var("A2R_BF16_ATTENTION", "vector");
+                }
+                let t = median(20, || {
+                    attention_bf16::attention_bf16_into(&src16, &mut dst, frames, l, heads)
+                });
+                std::env::remove_var("A2R_BF16_ATTENTION");
+                t
+            };
+            let tiles = attention_bf16::uses_tiles(l);
+            for (name, t) in [("AMX tiles", tiles), ("AVX512-BF16 vectors", false)] {
+                if name.starts_with("AMX") && !t {
+                    continue;
+                }
+                let b = run(!t);
+                println!(
+                    "Bf16 attention, bf16 kernel on {name:<20} {:>8.0} GFLOP/s ({:.1} us per frame and layer; {:.2}x the f32 kernel)",
+                    (2 * 2 * l * l * d * frames) as f64 / b / 1e9,
+                    b / frames as f64 * 1e6,
+                    a / b
+                );
+            }
+            bf16_attention_encoders(load, &images, frames);
+        }
         let layers = cfg.num_hidden_layers as f64;
         println!(
             "{ty:?} attention, {frames} frames x {l} tokens      {:>8.0} GFLOP/s ({:.1} us per frame and layer; {:.0}% of the encoder's time)",
@@ -157,6 +188,45 @@ fn main() {
         );
     }
     temporal_blocks(&dev, &types);
+}
+
+/// The bf16 frame encoder with its bf16 attention kernel (on AMX tiles where the CPU has them),
+/// with the AVX512-BF16 vector kernel (`A2R_BF16_ATTENTION=vector`) and with the f32 attention
+/// kernel (`A2R_BF16_ATTENTION=0` when it is prepared), alternating, medians of 3 rounds of 3.
+fn bf16_attention_encoders(load: impl Fn() -> FrameEncoder, images: &Tensor, frames: usize) {
+    let mut with = load();
+    with.prepare_inference(Precision::Bf16).expect("prepare");
+    // The bench is single-threaded here: nothing else reads the environment meanwhile.
+    std::env::set_var("A2R_BF16_ATTENTION", "0");
+    let mut without = load();
+    without.prepare_inference(Precision::Bf16).expect("prepare");
+    std::env::remove_var("A2R_BF16_ATTENTION");
+    let mut t = [Vec::new(), Vec::new(), Vec::new()];
+    for _ in 0..3 {
+        t[0].push(median(3, || {
+            with.forward(images).expect("forward");
+        }));
+        std::env::set_var("A2R_BF16_ATTENTION", "vector");
+        t[1].push(median(3, || {
+            with.forward(images).expect("forward");
+        }));
+        std::env::remove_var("A2R_BF16_ATTENTION");
+        t[2].push(median(3, || {
+            without.forward(images).expect("forward");
+        }));
+    }
+    for v in &mut t {
+        v.sort_by(f64::total_cmp);
+    }
+    let fps = |v: &Vec<f64>| frames as f64 / v[1];
+    println!(
+        "Bf16 frame encoder: bf16 attention {:.1} frames/s (tiles where the CPU has them), vector bf16 attention {:.1}, f32 attention {:.1} ({:.3}x and {:.3}x the f32 attention's)",
+        fps(&t[0]),
+        fps(&t[1]),
+        fps(&t[2]),
+        t[2][1] / t[0][1],
+        t[2][1] / t[1][1]
+    );
 }
 
 /// The temporal encoder's inference path over 300 trajectories of the default model at several

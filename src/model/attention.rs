@@ -211,7 +211,9 @@ fn real_lanes(l: usize, v: usize) -> u16 {
 /// [`exp_nonpositive`] on 16 lanes (the same polynomial, with fused multiply-adds).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn exp_nonpositive_avx512(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
+pub(crate) unsafe fn exp_nonpositive_avx512(
+    x: std::arch::x86_64::__m512,
+) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
     let tiny = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_set1_ps(EXP_FLUSH_BELOW));
     let x = _mm512_max_ps(x, _mm512_set1_ps(EXP_CLAMP));

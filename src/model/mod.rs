@@ -1,6 +1,8 @@
 //! The model: frame encoder (DINOv2), text encoder (BERT/MiniLM) with failure prompts,
 //! temporal encoder, heads, and the reward they give.
 pub mod attention;
+pub mod attention_amx;
+pub mod attention_bf16;
 pub mod batch;
 pub mod frame_encoder;
 pub mod kernels;

@@ -4,8 +4,10 @@
 //!
 //! ```text
 //! h   = LN1(x)                       (written in the matmul's input type)
-//! qkv = h Wqkvᵀ + b                  (1/√d folded into the query weights)
-//! h   = attention(qkv)               (fused kernel, written in the input type)
+//! qkv = h Wqkvᵀ + b                  (1/√d folded into the query weights; bf16 out in the
+//!                                     bf16 path where the CPU has AVX512-BF16)
+//! h   = attention(qkv)               (fused kernel, written in the input type: `attention.rs`,
+//!                                     or `attention_bf16.rs` on bf16 dot products)
 //! x  += h Woᵀ + b                    (LayerScale folded; the add is the matmul's sum post-op)
 //! h   = LN2(x)
 //! g   = GELU(h W1ᵀ + b)              (GELU in the epilogue; bf16 out in the bf16 path)
@@ -16,6 +18,7 @@ use half::bf16;
 
 use super::linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src};
 use crate::model::attention::attention_into;
+use crate::model::attention_bf16;
 use crate::model::kernels::{layer_norm_into, Elem};
 
 /// The f32 weights of one layer, already rewritten for inference (fused QKV, folded scales).
@@ -41,6 +44,18 @@ pub struct OnednnLayer {
     fc2: DnnlLinear,
     heads: usize,
     ty: MatmulType,
+    /// The bf16 path's attention on bf16 dot products (`attention_bf16`), the QKV projection
+    /// writing bf16 for it.
+    bf16_attention: bool,
+}
+
+/// Whether a bf16 layer with heads of size `d` runs its attention on bf16 dot products: where
+/// the CPU has them and `A2R_BF16_ATTENTION` is not `0` (the knob of the benchmark comparing
+/// the two kernels).
+pub fn bf16_attention_for(d: usize) -> bool {
+    attention_bf16::available()
+        && attention_bf16::supports_head_size(d)
+        && std::env::var("A2R_BF16_ATTENTION").map_or(true, |v| v.trim() != "0")
 }
 
 /// The intermediates of a forward through the layers, grown as needed and reused by every
@@ -51,6 +66,7 @@ pub struct Scratch {
     h32: Vec<f32>,
     h16: Vec<bf16>,
     qkv: Vec<f32>,
+    qkv16: Vec<bf16>,
     g32: Vec<f32>,
     g16: Vec<bf16>,
 }
@@ -81,22 +97,41 @@ impl OnednnLayer {
             output: g_out,
         };
         let lin = |(wt, b): &(Tensor, Tensor), e| DnnlLinear::new(wt, b, ty, e);
+        let d = w.norm1.0.elem_count();
+        let bf16_attention = ty == MatmulType::Bf16
+            && w.heads > 0
+            && d.is_multiple_of(w.heads)
+            && bf16_attention_for(d / w.heads);
+        let qkv_out = Epilogue {
+            output: if bf16_attention {
+                Output::Bf16
+            } else {
+                Output::F32
+            },
+            ..Epilogue::PLAIN
+        };
         Ok(Self {
             ln1: (vec1(&w.norm1.0)?, vec1(&w.norm1.1)?),
             ln2: (vec1(&w.norm2.0)?, vec1(&w.norm2.1)?),
             eps: w.eps as f32,
-            qkv: lin(&w.qkv, Epilogue::PLAIN)?,
+            qkv: lin(&w.qkv, qkv_out)?,
             out: lin(&w.out, Epilogue::RESIDUAL)?,
             fc1: lin(&w.fc1, gelu)?,
             fc2: lin(&w.fc2, Epilogue::RESIDUAL)?,
             heads: w.heads,
             ty,
+            bf16_attention,
         })
     }
 
     /// The matmul kernel oneDNN chose for the projections (e.g. `brg:avx512_core_amx_bf16`).
     pub fn implementation(&self) -> &str {
         self.qkv.implementation()
+    }
+
+    /// Whether the attention runs on bf16 dot products ([`bf16_attention_for`]).
+    pub fn bf16_attention(&self) -> bool {
+        self.bf16_attention
     }
 
     /// Updates `x` [frames · tokens, D] in place.
@@ -131,16 +166,27 @@ impl OnednnLayer {
             h32,
             h16,
             qkv,
+            qkv16,
             g32,
             g16,
         } = s;
-        let qkv = sized(qkv, m * n_qkv);
+        if self.bf16_attention {
+            let qkv = sized(qkv16, m * n_qkv);
+            let h = sized(h16, m * d);
+            layer_norm_into(x, &self.ln1.0, &self.ln1.1, self.eps, h);
+            self.qkv.run(Src::Bf16(h), m, Dst::Bf16(qkv))?;
+            attention_bf16::attention_bf16_into(qkv, h, frames, tokens, self.heads);
+            self.out.run(Src::Bf16(h), m, Dst::F32(x))?;
+        } else {
+            let qkv = sized(qkv, m * n_qkv);
+            let h = sized(T::pick(h32, h16), m * d);
+            layer_norm_into(x, &self.ln1.0, &self.ln1.1, self.eps, h);
+            self.qkv.run(T::src(h), m, Dst::F32(qkv))?;
+            attention_into(qkv, h, frames, tokens, self.heads);
+            self.out.run(T::src(h), m, Dst::F32(x))?;
+        }
         let h = sized(T::pick(h32, h16), m * d);
         let g = sized(T::pick(g32, g16), m * n_mlp);
-        layer_norm_into(x, &self.ln1.0, &self.ln1.1, self.eps, h);
-        self.qkv.run(T::src(h), m, Dst::F32(qkv))?;
-        attention_into(qkv, h, frames, tokens, self.heads);
-        self.out.run(T::src(h), m, Dst::F32(x))?;
         layer_norm_into(x, &self.ln2.0, &self.ln2.1, self.eps, h);
         self.fc1.run(T::src(h), m, T::dst(g))?;
         self.fc2.run(T::src(g), m, Dst::F32(x))?;
