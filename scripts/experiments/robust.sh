@@ -144,6 +144,21 @@ if [ -d "$HARD" ] && wanted hard-ft-a2r-112x84; then
   fit hard-ft-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" "${EPOCHS_HARD:-3}" \
     --base-model models/adapt2reward-metaworld --init-adapter-from-base
 fi
+# The same with the hard failures alone (the mined successes left out), 200 steps: the hard
+# successes are jittery planner proposals that happen to close the drawer.
+if [ -d "$HARD" ] && wanted hardneg-ft-a2r-112x84; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hardneg" \
+    --failures-only "$HARD" "$DATA/randomized" "$HARD" | tail -n 1
+  fit hardneg-ft-a2r-112x84 "randomized train" "$DATA/randomized-hardneg" "$AUG" 2 \
+    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+fi
+# And with the hard successes alone (the mined failures left out), 200 steps.
+if [ -d "$HARD" ] && wanted hardpos-ft-a2r-112x84; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hardpos" \
+    --successes-only "$HARD" "$DATA/randomized" "$HARD" | tail -n 1
+  fit hardpos-ft-a2r-112x84 "randomized train" "$DATA/randomized-hardpos" "$AUG" 2 \
+    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

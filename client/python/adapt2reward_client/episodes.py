@@ -556,7 +556,9 @@ class EpisodeDataset:
 
 
 def merge_datasets(
-    sources: list[str | os.PathLike[str]], out: str | os.PathLike[str]
+    sources: list[str | os.PathLike[str]],
+    out: str | os.PathLike[str],
+    keep: Callable[[Path, EpisodeRecord], bool] | None = None,
 ) -> dict[str, int]:
     """Merge dataset directories into ``out`` (e.g. two domains, to train one model on both).
 
@@ -564,7 +566,9 @@ def merge_datasets(
     where the filesystem cannot link), so nothing is duplicated on disk. Ids must be unique
     across the sources (:class:`EpisodeFormatError` otherwise, naming both). Rerunning is
     cheap and picks up episodes added to a source since: files already there are kept and the
-    index is rewritten atomically. Returns the number of episodes taken from each source.
+    index is rewritten atomically. ``keep(source, record)``, where given, selects the episodes
+    taken (e.g. only a source's failures). Returns the number of episodes taken from each
+    source.
     """
     out = Path(out)
     (out / FRAMES_DIR).mkdir(parents=True, exist_ok=True)
@@ -573,7 +577,11 @@ def merge_datasets(
     counts: dict[str, int] = {}
     for src in map(Path, sources):
         data = EpisodeDataset.open(src)
+        taken = 0
         for r in data:
+            if keep is not None and not keep(src, r):
+                continue
+            taken += 1
             if r.id in origin:
                 raise EpisodeFormatError(f"episode id {r.id!r} is in both {origin[r.id]} and {src}")
             origin[r.id] = src
@@ -585,7 +593,7 @@ def merge_datasets(
                 except OSError:
                     shutil.copy2(data.frames_path(r), dst)
             lines.append(replace(r, path=rel).to_line())
-        counts[str(src)] = len(data)
+        counts[str(src)] = taken
     tmp = out / (INDEX_FILE + ".part")
     tmp.write_text("".join(line + "\n" for line in lines), encoding="utf-8")
     os.replace(tmp, out / INDEX_FILE)

@@ -399,3 +399,23 @@ def test_merge_refuses_an_id_in_two_sources(tmp_path: Path, rng: np.random.Gener
     with pytest.raises(EpisodeFormatError, match="'drawer-0' is in both"):
         merge_datasets([tmp_path / "a", tmp_path / "b"], tmp_path / "joint")
     assert not (tmp_path / "joint" / INDEX_FILE).exists()
+
+
+def test_merge_takes_only_the_episodes_keep_selects(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    a, b, out = tmp_path / "a", tmp_path / "b", tmp_path / "joint"
+    first = write_sample(a, rng)
+    with EpisodeWriter.create(b) as writer:
+        for i in range(4):
+            writer.write(
+                f"hard-{i}",
+                random_frames(rng, 2, 6, 8),
+                instruction="closing drawer",
+                success=i < 2,
+            )
+    counts = merge_datasets([a, b], out, keep=lambda src, r: src != b or not r.success)
+    assert counts == {str(a): 4, str(b): 2}
+    ds = EpisodeDataset.open(out)
+    assert [r.id for r in ds] == [*first, "hard-2", "hard-3"]
+    assert not (out / "frames" / "hard-0.png").exists()
