@@ -144,6 +144,13 @@ if [ -d "$HARD" ] && wanted hard-ft-a2r-112x84; then
   fit hard-ft-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" "${EPOCHS_HARD:-3}" \
     --base-model models/adapt2reward-metaworld --init-adapter-from-base
 fi
+# The same for 100 steps: how much of the ranking comes before the offline loss.
+if [ -d "$HARD" ] && wanted hard-ft100-a2r-112x84; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
+    "$HARD" | tail -n 1
+  fit hard-ft100-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" 1 \
+    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+fi
 # The same with the hard failures alone (the mined successes left out), 200 steps: the hard
 # successes are jittery planner proposals that happen to close the drawer.
 if [ -d "$HARD" ] && wanted hardneg-ft-a2r-112x84; then
