@@ -154,22 +154,18 @@ fn main() {
             // tiles where the CPU has them, and the AVX512-BF16 vector kernel.
             let src16: Vec<bf16> = src.iter().map(|&v| bf16::from_f32(v)).collect();
             let mut dst = vec![bf16::ZERO; frames * l * d];
-            let mut run = |vector: bool| {
-                if vector {
-                    std::env::set_var("A2R_BF16_ATTENTION", "vector");
-                }
-                let t = median(20, || {
-                    attention_bf16::attention_bf16_into(&src16, &mut dst, frames, l, heads)
+            let kernels = [
+                ("AMX tiles", attention_bf16::Bf16Attention::tiles()),
+                (
+                    "AVX512-BF16 vectors",
+                    Some(attention_bf16::Bf16Attention::vector()),
+                ),
+            ];
+            for (name, kernel) in kernels {
+                let Some(kernel) = kernel else { continue };
+                let b = median(20, || {
+                    attention_bf16::attention_bf16_into(&src16, &mut dst, frames, l, heads, kernel)
                 });
-                std::env::remove_var("A2R_BF16_ATTENTION");
-                t
-            };
-            let tiles = attention_bf16::uses_tiles(l);
-            for (name, t) in [("AMX tiles", tiles), ("AVX512-BF16 vectors", false)] {
-                if name.starts_with("AMX") && !t {
-                    continue;
-                }
-                let b = run(!t);
                 println!(
                     "Bf16 attention, bf16 kernel on {name:<20} {:>8.0} GFLOP/s ({:.1} us per frame and layer; {:.2}x the f32 kernel)",
                     (2 * 2 * l * l * d * frames) as f64 / b / 1e9,
@@ -191,29 +187,31 @@ fn main() {
 }
 
 /// The bf16 frame encoder with its bf16 attention kernel (on AMX tiles where the CPU has them),
-/// with the AVX512-BF16 vector kernel (`A2R_BF16_ATTENTION=vector`) and with the f32 attention
-/// kernel (`A2R_BF16_ATTENTION=0` when it is prepared), alternating, medians of 3 rounds of 3.
+/// with the AVX512-BF16 vector kernel and with the f32 attention kernel (each encoder prepared
+/// under `A2R_BF16_ATTENTION` unset, `vector` and `0`: the layers choose their kernel then),
+/// alternating, medians of 3 rounds of 3.
 fn bf16_attention_encoders(load: impl Fn() -> FrameEncoder, images: &Tensor, frames: usize) {
-    let mut with = load();
-    with.prepare_inference(Precision::Bf16).expect("prepare");
     // The bench is single-threaded here: nothing else reads the environment meanwhile.
-    std::env::set_var("A2R_BF16_ATTENTION", "0");
-    let mut without = load();
-    without.prepare_inference(Precision::Bf16).expect("prepare");
+    let encoders: Vec<FrameEncoder> = [None, Some("vector"), Some("0")]
+        .into_iter()
+        .map(|knob| {
+            match knob {
+                Some(v) => std::env::set_var("A2R_BF16_ATTENTION", v),
+                None => std::env::remove_var("A2R_BF16_ATTENTION"),
+            }
+            let mut enc = load();
+            enc.prepare_inference(Precision::Bf16).expect("prepare");
+            enc
+        })
+        .collect();
     std::env::remove_var("A2R_BF16_ATTENTION");
     let mut t = [Vec::new(), Vec::new(), Vec::new()];
     for _ in 0..3 {
-        t[0].push(median(3, || {
-            with.forward(images).expect("forward");
-        }));
-        std::env::set_var("A2R_BF16_ATTENTION", "vector");
-        t[1].push(median(3, || {
-            with.forward(images).expect("forward");
-        }));
-        std::env::remove_var("A2R_BF16_ATTENTION");
-        t[2].push(median(3, || {
-            without.forward(images).expect("forward");
-        }));
+        for (times, enc) in t.iter_mut().zip(&encoders) {
+            times.push(median(3, || {
+                enc.forward(images).expect("forward");
+            }));
+        }
     }
     for v in &mut t {
         v.sort_by(f64::total_cmp);

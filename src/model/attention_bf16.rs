@@ -11,7 +11,7 @@
 //! ```
 //!
 //! Where the CPU has AMX-BF16 the two products run on its tiles instead (`attention_amx.rs`,
-//! the same layouts and roundings; [`uses_tiles`]): on those cores `vdpbf16ps` does no more
+//! the same layouts and roundings; [`Bf16Attention`]): on those cores `vdpbf16ps` does no more
 //! multiply-adds per cycle than f32 FMAs.
 //!
 //! The only roundings beyond the f32 kernel (`attention.rs`) are Q, K, V (the projection's
@@ -81,13 +81,60 @@ impl Shape {
     }
 }
 
+/// Which bf16 attention kernel a layer runs: chosen once, when the layer is prepared
+/// ([`Bf16Attention::choose`]), never per call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Bf16Attention {
+    tiles: bool,
+}
+
+impl Bf16Attention {
+    /// The kernel for heads of size `d`: `None` (the f32 kernel serves) where the CPU lacks
+    /// [`available`]'s features, the head size is not supported or `A2R_BF16_ATTENTION=0`;
+    /// on AMX tiles where the CPU has them, unless `A2R_BF16_ATTENTION=vector` (the
+    /// benchmark's knobs).
+    pub fn choose(d: usize) -> Option<Self> {
+        let knob = std::env::var("A2R_BF16_ATTENTION").unwrap_or_default();
+        if !available() || !supports_head_size(d) || knob.trim() == "0" {
+            return None;
+        }
+        Some(match Self::tiles() {
+            Some(t) if knob.trim() != "vector" => t,
+            _ => Self::vector(),
+        })
+    }
+
+    /// The AVX512-BF16 vector kernel ([`available`] must hold to run it).
+    pub fn vector() -> Self {
+        Bf16Attention { tiles: false }
+    }
+
+    /// The AMX kernel, where the CPU and OS have the tiles.
+    pub fn tiles() -> Option<Self> {
+        attention_amx::available().then_some(Bf16Attention { tiles: true })
+    }
+
+    /// Whether sequences of `l` tokens run on the tiles (shorter ones than
+    /// `attention_amx::MIN_TOKENS` take the vector kernel).
+    pub fn uses_tiles(&self, l: usize) -> bool {
+        self.tiles && l >= attention_amx::MIN_TOKENS
+    }
+}
+
 /// Attention over `src` [B·L, 3·H·d] (bf16; q, k, v, each head-major; q scaled) into `dst`
-/// [B·L, H·d] (bf16), frames in parallel.
+/// [B·L, H·d] (bf16), frames in parallel, with `kernel`.
 ///
 /// # Panics
 /// Where the CPU lacks [`available`]'s features, the head size is not [`supported`]
 /// (`supports_head_size`), or the buffers' sizes do not match (the callers check them first).
-pub fn attention_bf16_into(src: &[bf16], dst: &mut [bf16], b: usize, l: usize, heads: usize) {
+pub fn attention_bf16_into(
+    src: &[bf16],
+    dst: &mut [bf16],
+    b: usize,
+    l: usize,
+    heads: usize,
+    kernel: Bf16Attention,
+) {
     assert!(available(), "bf16 attention needs AVX-512F, BW and BF16");
     assert!(b > 0 && l > 0 && heads > 0, "attention shape");
     let d = src.len() / (b * l * 3 * heads);
@@ -96,12 +143,12 @@ pub fn attention_bf16_into(src: &[bf16], dst: &mut [bf16], b: usize, l: usize, h
     assert_eq!(dst.len(), b * l * heads * d, "attention output");
     let (out_frame, in_frame) = (l * heads * d, l * 3 * heads * d);
     #[cfg(target_arch = "x86_64")]
-    if uses_tiles(l) {
+    if kernel.uses_tiles(l) {
         let shape = attention_amx::Shape::new(l, heads, d);
         for_each_chunk_mut(dst, FRAMES_PER_TASK * out_frame, &|i, dst| {
             let mut scratch = vec![0u32; shape.scratch_words()];
             let src = &src[i * FRAMES_PER_TASK * in_frame..];
-            // SAFETY: `uses_tiles` checked `attention_amx::available`.
+            // SAFETY: a kernel with tiles exists only where `attention_amx::available`.
             let _tiles = unsafe { attention_amx::Tiles::load() };
             for (f, dst) in dst.chunks_exact_mut(out_frame).enumerate() {
                 let src = &src[f * in_frame..(f + 1) * in_frame];
@@ -130,16 +177,6 @@ pub fn attention_bf16_into(src: &[bf16], dst: &mut [bf16], b: usize, l: usize, h
             }
         }
     });
-}
-
-/// Whether [`attention_bf16_into`] runs sequences of `l` tokens on AMX tiles
-/// (`attention_amx`): where the CPU has them, for at least `attention_amx::MIN_TOKENS`
-/// tokens, unless `A2R_BF16_ATTENTION=vector` asks for the AVX512-BF16 kernel (the knob of the
-/// benchmark comparing them).
-pub fn uses_tiles(l: usize) -> bool {
-    l >= attention_amx::MIN_TOKENS
-        && attention_amx::available()
-        && !std::env::var("A2R_BF16_ATTENTION").is_ok_and(|v| v.trim() == "vector")
 }
 
 /// The lanes of 16-lane vector `v` of a row whose first `n` values are real.
@@ -379,9 +416,9 @@ mod tests {
         (x >> 40) as f32 / (1u64 << 23) as f32 - 1.0
     }
 
-    /// The f32 kernel's answer on the bf16-rounded input against this kernel's, for L tokens
+    /// The f32 kernel's answer on the bf16-rounded input against `kernel`'s, for L tokens
     /// (odd and even, fewer than and more than 16/32), H heads of size d.
-    fn matches_f32(b: usize, l: usize, heads: usize, d: usize, scale: f32) {
+    fn matches_f32(b: usize, l: usize, heads: usize, d: usize, scale: f32, kernel: Bf16Attention) {
         let n = b * l * 3 * heads * d;
         let src16: Vec<bf16> = (0..n)
             .map(|i| bf16::from_f32(scale * noise(i, (l * 31 + d) as u64)))
@@ -390,7 +427,7 @@ mod tests {
         let mut want = vec![0f32; b * l * heads * d];
         attention_into(&src32, &mut want, b, l, heads);
         let mut got = vec![bf16::ZERO; b * l * heads * d];
-        attention_bf16_into(&src16, &mut got, b, l, heads);
+        attention_bf16_into(&src16, &mut got, b, l, heads, kernel);
         let mut worst = 0f32;
         for (g, w) in got.iter().zip(&want) {
             worst = worst.max((g.to_f32() - w).abs() / (1.0 + w.abs()));
@@ -398,7 +435,7 @@ mod tests {
         // bf16 has an 8-bit significand: P and the output each round by ≤ 2⁻⁹ relative.
         assert!(
             worst < 1.5e-2,
-            "b {b} l {l} heads {heads} d {d}: worst {worst}"
+            "b {b} l {l} heads {heads} d {d} {kernel:?}: worst {worst}"
         );
         assert!(got.iter().all(|x| x.to_f32().is_finite()));
     }
@@ -409,7 +446,7 @@ mod tests {
         if available() {
             return true;
         }
-        assert!(!crate::model::onednn::bf16_attention_for(64));
+        assert_eq!(Bf16Attention::choose(64), None);
         false
     }
 
@@ -428,14 +465,24 @@ mod tests {
             (1, 16, 2, 32, 1.0),
             (2, 64, 6, 64, 2.0),
         ] {
-            matches_f32(b, l, heads, d, scale);
+            // Both kernels where the CPU has the tiles, the vector one everywhere.
+            for kernel in [Some(Bf16Attention::vector()), Bf16Attention::tiles()]
+                .into_iter()
+                .flatten()
+            {
+                matches_f32(b, l, heads, d, scale, kernel);
+            }
         }
     }
 
     #[test]
     fn the_tiles_serve_frames_where_the_cpu_has_them() {
-        assert_eq!(uses_tiles(49), attention_amx::available());
-        assert!(!uses_tiles(attention_amx::MIN_TOKENS - 1));
+        let chosen = Bf16Attention::choose(64);
+        assert_eq!(chosen.is_some(), available());
+        if let Some(kernel) = chosen {
+            assert_eq!(kernel.uses_tiles(49), attention_amx::available());
+            assert!(!kernel.uses_tiles(attention_amx::MIN_TOKENS - 1));
+        }
         if attention_amx::available() {
             assert!(available(), "AMX without AVX512-BF16");
         }
@@ -452,7 +499,8 @@ mod tests {
             .map(|i| bf16::from_f32(noise(i, 5)))
             .collect();
         let mut out = vec![bf16::ZERO; heads * d];
-        attention_bf16_into(&src, &mut out, 1, 1, heads);
+        let kernel = Bf16Attention::choose(d).expect("available");
+        attention_bf16_into(&src, &mut out, 1, 1, heads, kernel);
         assert_eq!(out, src[2 * heads * d..].to_vec());
     }
 }

@@ -68,8 +68,6 @@ impl Layer {
     }
 }
 
-/// Frames' tokens [N, T, P, D] → video feature [N, T·P·D] (outputs concatenated in time order);
-/// P = `TemporalConfig::positions_per_frame`.
 /// What the inference forward runs with, read out of the tensors once by
 /// [`TemporalEncoder::prepare_inference`]: the layers on oneDNN, the time embeddings [T·D] and
 /// the final LayerNorm.
@@ -82,6 +80,8 @@ struct InferencePath {
     eps: f32,
 }
 
+/// Frames' tokens [N, T, P, D] → video feature [N, T·P·D] (outputs concatenated in time order);
+/// P = `TemporalConfig::positions_per_frame`.
 #[derive(Debug, Clone)]
 pub struct TemporalEncoder {
     /// Set by [`TemporalEncoder::prepare_inference`]: what every later forward runs with.

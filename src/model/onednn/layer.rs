@@ -18,7 +18,7 @@ use half::bf16;
 
 use super::linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src};
 use crate::model::attention::attention_into;
-use crate::model::attention_bf16;
+use crate::model::attention_bf16::{self, Bf16Attention};
 use crate::model::kernels::{layer_norm_into, Elem};
 
 /// The f32 weights of one layer, already rewritten for inference (fused QKV, folded scales).
@@ -44,18 +44,9 @@ pub struct OnednnLayer {
     fc2: DnnlLinear,
     heads: usize,
     ty: MatmulType,
-    /// The bf16 path's attention on bf16 dot products (`attention_bf16`), the QKV projection
-    /// writing bf16 for it.
-    bf16_attention: bool,
-}
-
-/// Whether a bf16 layer with heads of size `d` runs its attention on bf16 dot products: where
-/// the CPU has them and `A2R_BF16_ATTENTION` is not `0` (the knob of the benchmark comparing
-/// the two kernels).
-pub fn bf16_attention_for(d: usize) -> bool {
-    attention_bf16::available()
-        && attention_bf16::supports_head_size(d)
-        && std::env::var("A2R_BF16_ATTENTION").map_or(true, |v| v.trim() != "0")
+    /// The bf16 path's attention kernel on bf16 inputs (`attention_bf16`, chosen once here),
+    /// the QKV projection writing bf16 for it; `None`: the f32 kernel.
+    bf16_attention: Option<Bf16Attention>,
 }
 
 /// The intermediates of a forward through the layers, grown as needed and reused by every
@@ -98,12 +89,11 @@ impl OnednnLayer {
         };
         let lin = |(wt, b): &(Tensor, Tensor), e| DnnlLinear::new(wt, b, ty, e);
         let d = w.norm1.0.elem_count();
-        let bf16_attention = ty == MatmulType::Bf16
-            && w.heads > 0
-            && d.is_multiple_of(w.heads)
-            && bf16_attention_for(d / w.heads);
+        let bf16_attention = (ty == MatmulType::Bf16 && w.heads > 0 && d.is_multiple_of(w.heads))
+            .then(|| Bf16Attention::choose(d / w.heads))
+            .flatten();
         let qkv_out = Epilogue {
-            output: if bf16_attention {
+            output: if bf16_attention.is_some() {
                 Output::Bf16
             } else {
                 Output::F32
@@ -127,11 +117,6 @@ impl OnednnLayer {
     /// The matmul kernel oneDNN chose for the projections (e.g. `brg:avx512_core_amx_bf16`).
     pub fn implementation(&self) -> &str {
         self.qkv.implementation()
-    }
-
-    /// Whether the attention runs on bf16 dot products ([`bf16_attention_for`]).
-    pub fn bf16_attention(&self) -> bool {
-        self.bf16_attention
     }
 
     /// Updates `x` [frames · tokens, D] in place.
@@ -170,12 +155,12 @@ impl OnednnLayer {
             g32,
             g16,
         } = s;
-        if self.bf16_attention {
+        if let Some(kernel) = self.bf16_attention {
             let qkv = sized(qkv16, m * n_qkv);
             let h = sized(h16, m * d);
             layer_norm_into(x, &self.ln1.0, &self.ln1.1, self.eps, h);
             self.qkv.run(Src::Bf16(h), m, Dst::Bf16(qkv))?;
-            attention_bf16::attention_bf16_into(qkv, h, frames, tokens, self.heads);
+            attention_bf16::attention_bf16_into(qkv, h, frames, tokens, self.heads, kernel);
             self.out.run(Src::Bf16(h), m, Dst::F32(x))?;
         } else {
             let qkv = sized(qkv, m * n_qkv);

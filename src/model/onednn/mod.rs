@@ -10,10 +10,7 @@ mod layer;
 mod linear;
 pub mod openmp;
 
-pub use layer::{
-    bf16_attention_for, run_layers, run_layers_on, run_layers_with, LayerWeights, OnednnLayer,
-    Scratch,
-};
+pub use layer::{run_layers, run_layers_on, run_layers_with, LayerWeights, OnednnLayer, Scratch};
 pub use linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src, ROW_BLOCK, TAIL_ROWS};
 
 /// Whether the bf16 path can run here; `Err` says why not (no library, old version, no bf16

@@ -42,6 +42,7 @@ from ..vmpc import PlanConfig, proposals, rollout_many
 from .appearance import oriented_task, random_scene
 from .collect import parse_offsets, stored_frames_at
 from .env import MetaWorldTaskEnv
+from .ranking import served_plan
 from .tasks import get_task
 
 SOURCE = "planner_hard"
@@ -184,18 +185,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    client = RewardClient(args.addr, timeout=600)
-    client.wait_for_health(timeout=120)
-    info = client.info()
-    cfg = PlanConfig(
-        candidates=args.candidates,
-        frames=60,
-        frames_per_video=info.frames_per_trajectory,
-        sampling=int(info.sampling),
-        proposal=args.proposal,
-    )
+    client, cfg = served_plan(args.addr, args.candidates, args.proposal)
     per_env = stored_frames_at(cfg.frames, cfg.frames_per_video, args.segment_frames)
     stored = [f - 1 for f in per_env]
+    # Fails before any rollout if the stored frames would miss the ones the model samples.
     positions(stored, sample_indices(cfg.sampling, cfg.frames, cfg.frames_per_video))
     spec = get_task(args.task)
     env = MetaWorldTaskEnv(spec.key, "train", scene_seed=0)

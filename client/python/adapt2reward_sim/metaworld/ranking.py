@@ -155,6 +155,22 @@ def candidate_set(
     return s, videos
 
 
+def served_plan(addr: str, candidates: int, proposal: str) -> tuple[RewardClient, PlanConfig]:
+    """A client of the server at `addr` (once healthy) and the first round of a 60-frame plan of
+    `candidates` `proposal` candidates, sampled as the served model asks (`ModelInfo`)."""
+    client = RewardClient(addr, timeout=600)
+    client.wait_for_health(timeout=120)
+    info = client.info()
+    cfg = PlanConfig(
+        candidates=candidates,
+        frames=60,
+        frames_per_video=info.frames_per_trajectory,
+        sampling=int(info.sampling),
+        proposal=proposal,
+    )
+    return client, cfg
+
+
 def save_sheet(s: CandidateSet, videos: Sequence[np.ndarray], path: Path, k: int = 4) -> None:
     """Rows of the k best-scored candidates, then up to k of the set's successes (best first):
     each row the candidate's frames side by side, a green or red bar for its outcome."""
@@ -184,16 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    client = RewardClient(args.addr, timeout=600)
-    client.wait_for_health(timeout=120)
-    info = client.info()
-    cfg = PlanConfig(
-        candidates=args.candidates,
-        frames=60,
-        frames_per_video=info.frames_per_trajectory,
-        sampling=int(info.sampling),
-        proposal=args.proposal,
-    )
+    client, cfg = served_plan(args.addr, args.candidates, args.proposal)
     path = args.out / "sets.jsonl"
     sets = load_sets(path)
     done = {s.key() for s in sets}
