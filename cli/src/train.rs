@@ -62,6 +62,13 @@ pub struct TrainArgs {
     /// Loss weights as cdc,vlc,fvlc,bce (e.g. 1,1,0,1 for the BCE ablation).
     #[arg(long)]
     loss_weights: Option<String>,
+    /// Weight of the ranking loss within candidate sets (episodes with `candidate_set` in their
+    /// metadata, e.g. from `metaworld.mine`, then serve it alone) [default: 0, off].
+    #[arg(long)]
+    ranking_loss: Option<f64>,
+    /// Candidate sets per batch for the ranking loss [default: 4].
+    #[arg(long)]
+    ranking_sets: Option<usize>,
     /// Frame-token cache shared between runs [default: OUT/cache].
     #[arg(long)]
     cache_dir: Option<PathBuf>,
@@ -177,7 +184,22 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
             vlc: v[1],
             fvlc: v[2],
             bce: v[3],
+            rank: cfg.losses.rank,
         };
+    }
+    if let Some(w) = a.ranking_loss {
+        anyhow::ensure!(
+            w.is_finite() && w >= 0.0,
+            "--ranking-loss {w}: expected a weight ≥ 0"
+        );
+        cfg.losses.rank = w;
+    }
+    if let Some(n) = a.ranking_sets {
+        anyhow::ensure!(
+            n > 0,
+            "--ranking-sets 0: expected at least one set per batch"
+        );
+        cfg.ranking_sets_per_batch = n;
     }
     if a.cache_dir.is_some() {
         cfg.cache_dir = a.cache_dir;

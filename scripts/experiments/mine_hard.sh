@@ -12,7 +12,10 @@ cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/metaworld}
 PY=${PY:-.venv/bin/python}
 BIN=${BIN:-./target/release}
-MODEL=${MODEL:-models/adapt2reward-metaworld}
+# Round 0 was mined with the 8x6 model (robust.sh's mix-a2r-112x84-aug2-regions8x6, the committed
+# default until the ranking fine-tune on these sets replaced it); MODEL=models/adapt2reward-metaworld
+# mines with today's default.
+MODEL=${MODEL:-runs/mix-a2r-112x84-aug2-regions8x6/model}
 OUT=${OUT:-$DATA/hard}
 PORT=${PORT:-50199}
 ROUND=${ROUND:-0}

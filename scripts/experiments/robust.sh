@@ -133,23 +133,35 @@ finetune() {
 # task), 200 steps: does the paper protocol's drawer ranking for the planner come back, and at
 # what cost to the other cameras?
 finetune ft86-traincam-a2r-112x84 mix-a2r-112x84-aug2-regions8x6 train 2
-# The default fine-tuned on hard examples from the planner's candidate sets
-# (scripts/experiments/mine_hard.sh: the failures the default scores highest and the successes
+# The 8x6 model fine-tuned on hard examples from the planner's candidate sets
+# (scripts/experiments/mine_hard.sh: the failures the 8x6 model scores highest and the successes
 # it scores lowest among 32 planner proposals, in randomised training scenes), merged into its
 # own data ("randomized train"), from its own adapter, EPOCHS_HARD x STEPS steps.
 HARD=${HARD:-$DATA/hard}
+# The model these fine-tune: the 8x6 model (mix-a2r-112x84-aug2-regions8x6 above; it was the
+# committed default until the ranking fine-tune, rank-ft-a2r-112x84, replaced it).
+BASE86=${BASE86:-$RUNS/mix-a2r-112x84-aug2-regions8x6/model}
+if [ -d "$HARD" ] && [ ! -f "$BASE86/model.json" ]; then
+  for m in hard-ft-a2r-112x84 hard-ft100-a2r-112x84 hardneg-ft-a2r-112x84 hardpos-ft-a2r-112x84 \
+    rank-ft-a2r-112x84 rank-ft-lr03-a2r-112x84; do
+    if wanted "$m" && [ ! -f "$RUNS/$m/model/model.json" ]; then
+      echo "$m fine-tunes $BASE86: train mix-a2r-112x84-aug2-regions8x6 first (or set BASE86)" >&2
+      exit 1
+    fi
+  done
+fi
 if [ -d "$HARD" ] && wanted hard-ft-a2r-112x84; then
   "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
     "$HARD" | tail -n 1
   fit hard-ft-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" "${EPOCHS_HARD:-3}" \
-    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+    --base-model "$BASE86" --init-adapter-from-base
 fi
 # The same for 100 steps: how much of the ranking comes before the offline loss.
 if [ -d "$HARD" ] && wanted hard-ft100-a2r-112x84; then
   "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
     "$HARD" | tail -n 1
   fit hard-ft100-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" 1 \
-    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+    --base-model "$BASE86" --init-adapter-from-base
 fi
 # The same with the hard failures alone (the mined successes left out), 200 steps: the hard
 # successes are jittery planner proposals that happen to close the drawer.
@@ -157,14 +169,38 @@ if [ -d "$HARD" ] && wanted hardneg-ft-a2r-112x84; then
   "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hardneg" \
     --failures-only "$HARD" "$DATA/randomized" "$HARD" | tail -n 1
   fit hardneg-ft-a2r-112x84 "randomized train" "$DATA/randomized-hardneg" "$AUG" 2 \
-    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+    --base-model "$BASE86" --init-adapter-from-base
 fi
 # And with the hard successes alone (the mined failures left out), 200 steps.
 if [ -d "$HARD" ] && wanted hardpos-ft-a2r-112x84; then
   "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hardpos" \
     --successes-only "$HARD" "$DATA/randomized" "$HARD" | tail -n 1
   fit hardpos-ft-a2r-112x84 "randomized train" "$DATA/randomized-hardpos" "$AUG" 2 \
-    --base-model models/adapt2reward-metaworld --init-adapter-from-base
+    --base-model "$BASE86" --init-adapter-from-base
+fi
+# THE DEFAULT (models/adapt2reward-metaworld since 2026-12-16): the 8x6 model fine-tuned with a
+# ranking loss within the mined candidate sets (RankNet: each
+# set's successes above its failures, on the reward and the success probability; the mined
+# episodes serve that loss alone, so the contrastive losses see exactly the default's data),
+# 300 steps, RANK_WEIGHT (default 1), 4 sets a batch.
+if [ -d "$HARD" ] && wanted rank-ft-a2r-112x84; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
+    "$HARD" | tail -n 1
+  fit rank-ft-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" "${EPOCHS_HARD:-3}" \
+    --base-model "$BASE86" --init-adapter-from-base \
+    --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
+fi
+# The same at 0.3x the learning rates (lr_new 3e-5, lr_prompts 3e-4): does a gentler
+# fine-tune keep the training camera's AUC?
+if [ -d "$HARD" ] && wanted rank-ft-lr03-a2r-112x84; then
+  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
+    "$HARD" | tail -n 1
+  mkdir -p "$RUNS"
+  echo '{"lr_new": 3e-5, "lr_prompts": 3e-4}' > "$RUNS/finetune-lr03.json"
+  fit rank-ft-lr03-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" \
+    "${EPOCHS_HARD:-3}" --config "$RUNS/finetune-lr03.json" \
+    --base-model "$BASE86" --init-adapter-from-base \
+    --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
 fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 

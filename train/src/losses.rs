@@ -2,7 +2,8 @@
 //! CDC (supervised contrastive over video features, anchors from both domains), VLC (symmetric
 //! video↔text InfoNCE with the task's failure texts as extra negatives in the video→text
 //! direction), fVLC (a failed video against {its task's text, its task's failure texts}, target
-//! its cluster), and BCE (the ablation). Each is the mean over its anchors; the paper prints sums
+//! its cluster), BCE (the ablation), and a ranking loss within a planner's candidate sets (not
+//! the paper's: RankNet's pairwise logistic loss, successes above failures of the same set). Each is the mean over its anchors; the paper prints sums
 //! of ratios, the loss is the negative log. Same-task samples other than the pair itself are left
 //! out of denominators (they are not negatives), as in supervised contrastive learning.
 use candle_core::{DType, Device, Result, Tensor, D};
@@ -125,6 +126,52 @@ pub fn bce_loss(v: &Tensor, t: &Tensor, success: &[bool]) -> Result<Tensor> {
     candle_nn::loss::binary_cross_entropy_with_logit(&logits, &y)
 }
 
+/// softplus(x) = log(1 + eˣ), computed as max(x, 0) + log(1 + e^−|x|) so that it neither
+/// overflows nor loses the small values.
+fn softplus(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// Ranking within one candidate set (a planner's candidates from one scene and start state):
+/// RankNet's pairwise logistic loss over every (success, failure) pair of the set, on the
+/// reward v·t in units of τ, and, where the task has failure prompts `failures` [K, D], on the
+/// log success probability log softmax([v·t, v·f₁ … v·f_K] / τ)₀ as well (the two averaged):
+/// mean over pairs of softplus(score(failure) − score(success)). `successes` [S, D] and
+/// `failures_v` [F, D] are the set's L2-normalised video features, `t` [1, D] the task's text.
+/// A planner executes the best-scored candidate of its set, so what it needs is every success
+/// of a set above every failure of the same set, which the contrastive losses, comparing
+/// videos of different scenes, never ask for.
+pub fn set_ranking_loss(
+    successes: &Tensor,
+    failures_v: &Tensor,
+    t: &Tensor,
+    failures: Option<&Tensor>,
+    tau: &Tensor,
+) -> Result<Tensor> {
+    let scores = |v: &Tensor| -> Result<(Tensor, Option<Tensor>)> {
+        let r = v.matmul(&t.t()?)?.broadcast_div(tau)?; // [N, 1]
+        let logp = match failures {
+            Some(f) => {
+                let all = Tensor::cat(&[&r, &v.matmul(&f.t()?)?.broadcast_div(tau)?], 1)?;
+                Some(candle_nn::ops::log_softmax(&all, D::Minus1)?.narrow(1, 0, 1)?)
+            }
+            None => None,
+        };
+        Ok((r, logp))
+    };
+    let (rs, ps) = scores(successes)?;
+    let (rf, pf) = scores(failures_v)?;
+    // [F, S]: score(failure f) − score(success s).
+    let pair = |f: &Tensor, s: &Tensor| -> Result<Tensor> {
+        softplus(&f.broadcast_sub(&s.t()?)?)?.mean_all()
+    };
+    let on_reward = pair(&rf, &rs)?;
+    match (ps, pf) {
+        (Some(ps), Some(pf)) => (on_reward + pair(&pf, &ps)?)? * 0.5,
+        _ => Ok(on_reward),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -224,6 +271,63 @@ mod tests {
         let s = |x: f64| 1.0 / (1.0 + (-x).exp());
         let want = -((s(0.5)).ln() + (1.0 - s(-0.5)).ln()) / 2.0;
         assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
+
+    #[test]
+    fn set_ranking_by_hand() {
+        // Two successes, one failure, the text at 0°: pairs (f, s) at cosines cos 50° − cos 10°
+        // and cos 50° − cos 80°, in units of τ.
+        let s = t2(&[at(10.0), at(80.0)]);
+        let f = t2(&[at(50.0)]);
+        let t = t2(&[at(0.0)]);
+        let sp = |x: f64| (1.0 + x.exp()).ln();
+        let tau_v = 0.2;
+        let got = scalar(&set_ranking_loss(&s, &f, &t, None, &tau(tau_v as f32)).expect("rank"));
+        let want = (sp((cos(50.0, 0.0) - cos(10.0, 0.0)) / tau_v)
+            + sp((cos(50.0, 0.0) - cos(80.0, 0.0)) / tau_v))
+            / 2.0;
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+
+        // With failure prompts the log success probabilities are ranked too, and averaged.
+        let prompts = t2(&[at(45.0)]);
+        let logp = |a: f64| {
+            let (r, q) = (cos(a, 0.0) / tau_v, cos(a, 45.0) / tau_v);
+            r - (r.exp() + q.exp()).ln()
+        };
+        let got = scalar(
+            &set_ranking_loss(&s, &f, &t, Some(&prompts), &tau(tau_v as f32)).expect("rank"),
+        );
+        let on_p = (sp(logp(50.0) - logp(10.0)) + sp(logp(50.0) - logp(80.0))) / 2.0;
+        let want2 = (want + on_p) / 2.0;
+        assert!((got - want2).abs() < 1e-5, "{got} vs {want2}");
+
+        // A set ranked right by a wide margin costs almost nothing, one ranked wrong a lot;
+        // softplus stays finite far out.
+        let right = scalar(
+            &set_ranking_loss(&t2(&[at(0.0)]), &t2(&[at(180.0)]), &t, None, &tau(0.01))
+                .expect("right"),
+        );
+        let wrong = scalar(
+            &set_ranking_loss(&t2(&[at(180.0)]), &t2(&[at(0.0)]), &t, None, &tau(0.01))
+                .expect("wrong"),
+        );
+        assert!(right < 1e-6, "{right}");
+        assert!((wrong - 200.0).abs() < 1e-3, "{wrong}");
+    }
+
+    #[test]
+    fn set_ranking_gradient_pushes_successes_up() {
+        use candle_core::Var;
+        let s = Var::from_tensor(&t2(&[at(60.0)])).expect("s");
+        let f = Var::from_tensor(&t2(&[at(20.0)])).expect("f");
+        let t = t2(&[at(0.0)]);
+        let loss =
+            set_ranking_loss(s.as_tensor(), f.as_tensor(), &t, None, &tau(0.1)).expect("rank");
+        let grads = loss.backward().expect("backward");
+        // d loss / d (s · t) < 0 and d loss / d (f · t) > 0: along t (the x axis).
+        let gs: Vec<Vec<f32>> = grads.get(s.as_tensor()).expect("gs").to_vec2().expect("v");
+        let gf: Vec<Vec<f32>> = grads.get(f.as_tensor()).expect("gf").to_vec2().expect("v");
+        assert!(gs[0][0] < 0.0 && gf[0][0] > 0.0, "{gs:?} {gf:?}");
     }
 
     #[test]

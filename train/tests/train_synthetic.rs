@@ -530,6 +530,7 @@ fn ablation_switches_and_shared_caches() {
         vlc: 1.0,
         fvlc: 0.0,
         bce: 1.0,
+        rank: 0.0,
     };
     let mut logs = Vec::new();
     let s = train(cfg.clone(), false, None, |log, _| logs.push(log.clone())).expect("train");

@@ -55,6 +55,10 @@ def test_mine_writes_the_sets_picks_with_their_stored_frames_and_resumes(tmp_pat
         with RewardClient(server.address) as c:
             for s in sets:
                 kept = [r for r in records if r.seed == s["seed"]]
+                # One set id per set: what the trainer's ranking loss groups by.
+                assert {r.metadata["candidate_set"] for r in kept} == {
+                    f"close_drawer-hard-{s['seed']}"
+                }
                 assert sorted(r.metadata["candidate"] for r in kept) == sorted(s["picked"])
                 by_score = sorted(range(6), key=lambda i: -s["rewards"][i])
                 best_fails = [i for i in by_score if not s["success"][i]][:2]

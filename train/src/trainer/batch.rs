@@ -1,5 +1,6 @@
 //! One training batch: sampling videos, their frame tokens (cached or computed, augmented),
-//! video and text features, the losses; and the failure clusters the fVLC loss needs.
+//! video and text features, the losses (the ranking loss over sampled candidate sets among
+//! them); and the failure clusters the fVLC loss needs.
 use super::*;
 
 impl Run {
@@ -204,11 +205,12 @@ impl Run {
         out
     }
 
-    /// The weighted loss of one sampled batch, its parts (cdc, vlc, fvlc, bce) and its size.
+    /// The weighted loss of one sampled batch, its parts (cdc, vlc, fvlc, bce, rank) and its
+    /// size in videos.
     pub(super) fn batch_loss(
         &self,
         rng: &mut rand::rngs::StdRng,
-    ) -> Result<(Tensor, [Tensor; 4], usize)> {
+    ) -> Result<(Tensor, [Tensor; 5], usize)> {
         let humans: Vec<&Video> = self.videos.iter().filter(|v| v.human).collect();
         let succ: Vec<&Video> = self
             .videos
@@ -228,7 +230,6 @@ impl Run {
         for v in positives.iter().chain(&batch_f) {
             tokens.push(self.video_tokens(v, Some(&mut *rng))?);
         }
-        let all_v = self.video_features(&tokens)?;
         let n_pos = positives.len();
         let tau = self
             .model
@@ -241,6 +242,21 @@ impl Run {
             .squeeze(0)?;
         let zero = Tensor::zeros((), DType::F32, &self.device)?;
         let w = self.cfg.losses.clone();
+        let (rank, n_ranked) = if w.rank != 0.0 {
+            self.ranking_loss(&tau, rng)?
+        } else {
+            (zero.clone(), 0)
+        };
+        if tokens.is_empty() {
+            // Only candidate sets (every episode serves the ranking loss).
+            let total_loss = (&rank * w.rank)?;
+            return Ok((
+                total_loss,
+                [zero.clone(), zero.clone(), zero.clone(), zero, rank],
+                n_ranked,
+            ));
+        }
+        let all_v = self.video_features(&tokens)?;
 
         // Distinct task texts of the batch.
         let mut batch_tasks: Vec<String> = positives
@@ -340,8 +356,53 @@ impl Run {
                 bce = bce_loss(&vr, &tr, &ys)?;
             }
         }
-        let total_loss =
-            ((((&cdc * w.cdc)? + (&vlc * w.vlc)?)? + (&fvlc * w.fvlc)?)? + (&bce * w.bce)?)?;
-        Ok((total_loss, [cdc, vlc, fvlc, bce], tokens.len()))
+        let total_loss = (((((&cdc * w.cdc)? + (&vlc * w.vlc)?)? + (&fvlc * w.fvlc)?)?
+            + (&bce * w.bce)?)?
+            + (&rank * w.rank)?)?;
+        Ok((
+            total_loss,
+            [cdc, vlc, fvlc, bce, rank],
+            tokens.len() + n_ranked,
+        ))
+    }
+
+    /// The ranking loss over `ranking_sets_per_batch` candidate sets drawn at random (each with
+    /// all its episodes; the same cached augmented copies as every video), averaged over the
+    /// sets, and the number of videos it saw.
+    pub(super) fn ranking_loss(
+        &self,
+        tau: &Tensor,
+        rng: &mut rand::rngs::StdRng,
+    ) -> Result<(Tensor, usize)> {
+        let picked: Vec<&CandidateSet> = self
+            .sets
+            .choose_multiple(rng, self.cfg.ranking_sets_per_batch.max(1))
+            .collect();
+        let mut tokens = Vec::new();
+        for set in &picked {
+            for v in set.successes.iter().chain(&set.failures) {
+                tokens.push(self.video_tokens(v, Some(&mut *rng))?);
+            }
+        }
+        if tokens.is_empty() {
+            return Ok((Tensor::zeros((), DType::F32, &self.device)?, 0));
+        }
+        let feats = self.video_features(&tokens)?;
+        let mut losses = Vec::with_capacity(picked.len());
+        let mut at = 0;
+        for set in &picked {
+            let (ns, nf) = (set.successes.len(), set.failures.len());
+            let text = self.text_features(&set.task)?;
+            let prompts = self.failure_features(&set.task)?;
+            losses.push(set_ranking_loss(
+                &feats.narrow(0, at, ns)?,
+                &feats.narrow(0, at + ns, nf)?,
+                &text,
+                prompts.as_ref(),
+                tau,
+            )?);
+            at += ns + nf;
+        }
+        Ok((Tensor::stack(&losses, 0)?.mean_all()?, tokens.len()))
     }
 }

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::augment::{AugmentConfig, AugmentDraw};
 use super::clustering::{align_to_previous, spherical_kmeans, Clustering};
-use super::losses::{bce_loss, cdc_loss, fvlc_loss, vlc_loss};
+use super::losses::{bce_loss, cdc_loss, fvlc_loss, set_ranking_loss, vlc_loss};
 use super::optim::{cosine_with_warmup, AdamW, GroupConfig, ParamGroup};
 use super::token_cache;
 use crate::data::episodes::{EpisodeDataset, Frames};
@@ -52,13 +52,19 @@ pub struct HumanData {
     pub text: TaskText,
 }
 
-/// Loss weights (BCE off by default: it is the ablation the paper argues against).
+/// Loss weights (BCE off by default: it is the ablation the paper argues against; the ranking
+/// loss off by default: it needs candidate sets in the data).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct LossWeights {
     pub cdc: f64,
     pub vlc: f64,
     pub fvlc: f64,
     pub bce: f64,
+    /// Ranking within candidate sets (`losses::set_ranking_loss`): every success of a set above
+    /// every failure of the same set. Episodes with a `candidate_set` in their metadata then
+    /// serve this loss only.
+    pub rank: f64,
 }
 
 impl Default for LossWeights {
@@ -68,6 +74,7 @@ impl Default for LossWeights {
             vlc: 1.0,
             fvlc: 1.0,
             bce: 0.0,
+            rank: 0.0,
         }
     }
 }
@@ -118,6 +125,8 @@ pub struct TrainConfig {
     /// ablation).
     pub failure_prompts: bool,
     pub losses: LossWeights,
+    /// Candidate sets per batch for the ranking loss (`losses.rank` > 0).
+    pub ranking_sets_per_batch: usize,
     pub augment: AugmentConfig,
     pub cluster_iters: usize,
     pub seed: u64,
@@ -156,6 +165,7 @@ impl Default for TrainConfig {
             failure_data: true,
             failure_prompts: true,
             losses: LossWeights::default(),
+            ranking_sets_per_batch: 4,
             augment: AugmentConfig::default(),
             cluster_iters: 50,
             seed: 0,
@@ -173,6 +183,15 @@ struct Video {
     success: bool,
     human: bool,
     source: VideoSource,
+}
+
+/// The episodes of one candidate set (metadata `candidate_set`: candidates a planner proposed
+/// from one scene and start state), split by outcome; only sets with both are kept.
+#[derive(Debug, Clone)]
+struct CandidateSet {
+    task: String,
+    successes: Vec<Video>,
+    failures: Vec<Video>,
 }
 
 #[derive(Debug, Clone)]
@@ -193,6 +212,9 @@ pub struct StepLog {
     pub vlc: f64,
     pub fvlc: f64,
     pub bce: f64,
+    /// The ranking loss within candidate sets (0 when off).
+    #[serde(default)]
+    pub rank: f64,
     pub temperature: f64,
     /// Wall time of the step and videos in its batch (training throughput).
     #[serde(default)]
@@ -221,6 +243,8 @@ struct Run {
     robot: EpisodeDataset,
     human: Option<Ssv2Dataset>,
     videos: Vec<Video>,
+    /// Candidate sets for the ranking loss (empty unless `losses.rank` > 0).
+    sets: Vec<CandidateSet>,
     /// Pool tasks (normalised) in prompt order.
     tasks: Vec<String>,
     /// All task texts (normalised) → label.
@@ -278,7 +302,7 @@ impl Run {
         rng: &mut rand::rngs::StdRng,
     ) -> Result<StepLog> {
         let t0 = std::time::Instant::now();
-        let (total_loss, [cdc, vlc, fvlc, bce], n_videos) = self.batch_loss(rng)?;
+        let (total_loss, [cdc, vlc, fvlc, bce, rank], n_videos) = self.batch_loss(rng)?;
         let grads = total_loss.backward()?;
         let warmup = (self.cfg.warmup_ratio * total as f64).round() as usize;
         let global_step = epoch * self.steps_per_epoch() + step;
@@ -310,6 +334,7 @@ impl Run {
             vlc: scalar(&vlc),
             fvlc: scalar(&fvlc),
             bce: scalar(&bce),
+            rank: scalar(&rank),
             temperature: self.model.temperature().unwrap_or(f64::NAN),
             seconds: t0.elapsed().as_secs_f64(),
             videos: n_videos,
@@ -339,6 +364,7 @@ pub fn plot_losses(metrics: &Path, png: &Path) -> Result<()> {
             series("VLC", |l| l.vlc),
             series("fVLC", |l| l.fvlc),
             series("BCE", |l| l.bce),
+            series("rank", |l| l.rank),
         ],
     )
 }

@@ -19,14 +19,60 @@ impl Run {
             .iter()
             .enumerate()
             .filter(|(_, r)| cfg.robot_split.matches(r) && (cfg.failure_data || r.success));
+        // With the ranking loss on, the episodes of a candidate set serve it alone.
+        let mut by_set: BTreeMap<String, CandidateSet> = BTreeMap::new();
         for (idx, r) in selected {
-            videos.push(Video {
+            let v = Video {
                 key: token_cache::episode_key(&r.id),
                 task: normalize(&r.instruction),
                 success: r.success,
                 human: false,
                 source: VideoSource::Robot(idx),
-            });
+            };
+            let set = r.metadata.get("candidate_set").and_then(|s| s.as_str());
+            match set {
+                Some(id) if cfg.losses.rank != 0.0 => {
+                    let entry = by_set
+                        .entry(id.to_string())
+                        .or_insert_with(|| CandidateSet {
+                            task: v.task.clone(),
+                            successes: Vec::new(),
+                            failures: Vec::new(),
+                        });
+                    if entry.task != v.task {
+                        return Err(Error::InvalidInput(format!(
+                            "candidate set {id:?} holds episodes of two tasks \
+                             ({:?} and {:?}, episode {})",
+                            entry.task, v.task, r.id
+                        )));
+                    }
+                    if v.success {
+                        entry.successes.push(v);
+                    } else {
+                        entry.failures.push(v);
+                    }
+                }
+                _ => videos.push(v),
+            }
+        }
+        let n_sets = by_set.len();
+        let sets: Vec<CandidateSet> = by_set
+            .into_values()
+            .filter(|s| !s.successes.is_empty() && !s.failures.is_empty())
+            .collect();
+        if cfg.losses.rank != 0.0 {
+            tracing::info!(
+                sets = sets.len(),
+                one_outcome = n_sets - sets.len(),
+                "candidate sets for the ranking loss (sets with one outcome are left out)"
+            );
+            if sets.is_empty() {
+                return Err(Error::InvalidInput(
+                    "losses.rank > 0 but the data hold no candidate set with both a success \
+                     and a failure (episode metadata `candidate_set`)"
+                        .into(),
+                ));
+            }
         }
         if let Some(h) = &human {
             for v in h.videos() {
@@ -47,7 +93,11 @@ impl Run {
             .collect();
         tasks.sort();
         tasks.dedup();
-        let mut label_texts: Vec<String> = videos.iter().map(|v| v.task.clone()).collect();
+        let mut label_texts: Vec<String> = videos
+            .iter()
+            .map(|v| v.task.clone())
+            .chain(sets.iter().map(|s| s.task.clone()))
+            .collect();
         label_texts.sort();
         label_texts.dedup();
         let labels = label_texts
@@ -190,6 +240,7 @@ impl Run {
             robot,
             human,
             videos,
+            sets,
             tasks,
             labels,
             pooled_text,

@@ -4,22 +4,26 @@ use crate::data::episodes::{write_synthetic, SynthOptions};
 use adapt2reward::init::{init_model, BackboneSource};
 
 /// A run on a tiny random model and 12 synthetic episodes (batches of 4 + 4), its
-/// failure clusters made; `tweak` adjusts the configuration first.
+/// failure clusters made; `tweak` adjusts the configuration first. The model and the data are
+/// written into `dir` by the first run there.
 fn tiny_run(dir: &std::path::Path, tweak: impl FnOnce(&mut TrainConfig)) -> Run {
     let base = dir.join("base");
-    init_model(&base, BackboneSource::Tiny, &[], 1, None).expect("tiny");
     let data = dir.join("data");
-    write_synthetic(
-        &data,
-        &SynthOptions {
-            episodes: 12,
-            seed: 1,
-            frames: 8,
-            height: 42,
-            width: 56,
-        },
-    )
-    .expect("synthetic data");
+    // A second run in the same directory reuses the model and the data (as they were left).
+    if !base.exists() {
+        init_model(&base, BackboneSource::Tiny, &[], 1, None).expect("tiny");
+        write_synthetic(
+            &data,
+            &SynthOptions {
+                episodes: 12,
+                seed: 1,
+                frames: 8,
+                height: 42,
+                width: 56,
+            },
+        )
+        .expect("synthetic data");
+    }
     let mut cfg = TrainConfig {
         base_model: base,
         backbones: vec![],
@@ -68,6 +72,7 @@ fn gradients_reach_what_trains_and_never_the_frozen_parts() {
             vlc: 1.0,
             fvlc: 1.0,
             bce: 1.0,
+            rank: 0.0,
         };
     });
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
@@ -196,6 +201,157 @@ fn fine_tuning_refuses_other_tasks_and_a_changed_adapter() {
     let err = refusal(c, "a changed adapter is refused");
     assert!(
         err.contains("adapter.safetensors") && err.contains("sha256"),
+        "{err}"
+    );
+}
+
+/// Puts the synthetic episodes of `dir/data` into candidate sets of up to 4 episodes of one
+/// task (metadata `candidate_set`, in index order), as `metaworld.mine` writes them; returns
+/// each set's outcomes.
+fn into_candidate_sets(dir: &std::path::Path) -> BTreeMap<String, Vec<bool>> {
+    let index = dir.join("data").join(crate::data::episodes::INDEX_FILE);
+    let text = std::fs::read_to_string(&index).expect("index");
+    let mut out = String::new();
+    let mut per_task: HashMap<String, usize> = HashMap::new();
+    let mut sets: BTreeMap<String, Vec<bool>> = BTreeMap::new();
+    for line in text.lines() {
+        let mut r: serde_json::Value = serde_json::from_str(line).expect("record");
+        let task = r["instruction"].as_str().expect("instruction").to_string();
+        let n = per_task.entry(task.clone()).or_default();
+        let id = format!("{task}-{}", *n / 4);
+        *n += 1;
+        r["metadata"]["candidate_set"] = serde_json::json!(id);
+        sets.entry(id)
+            .or_default()
+            .push(r["success"].as_bool().expect("success"));
+        out.push_str(&r.to_string());
+        out.push('\n');
+    }
+    std::fs::write(&index, out).expect("write index");
+    sets
+}
+
+/// Loss weights of the ranking loss alone.
+fn ranking_only() -> LossWeights {
+    LossWeights {
+        cdc: 0.0,
+        vlc: 0.0,
+        fvlc: 0.0,
+        bce: 0.0,
+        rank: 1.0,
+    }
+}
+
+/// With the ranking loss on, a candidate set's episodes serve it alone (not the contrastive
+/// pools); sets with one outcome are left out; with it off they stay ordinary episodes.
+#[test]
+fn candidate_sets_feed_the_ranking_loss_only() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    // Off: every episode in the pools, the rank part zero.
+    let off = tiny_run(tmp.path(), |_| {});
+    assert_eq!(off.videos.len(), 12);
+    let sets = into_candidate_sets(tmp.path());
+    let off = tiny_run(tmp.path(), |_| {});
+    assert!(off.sets.is_empty());
+    assert_eq!(off.videos.len(), 12);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let (_, parts, _) = off.batch_loss(&mut rng).expect("loss");
+    assert_eq!(scalar(&parts[4]), 0.0);
+
+    // On: mixed sets go to `sets`, none of their episodes stay in the pools.
+    let mixed: Vec<&Vec<bool>> = sets
+        .values()
+        .filter(|o| o.contains(&true) && o.contains(&false))
+        .collect();
+    assert!(!mixed.is_empty(), "the fixture has no mixed set");
+    // Ranking alone (the pools are empty; every other loss weight 0).
+    let on = tiny_run(tmp.path(), |c| {
+        c.losses = ranking_only();
+        c.ranking_sets_per_batch = 2;
+    });
+    assert_eq!(on.sets.len(), mixed.len());
+    assert!(on.videos.is_empty());
+    let in_sets: usize = on
+        .sets
+        .iter()
+        .map(|s| s.successes.len() + s.failures.len())
+        .sum();
+    assert_eq!(in_sets, mixed.iter().map(|o| o.len()).sum::<usize>());
+    let (loss, parts, n) = on.batch_loss(&mut rng).expect("loss");
+    assert!(scalar(&parts[4]) > 0.0 && scalar(&parts[4]).is_finite());
+    assert!((scalar(&loss) - scalar(&parts[4])).abs() < 1e-6);
+    let two_largest: usize = {
+        let mut n: Vec<usize> = mixed.iter().map(|o| o.len()).collect();
+        n.sort_unstable_by(|a, b| b.cmp(a));
+        n.iter().take(2).sum()
+    };
+    assert!(n <= two_largest && n >= 2, "two sets' videos, {n}");
+    let grads = loss.backward().expect("backward");
+    assert!(grads.get(&on.model.adapter.temperature).is_some());
+}
+
+/// Steps of the ranking loss alone rank every set's successes above its failures better than
+/// the untrained adapter: the mean loss over all sets falls.
+#[test]
+fn the_ranking_loss_learns_to_rank_within_sets() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let _ = tiny_run(tmp.path(), |_| {});
+    into_candidate_sets(tmp.path());
+    let mut run = tiny_run(tmp.path(), |c| {
+        c.losses = ranking_only();
+        c.ranking_sets_per_batch = 8;
+        c.warmup_ratio = 0.0;
+        c.lr_new = 3e-3;
+        c.lr_prompts = 3e-3;
+        c.train_frame_blocks = 0;
+    });
+    let mean_over_sets = |run: &Run| -> f64 {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let tau = run.model.adapter.temperature.squeeze(0).expect("tau");
+        scalar(&run.ranking_loss(&tau, &mut rng).expect("rank").0)
+    };
+    let before = mean_over_sets(&run);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    for s in 0..40 {
+        run.step(0, s, 40, &mut rng).expect("step");
+    }
+    let after = mean_over_sets(&run);
+    assert!(
+        after < 0.5 * before,
+        "ranking loss over the sets {before} -> {after}"
+    );
+}
+
+/// A candidate set is one scene and start state of one task: a set id shared by two tasks is a
+/// data error, named, not a silent merge.
+#[test]
+fn a_candidate_set_of_two_tasks_is_refused() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let _ = tiny_run(tmp.path(), |_| {});
+    let index = tmp
+        .path()
+        .join("data")
+        .join(crate::data::episodes::INDEX_FILE);
+    let text = std::fs::read_to_string(&index).expect("index");
+    let out: String = text
+        .lines()
+        .map(|line| {
+            let mut r: serde_json::Value = serde_json::from_str(line).expect("record");
+            r["metadata"]["candidate_set"] = serde_json::json!("one-set");
+            format!("{r}\n")
+        })
+        .collect();
+    std::fs::write(&index, out).expect("write index");
+    let mut cfg = TrainConfig {
+        base_model: tmp.path().join("base"),
+        robot_data: tmp.path().join("data"),
+        out: tmp.path().join("run2"),
+        ..TrainConfig::default()
+    };
+    cfg.losses.rank = 1.0;
+    let err = Run::new(cfg).err().expect("refused").to_string();
+    assert!(
+        err.contains("\"one-set\"") && err.contains("two tasks"),
         "{err}"
     );
 }

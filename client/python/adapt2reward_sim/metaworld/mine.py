@@ -15,11 +15,12 @@ scores their sampled frames through the server, and writes
 - up to ``--keep`` of its worst-scored successes (hard positives),
 
 as dataset episodes (source ``planner_hard``, variant ``randomized``) with the stored frames of
-``collect`` (``--segment-frames``, default 3,8,15 of each segment), their rank and score within
-the set in the metadata. Labels are the task's criterion, as everywhere. Sets are seeded by
-(``--seed``, set index) and recorded in ``sets.jsonl``, so a rerun resumes. Only the sampled
-frames are rendered to score; the kept candidates are rolled out again with all stored frames
-(bit-identical, ``batch_rollout``).
+``collect`` (``--segment-frames``, default 3,8,15 of each segment), their set
+(``candidate_set``: one scene and start state, what the trainer's ranking loss compares
+within), rank and score within the set in the metadata. Labels are the task's criterion, as
+everywhere. Sets are seeded by (``--seed``, set index) and recorded in ``sets.jsonl``, so a
+rerun resumes. Only the sampled frames are rendered to score; the kept candidates are rolled
+out again with all stored frames (bit-identical, ``batch_rollout``).
 """
 
 from __future__ import annotations
@@ -148,8 +149,9 @@ def write_picks(
     scene: object,
 ) -> None:
     spec = get_task(task)
+    set_id = f"{spec.key}-hard-{seed}"
     for p, video in zip(picks, videos, strict=True):
-        eid = f"{spec.key}-hard-{seed}-c{p.index:03d}"
+        eid = f"{set_id}-c{p.index:03d}"
         if eid in writer:
             continue
         writer.write(
@@ -162,6 +164,7 @@ def write_picks(
             seed=seed,
             metadata={
                 "task_key": spec.key,
+                "candidate_set": set_id,
                 "candidate": p.index,
                 "rank": p.rank,
                 "score": p.score,
