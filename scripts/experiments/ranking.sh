@@ -5,6 +5,8 @@
 # trials), floor and AUC within the sets, by reward and by success probability; one contact
 # sheet per task. Resumable (sets.jsonl).
 # usage: scripts/experiments/ranking.sh NAME MODEL_DIR   → runs/ranking/NAME/
+# The cups' view (G = 300 smooth proposals): TASKS="push_cup_away push_cup_left_to_right"
+# TRIALS=2 ARGS="--candidates 300 --proposal smooth" (…/ranking.sh NAME-cups MODEL_DIR).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 name=$1; model=$2
@@ -21,4 +23,4 @@ pid=$!
 trap 'kill $pid; wait $pid || true' EXIT
 # shellcheck disable=SC2086
 "$PY" -m adapt2reward_sim.metaworld.ranking --addr "127.0.0.1:$PORT" --tasks $TASKS \
-  --trials "$TRIALS" --sheet 1 --out "runs/ranking/$name" 2>&1 | tail -n 3
+  --trials "$TRIALS" --sheet 1 ${ARGS:-} --out "runs/ranking/$name" 2>&1 | tail -n 3
