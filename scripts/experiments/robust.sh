@@ -141,67 +141,49 @@ HARD=${HARD:-$DATA/hard}
 # The model these fine-tune: the 8x6 model (mix-a2r-112x84-aug2-regions8x6 above; it was the
 # committed default until the ranking fine-tune, rank-ft-a2r-112x84, replaced it).
 BASE86=${BASE86:-$RUNS/mix-a2r-112x84-aug2-regions8x6/model}
-if [ -d "$HARD" ] && [ ! -f "$BASE86/model.json" ]; then
-  for m in hard-ft-a2r-112x84 hard-ft100-a2r-112x84 hardneg-ft-a2r-112x84 hardpos-ft-a2r-112x84 \
-    rank-ft-a2r-112x84 rank-ft-lr03-a2r-112x84; do
-    if wanted "$m" && [ ! -f "$RUNS/$m/model/model.json" ]; then
-      echo "$m fine-tunes $BASE86: train mix-a2r-112x84-aug2-regions8x6 first (or set BASE86)" >&2
-      exit 1
-    fi
-  done
-fi
-if [ -d "$HARD" ] && wanted hard-ft-a2r-112x84; then
-  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
-    "$HARD" | tail -n 1
-  fit hard-ft-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" "${EPOCHS_HARD:-3}" \
-    --base-model "$BASE86" --init-adapter-from-base
-fi
+MERGED=" "
+# hard_ft NAME MERGED EPOCHS MERGE-FLAG A2R-TRAIN-ARGS…: NAME fine-tuned from $BASE86's adapter
+# on "randomized train" of $DATA/randomized and $HARD merged into $DATA/MERGED
+# (merge_episodes.py with MERGE-FLAG, e.g. --failures-only; "" for none; each merged directory
+# written once per invocation), EPOCHS x STEPS steps; nothing unless $HARD exists and MODELS
+# names NAME.
+hard_ft() {
+  local name=$1 merged=$2 epochs=$3 flag=$4; shift 4
+  { [ -d "$HARD" ] && wanted "$name"; } || return 0
+  if [ ! -f "$BASE86/model.json" ] && [ ! -f "$RUNS/$name/model/model.json" ]; then
+    echo "$name fine-tunes $BASE86: train mix-a2r-112x84-aug2-regions8x6 first (or set BASE86)" >&2
+    exit 1
+  fi
+  if [[ $MERGED != *" $merged "* ]]; then
+    "$PY" scripts/experiments/merge_episodes.py --out "$DATA/$merged" ${flag:+"$flag" "$HARD"} \
+      "$DATA/randomized" "$HARD" | tail -n 1
+    MERGED+="$merged "
+  fi
+  fit "$name" "randomized train" "$DATA/$merged" "$AUG" "$epochs" \
+    --base-model "$BASE86" --init-adapter-from-base "$@"
+}
+hard_ft hard-ft-a2r-112x84 randomized-hard "${EPOCHS_HARD:-3}" ""
 # The same for 100 steps: how much of the ranking comes before the offline loss.
-if [ -d "$HARD" ] && wanted hard-ft100-a2r-112x84; then
-  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
-    "$HARD" | tail -n 1
-  fit hard-ft100-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" 1 \
-    --base-model "$BASE86" --init-adapter-from-base
-fi
+hard_ft hard-ft100-a2r-112x84 randomized-hard 1 ""
 # The same with the hard failures alone (the mined successes left out), 200 steps: the hard
 # successes are jittery planner proposals that happen to close the drawer.
-if [ -d "$HARD" ] && wanted hardneg-ft-a2r-112x84; then
-  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hardneg" \
-    --failures-only "$HARD" "$DATA/randomized" "$HARD" | tail -n 1
-  fit hardneg-ft-a2r-112x84 "randomized train" "$DATA/randomized-hardneg" "$AUG" 2 \
-    --base-model "$BASE86" --init-adapter-from-base
-fi
+hard_ft hardneg-ft-a2r-112x84 randomized-hardneg 2 --failures-only
 # And with the hard successes alone (the mined failures left out), 200 steps.
-if [ -d "$HARD" ] && wanted hardpos-ft-a2r-112x84; then
-  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hardpos" \
-    --successes-only "$HARD" "$DATA/randomized" "$HARD" | tail -n 1
-  fit hardpos-ft-a2r-112x84 "randomized train" "$DATA/randomized-hardpos" "$AUG" 2 \
-    --base-model "$BASE86" --init-adapter-from-base
-fi
+hard_ft hardpos-ft-a2r-112x84 randomized-hardpos 2 --successes-only
 # THE DEFAULT (models/adapt2reward-metaworld since 2026-12-16): the 8x6 model fine-tuned with a
-# ranking loss within the mined candidate sets (RankNet: each
-# set's successes above its failures, on the reward and the success probability; the mined
-# episodes serve that loss alone, so the contrastive losses see exactly the default's data),
-# 300 steps, RANK_WEIGHT (default 1), 4 sets a batch.
-if [ -d "$HARD" ] && wanted rank-ft-a2r-112x84; then
-  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
-    "$HARD" | tail -n 1
-  fit rank-ft-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" "${EPOCHS_HARD:-3}" \
-    --base-model "$BASE86" --init-adapter-from-base \
-    --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
-fi
+# ranking loss within the mined candidate sets (RankNet: each set's successes above its
+# failures, on the reward and the success probability; the mined episodes serve that loss
+# alone, so the contrastive losses see exactly the 8x6 model's data), 300 steps, RANK_WEIGHT
+# (default 1), 4 sets a batch.
+hard_ft rank-ft-a2r-112x84 randomized-hard "${EPOCHS_HARD:-3}" "" \
+  --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
 # The same at 0.3x the learning rates (lr_new 3e-5, lr_prompts 3e-4): does a gentler
 # fine-tune keep the training camera's AUC?
-if [ -d "$HARD" ] && wanted rank-ft-lr03-a2r-112x84; then
-  "$PY" scripts/experiments/merge_episodes.py --out "$DATA/randomized-hard" "$DATA/randomized" \
-    "$HARD" | tail -n 1
-  mkdir -p "$RUNS"
+if wanted rank-ft-lr03-a2r-112x84; then
   echo '{"lr_new": 3e-5, "lr_prompts": 3e-4}' > "$RUNS/finetune-lr03.json"
-  fit rank-ft-lr03-a2r-112x84 "randomized train" "$DATA/randomized-hard" "$AUG" \
-    "${EPOCHS_HARD:-3}" --config "$RUNS/finetune-lr03.json" \
-    --base-model "$BASE86" --init-adapter-from-base \
-    --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
 fi
+hard_ft rank-ft-lr03-a2r-112x84 randomized-hard "${EPOCHS_HARD:-3}" "" \
+  --config "$RUNS/finetune-lr03.json" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

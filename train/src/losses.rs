@@ -3,9 +3,10 @@
 //! video↔text InfoNCE with the task's failure texts as extra negatives in the video→text
 //! direction), fVLC (a failed video against {its task's text, its task's failure texts}, target
 //! its cluster), BCE (the ablation), and a ranking loss within a planner's candidate sets (not
-//! the paper's: RankNet's pairwise logistic loss, successes above failures of the same set). Each is the mean over its anchors; the paper prints sums
-//! of ratios, the loss is the negative log. Same-task samples other than the pair itself are left
-//! out of denominators (they are not negatives), as in supervised contrastive learning.
+//! the paper's: RankNet's pairwise logistic loss, successes above failures of the same set).
+//! Each is the mean over its anchors; the paper prints sums of ratios, the loss is the negative
+//! log. Same-task samples other than the pair itself are left out of denominators (they are not
+//! negatives), as in supervised contrastive learning.
 use candle_core::{DType, Device, Result, Tensor, D};
 
 /// Large negative added to masked logits.

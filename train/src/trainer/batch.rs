@@ -242,8 +242,10 @@ impl Run {
             .squeeze(0)?;
         let zero = Tensor::zeros((), DType::F32, &self.device)?;
         let w = self.cfg.losses.clone();
+        // Each task's text and failure-prompt features once per step, for both paths.
+        let mut features = TaskFeatures::default();
         let (rank, n_ranked) = if w.rank != 0.0 {
-            self.ranking_loss(&tau, rng)?
+            self.ranking_loss_with(&tau, rng, &mut features)?
         } else {
             (zero.clone(), 0)
         };
@@ -269,8 +271,9 @@ impl Run {
         let mut text_feats = HashMap::new();
         let mut fail_feats = HashMap::new();
         for t in &batch_tasks {
-            text_feats.insert(t.clone(), self.text_features(t)?);
-            if let Some(f) = self.failure_features(t)? {
+            let (text, failures) = features.of(self, t)?;
+            text_feats.insert(t.clone(), text);
+            if let Some(f) = failures {
                 fail_feats.insert(t.clone(), f);
             }
         }
@@ -369,10 +372,21 @@ impl Run {
     /// The ranking loss over `ranking_sets_per_batch` candidate sets drawn at random (each with
     /// all its episodes; the same cached augmented copies as every video), averaged over the
     /// sets, and the number of videos it saw.
+    #[cfg(test)]
     pub(super) fn ranking_loss(
         &self,
         tau: &Tensor,
         rng: &mut rand::rngs::StdRng,
+    ) -> Result<(Tensor, usize)> {
+        self.ranking_loss_with(tau, rng, &mut TaskFeatures::default())
+    }
+
+    /// [`Run::ranking_loss`] with the step's task features (computed once per task).
+    fn ranking_loss_with(
+        &self,
+        tau: &Tensor,
+        rng: &mut rand::rngs::StdRng,
+        features: &mut TaskFeatures,
     ) -> Result<(Tensor, usize)> {
         let picked: Vec<&CandidateSet> = self
             .sets
@@ -392,8 +406,7 @@ impl Run {
         let mut at = 0;
         for set in &picked {
             let (ns, nf) = (set.successes.len(), set.failures.len());
-            let text = self.text_features(&set.task)?;
-            let prompts = self.failure_features(&set.task)?;
+            let (text, prompts) = features.of(self, &set.task)?;
             losses.push(set_ranking_loss(
                 &feats.narrow(0, at, ns)?,
                 &feats.narrow(0, at + ns, nf)?,
@@ -404,5 +417,23 @@ impl Run {
             at += ns + nf;
         }
         Ok((Tensor::stack(&losses, 0)?.mean_all()?, tokens.len()))
+    }
+}
+
+/// The text features and failure-prompt features (None: the task has no pool) of the tasks one
+/// step needs, each computed once: the contrastive losses and the ranking loss share them.
+#[derive(Default)]
+pub(super) struct TaskFeatures {
+    of: HashMap<String, (Tensor, Option<Tensor>)>,
+}
+
+impl TaskFeatures {
+    fn of(&mut self, run: &Run, task: &str) -> Result<(Tensor, Option<Tensor>)> {
+        if let Some(f) = self.of.get(task) {
+            return Ok(f.clone());
+        }
+        let f = (run.text_features(task)?, run.failure_features(task)?);
+        self.of.insert(task.to_string(), f.clone());
+        Ok(f)
     }
 }

@@ -205,17 +205,28 @@ fn fine_tuning_refuses_other_tasks_and_a_changed_adapter() {
     );
 }
 
+/// Rewrites every record of the index of `dir/data` with `edit`.
+fn edit_records(dir: &std::path::Path, mut edit: impl FnMut(&mut serde_json::Value)) {
+    let index = dir.join("data").join(crate::data::episodes::INDEX_FILE);
+    let text = std::fs::read_to_string(&index).expect("index");
+    let out: String = text
+        .lines()
+        .map(|line| {
+            let mut r: serde_json::Value = serde_json::from_str(line).expect("record");
+            edit(&mut r);
+            format!("{r}\n")
+        })
+        .collect();
+    std::fs::write(&index, out).expect("write index");
+}
+
 /// Puts the synthetic episodes of `dir/data` into candidate sets of up to 4 episodes of one
 /// task (metadata `candidate_set`, in index order), as `metaworld.mine` writes them; returns
 /// each set's outcomes.
 fn into_candidate_sets(dir: &std::path::Path) -> BTreeMap<String, Vec<bool>> {
-    let index = dir.join("data").join(crate::data::episodes::INDEX_FILE);
-    let text = std::fs::read_to_string(&index).expect("index");
-    let mut out = String::new();
     let mut per_task: HashMap<String, usize> = HashMap::new();
     let mut sets: BTreeMap<String, Vec<bool>> = BTreeMap::new();
-    for line in text.lines() {
-        let mut r: serde_json::Value = serde_json::from_str(line).expect("record");
+    edit_records(dir, |r| {
         let task = r["instruction"].as_str().expect("instruction").to_string();
         let n = per_task.entry(task.clone()).or_default();
         let id = format!("{task}-{}", *n / 4);
@@ -224,10 +235,7 @@ fn into_candidate_sets(dir: &std::path::Path) -> BTreeMap<String, Vec<bool>> {
         sets.entry(id)
             .or_default()
             .push(r["success"].as_bool().expect("success"));
-        out.push_str(&r.to_string());
-        out.push('\n');
-    }
-    std::fs::write(&index, out).expect("write index");
+    });
     sets
 }
 
@@ -328,20 +336,9 @@ fn the_ranking_loss_learns_to_rank_within_sets() {
 fn a_candidate_set_of_two_tasks_is_refused() {
     let tmp = tempfile::tempdir().expect("tmp");
     let _ = tiny_run(tmp.path(), |_| {});
-    let index = tmp
-        .path()
-        .join("data")
-        .join(crate::data::episodes::INDEX_FILE);
-    let text = std::fs::read_to_string(&index).expect("index");
-    let out: String = text
-        .lines()
-        .map(|line| {
-            let mut r: serde_json::Value = serde_json::from_str(line).expect("record");
-            r["metadata"]["candidate_set"] = serde_json::json!("one-set");
-            format!("{r}\n")
-        })
-        .collect();
-    std::fs::write(&index, out).expect("write index");
+    edit_records(tmp.path(), |r| {
+        r["metadata"]["candidate_set"] = serde_json::json!("one-set");
+    });
     let mut cfg = TrainConfig {
         base_model: tmp.path().join("base"),
         robot_data: tmp.path().join("data"),
@@ -353,5 +350,38 @@ fn a_candidate_set_of_two_tasks_is_refused() {
     assert!(
         err.contains("\"one-set\"") && err.contains("two tasks"),
         "{err}"
+    );
+}
+
+/// One step computes each task's text and failure-prompt features once, shared by the
+/// contrastive losses and the ranking loss: no more text-encoder forwards than pool tasks
+/// (each pool task's prompted sentences are one forward).
+#[test]
+fn a_step_encodes_each_tasks_prompts_once() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let _ = tiny_run(tmp.path(), |_| {});
+    // Half of each task's episodes in candidate sets of 2, the rest in the pools.
+    let mut per_task: HashMap<String, usize> = HashMap::new();
+    edit_records(tmp.path(), |r| {
+        let task = r["instruction"].as_str().expect("instruction").to_string();
+        let n = per_task.entry(task.clone()).or_default();
+        if n.is_multiple_of(2) {
+            r["metadata"]["candidate_set"] = serde_json::json!(format!("{task}-{}", *n / 4));
+        }
+        *n += 1;
+    });
+    let run = tiny_run(tmp.path(), |c| {
+        c.losses.rank = 1.0;
+        c.ranking_sets_per_batch = 16;
+    });
+    let before = run.model.text_forward_count();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let (_, parts, _) = run.batch_loss(&mut rng).expect("loss");
+    let forwards = run.model.text_forward_count() - before;
+    assert!(scalar(&parts[4]) > 0.0, "the ranking loss ran");
+    assert!(
+        forwards >= 1 && forwards as usize <= run.tasks.len(),
+        "{forwards} text-encoder forwards for {} pool tasks",
+        run.tasks.len()
     );
 }
