@@ -1,4 +1,4 @@
-//! The frame encoder against this CPU's matmul peak: oneDNN's f32 and bf16 matmuls (the ones the
+//! The frame encoder against this CPU's matmul peak: oneDNN's f32, bf16 and int8 matmuls (the ones the
 //! inference layers use) at the frame encoder's shapes (one 32-frame chunk at 112×84, 1,568
 //! rows) and at a large square shape (the peak: the best of them), then the whole frame encoder in f32 and bf16
 //! on the default model's weights if they are fetched (random weights otherwise), as GFLOP/s
@@ -43,7 +43,8 @@ fn matmul_gflops(ty: MatmulType, m: usize, k: usize, n: usize, reps: usize) -> f
     let mut y = vec![0f32; m * n];
     let s = median(reps, || {
         let src = match ty {
-            MatmulType::F32 => Src::F32(&x),
+            // Int8 layers take f32 and quantize it inside (counted in the time).
+            MatmulType::F32 | MatmulType::Int8 => Src::F32(&x),
             MatmulType::Bf16 => Src::Bf16(&x16),
         };
         lin.run(src, m, Dst::F32(&mut y)).expect("run");
@@ -67,10 +68,12 @@ fn main() {
         std::process::exit(1);
     }
     let bf16_ok = onednn::bf16_support().is_ok();
+    // Int8 runs wherever oneDNN does (its rates include quantizing the inputs and finishing
+    // the int32 sums).
     let types: Vec<MatmulType> = if bf16_ok {
-        vec![MatmulType::F32, MatmulType::Bf16]
+        vec![MatmulType::F32, MatmulType::Bf16, MatmulType::Int8]
     } else {
-        vec![MatmulType::F32]
+        vec![MatmulType::F32, MatmulType::Int8]
     };
     let mut peak = std::collections::HashMap::new();
     for &ty in &types {
@@ -115,6 +118,7 @@ fn main() {
         let precision = match ty {
             MatmulType::F32 => Precision::F32,
             MatmulType::Bf16 => Precision::Bf16,
+            MatmulType::Int8 => Precision::Int8,
         };
         enc.prepare_inference(precision).expect("prepare");
         let s = median(5, || {
@@ -140,7 +144,7 @@ fn main() {
             .map(|i| ((i % 29) as f32 - 14.0) * 0.02)
             .collect();
         let a = match ty {
-            MatmulType::F32 => {
+            MatmulType::F32 | MatmulType::Int8 => {
                 let mut dst = vec![0f32; frames * l * d];
                 median(20, || attention_into(&src, &mut dst, frames, l, heads))
             }
@@ -183,7 +187,13 @@ fn main() {
             100.0 * a * layers / s
         );
     }
-    temporal_blocks(&dev, &types);
+    // The temporal encoder has no int8 path (it stays f32 beside an int8 frame encoder).
+    let temporal_types: Vec<MatmulType> = types
+        .iter()
+        .copied()
+        .filter(|&t| t != MatmulType::Int8)
+        .collect();
+    temporal_blocks(&dev, &temporal_types);
 }
 
 /// The bf16 frame encoder with its bf16 attention kernel (on AMX tiles where the CPU has them),
@@ -242,7 +252,7 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
             }
         };
         let precision = match ty {
-            MatmulType::F32 => Precision::F32,
+            MatmulType::F32 | MatmulType::Int8 => Precision::F32,
             MatmulType::Bf16 => Precision::Bf16,
         };
         model.prepare_inference(precision).expect("prepare");

@@ -4,9 +4,10 @@ model's image size). The frame encoder is where the time goes (>95% of a request
 
   1. parity: tokens of the same 8 frames from `a2r bench --dump-tokens` (f32, bf16) and from
      PyTorch eager fp32 (scripts/reference/dinov2_torch.py); max |difference| printed;
-  2. timing, alternating: PyTorch eager fp32, PyTorch bf16 autocast, `a2r bench
-     --frame-encoder-only` in f32 and bf16 (and the full model: frame encoder, temporal
-     encoder, heads, reward); medians and the ratios.
+  2. timing, alternating: PyTorch eager fp32, PyTorch bf16 autocast (unless
+     --skip-torch-bf16: without bf16 hardware it is several times slower than fp32), `a2r
+     bench --frame-encoder-only` in f32, bf16 and/or int8 (and the full model: frame encoder,
+     temporal encoder, heads, reward); medians and the ratios.
 
 torch is not a project dependency: install it in its own environment for this benchmark
 (`python -m venv /tmp/torch && /tmp/torch/bin/pip install torch==2.15.0 numpy safetensors`)
@@ -82,14 +83,21 @@ def main() -> int:
     ap.add_argument(
         "--service-precisions",
         default="f32,bf16",
-        help="the service's paths to time (f32 alone on CPUs without AVX512-BF16 or AMX-BF16, "
-        "where `a2r bench` refuses bf16)",
+        help="the service's paths to time: f32, bf16, int8 (bf16 needs AVX512-BF16 or "
+        "AMX-BF16; `a2r bench` refuses it elsewhere)",
+    )
+    ap.add_argument(
+        "--skip-torch-bf16",
+        action="store_true",
+        help="leave PyTorch's bf16 autocast out (on CPUs without bf16 units it is slower "
+        "than fp32)",
     )
     args = ap.parse_args()
     paths = [p for p in args.service_precisions.split(",") if p]
-    if not paths or any(p not in ("f32", "bf16") for p in paths):
-        ap.error(f"--service-precisions takes f32 and/or bf16, got {args.service_precisions!r}")
-    full_path = "bf16" if "bf16" in paths else "f32"
+    if not paths or any(p not in ("f32", "bf16", "int8") for p in paths):
+        ap.error(f"--service-precisions takes f32, bf16, int8; got {args.service_precisions!r}")
+    # The full model in the fastest path asked for.
+    full_path = next(p for p in ("bf16", "int8", "f32") if p in paths)
     torch.set_num_threads(args.threads)
     cfg = json.loads((args.model_dir / "model.json").read_text())["config"]
     h, w = cfg["image_height"], cfg["image_width"]
@@ -123,7 +131,10 @@ def main() -> int:
     runs: dict[str, list[float]] = {}
     for r in range(args.repeats):
         runs.setdefault("torch fp32", []).append(time_torch(model, x, args.chunk, False))
-        runs.setdefault("torch bf16 autocast", []).append(time_torch(model, x, args.chunk, True))
+        if not args.skip_torch_bf16:
+            runs.setdefault("torch bf16 autocast", []).append(
+                time_torch(model, x, args.chunk, True)
+            )
         encoder_only = [*common, "--precision", ",".join(paths), "--frame-encoder-only"]
         ours = a2r_bench(args.model_dir, encoder_only)
         for name in paths:
@@ -141,10 +152,13 @@ def main() -> int:
     ratios = {}
     if "f32" in paths:
         ratios["service f32 vs torch fp32"] = med["torch fp32"] / med["service f32"]
-    if "bf16" in paths:
-        ratios["service bf16 vs torch bf16 autocast"] = (
-            med["torch bf16 autocast"] / med["service bf16"]
-        )
+    for name in ("bf16", "int8"):
+        if name in paths and "torch bf16 autocast" in med:
+            ratios[f"service {name} vs torch bf16 autocast"] = (
+                med["torch bf16 autocast"] / med[f"service {name}"]
+            )
+    if "int8" in paths:
+        ratios["service int8 vs torch fp32"] = med["torch fp32"] / med["service int8"]
     for k, v in ratios.items():
         print(f"  speed-up, {k}: {v:.2f}x")
     if args.out:

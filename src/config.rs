@@ -83,6 +83,11 @@ pub enum Precision {
     /// bf16 inputs and weights, f32 accumulation and output, through oneDNN on AMX-BF16 or
     /// AVX512-BF16; LayerNorm, softmax and attention scores stay f32.
     Bf16,
+    /// The frame encoder's transformer matmuls in int8 through oneDNN: each row of their
+    /// inputs quantized to u8 with its own scale, the weights to 7 bits per output channel,
+    /// exact int32 sums; everything between the matmuls (and the patch embedding, the temporal
+    /// encoder and the heads) stays f32. For CPUs without bf16 units (AVX2).
+    Int8,
 }
 
 impl Precision {
@@ -90,6 +95,7 @@ impl Precision {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Int8 => "int8",
         }
     }
 }
@@ -107,7 +113,8 @@ impl std::str::FromStr for Precision {
         match s.to_ascii_lowercase().as_str() {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
-            other => Err(format!("precision {other:?}: expected f32 or bf16")),
+            "int8" => Ok(Precision::Int8),
+            other => Err(format!("precision {other:?}: expected f32, bf16 or int8")),
         }
     }
 }

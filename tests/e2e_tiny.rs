@@ -787,6 +787,38 @@ fn without_onednn_the_server_serves_in_f32_and_says_why() {
 }
 
 #[test]
+fn an_int8_server_says_so_and_scores_close_to_an_f32_one() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 12);
+    let int8 = ServerProc::start(&model, &["--precision", "int8"]);
+    let f32_server = ServerProc::start(&model, &["--precision", "f32"]);
+    let videos: Vec<Video> = (0..3).map(|i| moving_square(12, 40 * i)).collect();
+    rt().block_on(async {
+        let mut a = serving_client(&int8.addr).await;
+        let mut b = serving_client(&f32_server.addr).await;
+        // CI installs oneDNN, so int8 runs (it needs nothing of the CPU).
+        assert_eq!(a.info().await.expect("info").precision, "int8");
+        assert_eq!(b.info().await.expect("info").precision, "f32");
+        let ra = a.score("closing drawer", &videos).await.expect("int8");
+        let rb = b.score("closing drawer", &videos).await.expect("f32");
+        let d: Vec<f32> = ra
+            .iter()
+            .zip(&rb)
+            .map(|(x, y)| (x.reward - y.reward).abs())
+            .collect();
+        // A reward is a cosine; int8's error on the default model's held-out episodes is 1.8e-2
+        // on average (README § Measured).
+        assert!(d.iter().all(|&d| d < 5e-2), "int8 vs f32: {d:?}");
+        assert!(
+            d.iter().any(|&d| d > 0.0),
+            "int8 gave f32's bits: it did not run"
+        );
+    });
+    let log = int8.log_text();
+    assert!(log.contains("int8 frame encoder on oneDNN"), "{log}");
+}
+
+#[test]
 fn the_rust_client_retries_through_a_server_killed_and_restarted() {
     let tmp = tempfile::tempdir().expect("tmp");
     let model = tiny_model(tmp.path(), 5);

@@ -1,6 +1,7 @@
 //! The inference paths of the frame encoder and the batch scorer, on a tiny random-weight
 //! model (mechanics): the fused f32 layers give the training layers' scores; bf16 (oneDNN)
 //! runs wherever the CPU has bf16 units and stays close to f32, and says why where it cannot;
+//! int8 (oneDNN) runs wherever the library is and stays close to f32;
 //! one batch over several requests gives each request's own scores, encoding identical frames
 //! once.
 use adapt2reward::config::Precision;
@@ -128,8 +129,38 @@ fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
 }
 
 #[test]
+fn int8_runs_on_onednn_and_stays_close_to_f32() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut f32_model = tiny(tmp.path());
+    f32_model.prepare_inference(Precision::F32).expect("f32");
+    let mut int8_model = tiny(tmp.path());
+    // CI installs oneDNN (libdnnl2), so int8 must run; it needs nothing of the CPU.
+    adapt2reward::model::onednn::f32_support().expect("oneDNN must be installed");
+    int8_model.prepare_inference(Precision::Int8).expect("int8");
+    assert_eq!(int8_model.frame_encoder.precision(), Some(Precision::Int8));
+    let backend = int8_model
+        .frame_encoder
+        .inference_backend()
+        .expect("backend");
+    assert!(backend.starts_with("oneDNN"), "{backend}");
+    let t = f32_model.config.frames;
+    let data = frames(&f32_model, 8 * t, 2);
+    let a = rewards(&mut f32_model, data.clone());
+    let b = rewards(&mut int8_model, data.clone());
+    let d = max_abs_diff(&a, &b);
+    assert!(
+        d > 0.0,
+        "int8 gave bit-identical rewards: the int8 path did not run"
+    );
+    assert!(d < 2e-2, "int8 differs from f32 by {d}");
+    // Integer sums: the same frames give the same bits again.
+    assert_eq!(rewards(&mut int8_model, data), b);
+}
+
+#[test]
 fn a_batch_scores_each_request_as_alone_and_encodes_shared_frames_once() {
     batch_matches_alone(Precision::F32);
+    batch_matches_alone(Precision::Int8);
     if cpu_has_bf16() {
         batch_matches_alone(Precision::Bf16);
     }

@@ -109,7 +109,8 @@ enum Cmd {
         #[arg(long, default_value_t = 2)]
         repeats: usize,
         /// Frame-encoder paths to compare, alternating in one run: `reference` (the training
-        /// layers, unfused), `f32` (fused inference layers), `bf16` (oneDNN on AMX/AVX512-BF16).
+        /// layers, unfused), `f32` (fused inference layers), `bf16` (oneDNN on AMX/AVX512-BF16),
+        /// `int8` (oneDNN's int8 matmuls).
         #[arg(long, value_delimiter = ',', default_value = "f32")]
         precision: Vec<String>,
         /// Frames per frame-encoder chunk [default: the model's max_batch_frames].

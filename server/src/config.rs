@@ -72,7 +72,8 @@ pub struct ServerArgs {
     #[arg(long, env = "A2R_INFERENCE_THREADS", default_value_t = 1)]
     pub inference_threads: usize,
     /// Frame-encoder arithmetic: `bf16` (oneDNN on AMX-BF16/AVX512-BF16, falling back to f32
-    /// with a warning where the CPU or libdnnl2 lacks it) or `f32`.
+    /// with a warning where the CPU or libdnnl2 lacks it), `int8` (oneDNN's int8 matmuls, u8
+    /// rows times 7-bit weights; f32 where libdnnl2 is missing) or `f32`.
     #[arg(long, env = "A2R_PRECISION", default_value = "bf16")]
     pub precision: adapt2reward::config::Precision,
     /// Frames per frame-encoder chunk [default: the model's max_batch_frames].

@@ -137,16 +137,31 @@ fn load(
 ) -> Result<(adapt2reward::LoadedModel, Precision), String> {
     let mut loaded = load_model(dir, search, device)
         .map_err(|e| format!("cannot load model {}: {e}", dir.display()))?;
-    let mut precision = settings.precision;
-    if precision == Precision::Bf16 {
-        match adapt2reward::model::onednn::bf16_support() {
-            Ok(what) => tracing::info!(worker = index, "bf16 frame encoder on {what}"),
-            Err(why) => {
-                tracing::warn!(worker = index, "bf16 unavailable ({why}); using f32");
-                precision = Precision::F32;
-            }
+    // bf16 needs the CPU's bf16 units and oneDNN, int8 oneDNN; without them, f32.
+    let support = match settings.precision {
+        Precision::Bf16 => Some(adapt2reward::model::onednn::bf16_support()),
+        Precision::Int8 => Some(adapt2reward::model::onednn::f32_support()),
+        Precision::F32 => None,
+    };
+    let precision = match support {
+        Some(Ok(what)) => {
+            tracing::info!(
+                worker = index,
+                "{} frame encoder on {what}",
+                settings.precision
+            );
+            settings.precision
         }
-    }
+        Some(Err(why)) => {
+            tracing::warn!(
+                worker = index,
+                "{} unavailable ({why}); using f32",
+                settings.precision
+            );
+            Precision::F32
+        }
+        None => Precision::F32,
+    };
     loaded
         .model
         .prepare_inference(precision)

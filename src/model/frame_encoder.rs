@@ -249,10 +249,23 @@ impl FrameEncoder {
     pub fn prepare_inference(&mut self, precision: Precision) -> Result<()> {
         let onednn = |ty: MatmulType| -> Result<Inference> {
             let msg = candle_core::Error::Msg;
+            // `A2R_INT8_F32_LAYERS` (layer indices, e.g. `0,11`): layers an int8 encoder
+            // keeps in f32 (the measurements' knob; none by default).
+            let kept: Vec<usize> = std::env::var("A2R_INT8_F32_LAYERS")
+                .map(|v| v.split(',').filter_map(|i| i.trim().parse().ok()).collect())
+                .unwrap_or_default();
             let layers = self
                 .layers
                 .iter()
-                .map(|l| OnednnLayer::new(&inference_weights(l)?, ty).map_err(msg))
+                .enumerate()
+                .map(|(i, l)| {
+                    let ty = if ty == MatmulType::Int8 && kept.contains(&i) {
+                        MatmulType::F32
+                    } else {
+                        ty
+                    };
+                    OnednnLayer::new(&inference_weights(l)?, ty).map_err(msg)
+                })
                 .collect::<Result<Vec<_>>>()?;
             let patch = DnnlLinear::new(
                 &self.patch_weight,
@@ -278,6 +291,10 @@ impl FrameEncoder {
             Precision::Bf16 => {
                 super::onednn::bf16_support().map_err(candle_core::Error::Msg)?;
                 onednn(MatmulType::Bf16)?
+            }
+            Precision::Int8 => {
+                super::onednn::f32_support().map_err(candle_core::Error::Msg)?;
+                onednn(MatmulType::Int8)?
             }
             Precision::F32 if super::onednn::f32_support().is_ok() => onednn(MatmulType::F32)?,
             Precision::F32 => Inference::Candle(

@@ -130,7 +130,8 @@ impl RewardModel {
         if super::onednn::f32_support().is_ok() {
             let ty = match precision {
                 crate::config::Precision::Bf16 => MatmulType::Bf16,
-                crate::config::Precision::F32 => MatmulType::F32,
+                // The temporal encoder stays f32 beside an int8 frame encoder.
+                crate::config::Precision::F32 | crate::config::Precision::Int8 => MatmulType::F32,
             };
             self.adapter.temporal.prepare_inference(ty)?;
         }

@@ -40,6 +40,9 @@ pub(super) const ENGINE_CPU: c_int = 1;
 pub(super) const STREAM_DEFAULT: u32 = 1;
 pub(super) const DT_BF16: c_int = 2;
 pub(super) const DT_F32: c_int = 3;
+pub(super) const DT_S32: c_int = 4;
+pub(super) const DT_S8: c_int = 5;
+pub(super) const DT_U8: c_int = 6;
 pub(super) const TAG_ANY: c_int = 1;
 pub(super) const TAG_AB: c_int = 3;
 /// `dnnl_ba`: 22 in 2.x, 14 in 3.x.

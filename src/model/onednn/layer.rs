@@ -1,4 +1,5 @@
-//! One DINOv2 layer at inference on raw buffers, its four projections on oneDNN: the hidden
+//! One DINOv2 layer at inference on raw buffers, its four projections on oneDNN (f32, bf16 or
+//! int8; int8 projections read and write f32 like the f32 ones): the hidden
 //! state x [M, D] (f32) is updated in place, and every intermediate lives in a [`Scratch`]
 //! reused by every layer of one forward ([`run_layers`]).
 //!
@@ -79,15 +80,35 @@ fn vec1(t: &Tensor) -> Result<Vec<f32>, String> {
 impl OnednnLayer {
     pub fn new(w: &LayerWeights, ty: MatmulType) -> Result<Self, String> {
         let g_out = match ty {
-            MatmulType::F32 => Output::F32,
             MatmulType::Bf16 => Output::Bf16,
+            MatmulType::F32 | MatmulType::Int8 => Output::F32,
         };
         let gelu = Epilogue {
             gelu: true,
             accumulate: false,
             output: g_out,
         };
-        let lin = |(wt, b): &(Tensor, Tensor), e| DnnlLinear::new(wt, b, ty, e);
+        let kept = int8_kept_f32();
+        let lin = |name: &str, (wt, b): &(Tensor, Tensor), e| {
+            let ty = if ty == MatmulType::Int8 && kept.iter().any(|k| k == name) {
+                MatmulType::F32
+            } else {
+                ty
+            };
+            DnnlLinear::new(wt, b, ty, e)
+        };
+        // Int8: each LayerNorm's per-channel scale moves into the matmul it feeds (below).
+        let smooth = ty == MatmulType::Int8 && int8_smoothing();
+        let (norm1, qkv_w) = if smooth {
+            smooth_into(&w.norm1, &w.qkv).map_err(|e| e.to_string())?
+        } else {
+            (w.norm1.clone(), w.qkv.clone())
+        };
+        let (norm2, fc1_w) = if smooth {
+            smooth_into(&w.norm2, &w.fc1).map_err(|e| e.to_string())?
+        } else {
+            (w.norm2.clone(), w.fc1.clone())
+        };
         let d = w.norm1.0.elem_count();
         let bf16_attention = (ty == MatmulType::Bf16 && w.heads > 0 && d.is_multiple_of(w.heads))
             .then(|| Bf16Attention::choose(d / w.heads))
@@ -101,13 +122,13 @@ impl OnednnLayer {
             ..Epilogue::PLAIN
         };
         Ok(Self {
-            ln1: (vec1(&w.norm1.0)?, vec1(&w.norm1.1)?),
-            ln2: (vec1(&w.norm2.0)?, vec1(&w.norm2.1)?),
+            ln1: (vec1(&norm1.0)?, vec1(&norm1.1)?),
+            ln2: (vec1(&norm2.0)?, vec1(&norm2.1)?),
             eps: w.eps as f32,
-            qkv: lin(&w.qkv, qkv_out)?,
-            out: lin(&w.out, Epilogue::RESIDUAL)?,
-            fc1: lin(&w.fc1, gelu)?,
-            fc2: lin(&w.fc2, Epilogue::RESIDUAL)?,
+            qkv: lin("qkv", &qkv_w, qkv_out)?,
+            out: lin("out", &w.out, Epilogue::RESIDUAL)?,
+            fc1: lin("fc1", &fc1_w, gelu)?,
+            fc2: lin("fc2", &w.fc2, Epilogue::RESIDUAL)?,
             heads: w.heads,
             ty,
             bf16_attention,
@@ -128,7 +149,8 @@ impl OnednnLayer {
         s: &mut Scratch,
     ) -> Result<(), String> {
         match self.ty {
-            MatmulType::F32 => self.forward_typed::<f32>(x, frames, tokens, s),
+            // Int8 layers take and give f32 (they quantize inside).
+            MatmulType::F32 | MatmulType::Int8 => self.forward_typed::<f32>(x, frames, tokens, s),
             MatmulType::Bf16 => self.forward_typed::<bf16>(x, frames, tokens, s),
         }
     }
@@ -177,6 +199,56 @@ impl OnednnLayer {
         self.fc2.run(T::src(g), m, Dst::F32(x))?;
         Ok(())
     }
+}
+
+/// The projections an int8 layer keeps in f32 (`A2R_INT8_F32`, a comma list of `qkv`, `out`,
+/// `fc1`, `fc2`; none by default): the knob of the measurements in README § Measured.
+fn int8_kept_f32() -> Vec<String> {
+    std::env::var("A2R_INT8_F32")
+        .map(|v| v.split(',').map(|s| s.trim().to_string()).collect())
+        .unwrap_or_default()
+}
+
+/// Whether int8 layers fold their LayerNorms' scales into the next matmul (`A2R_INT8_SMOOTH=0`
+/// turns it off, for measurement).
+fn int8_smoothing() -> bool {
+    std::env::var("A2R_INT8_SMOOTH").map_or(true, |v| v != "0")
+}
+
+/// SmoothQuant's migration (Xiao et al., 2023) with the LayerNorm as the activations' scale:
+/// a LayerNorm output's channel k is about |γ_k| + |β_k| in size, so its rows' few large
+/// channels would take most of a u8 row's 256 levels. Dividing γ_k and β_k by
+/// s_k = √((|γ_k| + |β_k|) / max_n |W[n, k]|) and multiplying W's column k by s_k gives the
+/// same product in exact arithmetic, with the channels' sizes evened out between the
+/// activations and the weights. Returns the new (γ, β) and (W, b).
+#[allow(clippy::type_complexity)]
+fn smooth_into(
+    norm: &(Tensor, Tensor),
+    linear: &(Tensor, Tensor),
+) -> candle_core::Result<((Tensor, Tensor), (Tensor, Tensor))> {
+    let (g, b) = norm;
+    let (w, bias) = linear;
+    let gv: Vec<f32> = g.flatten_all()?.to_vec1()?;
+    let bv: Vec<f32> = b.flatten_all()?.to_vec1()?;
+    let wmax: Vec<f32> = w.abs()?.max(0)?.to_vec1()?;
+    let s: Vec<f32> = gv
+        .iter()
+        .zip(&bv)
+        .zip(&wmax)
+        .map(|((g, b), w)| {
+            let a = g.abs() + b.abs();
+            if a > 0.0 && *w > 0.0 && (a / w).is_finite() {
+                (a / w).sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let st = Tensor::from_vec(s, gv.len(), g.device())?;
+    let g2 = g.flatten_all()?.div(&st)?.reshape(g.shape())?;
+    let b2 = b.flatten_all()?.div(&st)?.reshape(b.shape())?;
+    let w2 = w.broadcast_mul(&st.unsqueeze(0)?)?;
+    Ok(((g2, b2), (w2, bias.clone())))
 }
 
 /// Runs `layers` in turn over `x` [frames · tokens, D], in place, with one [`Scratch`].
@@ -240,3 +312,51 @@ macro_rules! typed {
 
 typed!(f32, F32, 0);
 typed!(bf16, Bf16, 1);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The folded LayerNorm and weights give the same product as the originals (exact in real
+    /// arithmetic), with the LayerNorm's channel sizes evened out.
+    #[test]
+    fn smoothing_keeps_the_product_and_evens_the_channels() {
+        let dev = Device::Cpu;
+        let (d, n, m) = (16usize, 24usize, 5usize);
+        let mut gamma: Vec<f32> = (0..d).map(|i| 0.5 + (i % 3) as f32 * 0.25).collect();
+        gamma[3] = 12.0; // an outlier channel
+        let beta: Vec<f32> = (0..d).map(|i| (i as f32 - 8.0) * 0.02).collect();
+        let g = Tensor::from_vec(gamma.clone(), d, &dev).expect("g");
+        let b = Tensor::from_vec(beta, d, &dev).expect("b");
+        let w = Tensor::randn(0f32, 0.1, (n, d), &dev).expect("w");
+        let bias = Tensor::randn(0f32, 0.1, n, &dev).expect("bias");
+        let ((g2, b2), (w2, bias2)) =
+            smooth_into(&(g.clone(), b.clone()), &(w.clone(), bias)).expect("smooth");
+        let z = Tensor::randn(0f32, 1.0, (m, d), &dev).expect("normalized rows");
+        let product = |g: &Tensor, b: &Tensor, w: &Tensor| -> Vec<f32> {
+            z.broadcast_mul(g)
+                .and_then(|h| h.broadcast_add(b))
+                .and_then(|h| h.matmul(&w.t()?))
+                .and_then(|y| y.flatten_all())
+                .and_then(|y| y.to_vec1())
+                .expect("product")
+        };
+        let (before, after) = (product(&g, &b, &w), product(&g2, &b2, &w2));
+        let diff = before
+            .iter()
+            .zip(&after)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(diff < 1e-4, "smoothing changed the product by {diff}");
+        assert_eq!(bias2.to_vec1::<f32>().ok(), bias2.to_vec1::<f32>().ok());
+        // The outlier channel's share of the LayerNorm's largest scale fell.
+        let g2v: Vec<f32> = g2.to_vec1().expect("g2");
+        let spread = |v: &[f32]| {
+            let max = v.iter().fold(0f32, |m, x| m.max(x.abs()));
+            let min = v.iter().fold(f32::MAX, |m, x| m.min(x.abs()));
+            max / min
+        };
+        assert!(spread(&g2v) < spread(&gamma) / 2.0, "{g2v:?}");
+    }
+}

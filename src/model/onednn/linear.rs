@@ -1,7 +1,9 @@
 //! `y = act(x Wᵀ + b)` (optionally `y += …`, the residual) through oneDNN's matmul, on raw
 //! row-major buffers: in f32, or with bf16 inputs and weights accumulated in f32 (AMX-BF16 tiles
 //! where the CPU has them, AVX512-BF16 otherwise). Bias, GELU and the residual add run in the
-//! matmul's epilogue (post-ops), so none of them is a pass of its own.
+//! matmul's epilogue (post-ops), so none of them is a pass of its own. In int8 (f32 in and out,
+//! `int8.rs`) each block of rows is quantized, multiplied into int32 sums by oneDNN, and turned
+//! back into f32 with the bias, GELU and residual in one pass while the block is in cache.
 //!
 //! Weights are converted and reordered once, at load, into the layout the kernel wants. Rows run
 //! in blocks of [`ROW_BLOCK`] through one primitive built for that M, and the rest in one block
@@ -16,6 +18,7 @@ use candle_core::Tensor;
 use half::bf16;
 
 use super::ffi::*;
+use super::int8::{self, Finish, QuantizedWeights, RowParams};
 use crate::model::kernels::to_bf16;
 
 /// The number types of a [`DnnlLinear`].
@@ -25,6 +28,9 @@ pub enum MatmulType {
     F32,
     /// bf16 inputs and weights, f32 accumulation.
     Bf16,
+    /// f32 in and out; inside, u8 rows (a scale and zero point each) times s8 weights (7 bits,
+    /// a scale per output channel), int32 sums (`int8.rs`).
+    Int8,
 }
 
 /// The output type of a [`DnnlLinear`].
@@ -124,10 +130,13 @@ pub struct DnnlLinear {
     /// The full blocks' primitive: its weights layout, chosen by oneDNN, is every block's.
     full: Arc<Block>,
     weights: Memory<'static>,
-    bias_md: Md,
-    bias: Memory<'static>,
-    /// The f32 bias `bias` points into (kept alive for it).
-    _bias_values: Vec<f32>,
+    /// The bias as oneDNN's (f32 and bf16; int8 adds it in its own pass).
+    bias_md: Option<Md>,
+    bias: Option<Memory<'static>>,
+    /// The f32 bias `bias` points into (kept alive for it); int8's pass reads it.
+    bias_values: Vec<f32>,
+    /// Int8: the weights' scales and code sums (the codes themselves live in `weights`).
+    int8: Option<QuantizedWeights>,
     /// Index 0: full blocks; index i ≥ 1: blocks of i·TAIL_ROWS rows.
     blocks: Mutex<Vec<Option<Arc<Block>>>>,
     implementation: String,
@@ -149,18 +158,44 @@ impl std::fmt::Debug for DnnlLinear {
     }
 }
 
-fn io_dt(ty: MatmulType) -> std::ffi::c_int {
+/// The source type of the oneDNN matmul of `ty`.
+fn src_dt(ty: MatmulType) -> std::ffi::c_int {
     match ty {
         MatmulType::F32 => DT_F32,
         MatmulType::Bf16 => DT_BF16,
+        MatmulType::Int8 => DT_U8,
     }
 }
 
-fn out_dt(o: Output) -> std::ffi::c_int {
-    match o {
-        Output::F32 => DT_F32,
-        Output::Bf16 => DT_BF16,
+/// The weights type of the oneDNN matmul of `ty`.
+fn weights_dt(ty: MatmulType) -> std::ffi::c_int {
+    match ty {
+        MatmulType::Int8 => DT_S8,
+        other => src_dt(other),
     }
+}
+
+/// The destination type of the oneDNN matmul of `ty` with epilogue `e`.
+fn dst_dt(ty: MatmulType, e: Epilogue) -> std::ffi::c_int {
+    match (ty, e.output) {
+        (MatmulType::Int8, _) => DT_S32,
+        (_, Output::F32) => DT_F32,
+        (_, Output::Bf16) => DT_BF16,
+    }
+}
+
+/// What oneDNN's own epilogue does for a layer of type `ty` (int8: nothing; its pass does it).
+fn kernel_epilogue(ty: MatmulType, e: Epilogue) -> Epilogue {
+    match ty {
+        MatmulType::Int8 => Epilogue::PLAIN,
+        _ => e,
+    }
+}
+
+thread_local! {
+    /// Int8's per-thread scratch: one block's codes, sums and row parameters.
+    static INT8_SCRATCH: std::cell::RefCell<(Vec<u8>, Vec<i32>, Vec<RowParams>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
 }
 
 impl DnnlLinear {
@@ -175,8 +210,8 @@ impl DnnlLinear {
         if epilogue.accumulate && epilogue.output != Output::F32 {
             return Err("a residual matmul writes f32".into());
         }
-        if ty == MatmulType::F32 && epilogue.output != Output::F32 {
-            return Err("an f32 matmul writes f32".into());
+        if ty != MatmulType::Bf16 && epilogue.output != Output::F32 {
+            return Err(format!("a {ty:?} matmul writes f32"));
         }
         let e = |e: candle_core::Error| e.to_string();
         let (n, k) = weight.dims2().map_err(e)?;
@@ -187,17 +222,26 @@ impl DnnlLinear {
         }
         let mut w16: Vec<bf16> = match ty {
             MatmulType::Bf16 => w.iter().map(|&x| to_bf16(x)).collect(),
-            MatmulType::F32 => Vec::new(),
+            _ => Vec::new(),
         };
-        let plain_ptr = match ty {
-            MatmulType::Bf16 => w16.as_mut_ptr() as *mut c_void,
-            MatmulType::F32 => w.as_mut_ptr() as *mut c_void,
+        let mut quantized = match ty {
+            MatmulType::Int8 => Some(int8::quantize_weights(&w, n, k)),
+            _ => None,
+        };
+        let plain_ptr = match (ty, &mut quantized) {
+            (MatmulType::Bf16, _) => w16.as_mut_ptr() as *mut c_void,
+            (MatmulType::Int8, Some(q)) => q.codes.as_mut_ptr() as *mut c_void,
+            _ => w.as_mut_ptr() as *mut c_void,
         };
         let (kk, nn) = (k as i64, n as i64);
         // The weights as oneDNN's B [K, N]: candle's [N, K] row-major is B column-major (`ba`).
-        let plain = d.md(&[kk, nn], io_dt(ty), d.tag_ba())?;
-        let any = d.md(&[kk, nn], io_dt(ty), TAG_ANY)?;
-        let bias_md = d.md(&[1, nn], DT_F32, TAG_AB)?;
+        let plain = d.md(&[kk, nn], weights_dt(ty), d.tag_ba())?;
+        let any = d.md(&[kk, nn], weights_dt(ty), TAG_ANY)?;
+        let bias_md = match ty {
+            MatmulType::Int8 => None,
+            _ => Some(d.md(&[1, nn], DT_F32, TAG_AB)?),
+        };
+        let bias_ptr = bias_md.as_ref().map_or(std::ptr::null(), |m| m.ptr());
         let full = Arc::new(block(
             d,
             row_block(),
@@ -206,7 +250,7 @@ impl DnnlLinear {
             ty,
             epilogue,
             any.ptr(),
-            bias_md.ptr(),
+            bias_ptr,
         )?);
         let implementation = full.pd.implementation();
         // The pd's weights descriptor lives as long as the pd, which `full` keeps.
@@ -214,7 +258,14 @@ impl DnnlLinear {
         // Reorder the plain weights into the kernel's layout, once.
         let weights = d.memory(weights_md, usize::MAX as *mut c_void)?; // DNNL_MEMORY_ALLOCATE
         d.reorder(plain.ptr(), plain_ptr, weights_md, &weights)?;
-        let bias_mem = d.memory(bias_md.ptr(), bias.as_ptr() as *mut c_void)?;
+        let bias_mem = match &bias_md {
+            Some(md) => Some(d.memory(md.ptr(), bias.as_ptr() as *mut c_void)?),
+            None => None,
+        };
+        if let Some(q) = &mut quantized {
+            // Reordered into `weights`; only the scales and sums are needed from here on.
+            q.codes = Vec::new();
+        }
         let mut blocks: Vec<Option<Arc<Block>>> =
             (0..=row_block() / TAIL_ROWS).map(|_| None).collect();
         blocks[0] = Some(full.clone());
@@ -227,7 +278,8 @@ impl DnnlLinear {
             weights,
             bias_md,
             bias: bias_mem,
-            _bias_values: bias,
+            bias_values: bias,
+            int8: quantized,
             blocks: Mutex::new(blocks),
             implementation,
         })
@@ -276,7 +328,7 @@ impl DnnlLinear {
             self.ty,
             self.epilogue,
             weights_md,
-            self.bias_md.ptr(),
+            self.bias_md.as_ref().map_or(std::ptr::null(), |m| m.ptr()),
         )?);
         blocks[index] = Some(b.clone());
         Ok(b)
@@ -286,27 +338,27 @@ impl DnnlLinear {
         let d = b.pd.dnnl;
         let src_mem = d.memory(b.src_md.ptr(), src as *mut c_void)?;
         let dst_mem = d.memory(b.dst_md.ptr(), dst)?;
-        d.execute(
-            b.prim,
-            &[
-                ExecArg {
-                    arg: ARG_SRC,
-                    memory: src_mem.mem,
-                },
-                ExecArg {
-                    arg: ARG_WEIGHTS,
-                    memory: self.weights.mem,
-                },
-                ExecArg {
-                    arg: ARG_BIAS,
-                    memory: self.bias.mem,
-                },
-                ExecArg {
-                    arg: ARG_DST,
-                    memory: dst_mem.mem,
-                },
-            ],
-        )
+        let mut args = vec![
+            ExecArg {
+                arg: ARG_SRC,
+                memory: src_mem.mem,
+            },
+            ExecArg {
+                arg: ARG_WEIGHTS,
+                memory: self.weights.mem,
+            },
+            ExecArg {
+                arg: ARG_DST,
+                memory: dst_mem.mem,
+            },
+        ];
+        if let Some(bias) = &self.bias {
+            args.push(ExecArg {
+                arg: ARG_BIAS,
+                memory: bias.mem,
+            });
+        }
+        d.execute(b.prim, &args)
     }
 
     /// Runs `m` rows of `src` into `dst` (which holds the residual when the epilogue
@@ -330,6 +382,7 @@ impl DnnlLinear {
             (MatmulType::F32, Src::F32(s), Output::F32, Dst::F32(o)) => self.rows(s, m, o),
             (MatmulType::Bf16, Src::Bf16(s), Output::F32, Dst::F32(o)) => self.rows(s, m, o),
             (MatmulType::Bf16, Src::Bf16(s), Output::Bf16, Dst::Bf16(o)) => self.rows(s, m, o),
+            (MatmulType::Int8, Src::F32(s), Output::F32, Dst::F32(o)) => self.rows_int8(s, m, o),
             _ => Err(format!(
                 "matmul {:?} with {:?}: wrong input or output type",
                 self.ty, self.epilogue
@@ -371,7 +424,7 @@ impl DnnlLinear {
         let mut s = vec![S::default(); rows * k];
         s[..rest * k].copy_from_slice(src);
         let mut o = vec![D::default(); rows * n];
-        if self.epilogue.accumulate {
+        if kernel_epilogue(self.ty, self.epilogue).accumulate {
             o[..rest * n].copy_from_slice(dst);
         }
         self.run_block(
@@ -381,6 +434,68 @@ impl DnnlLinear {
         )?;
         dst.copy_from_slice(&o[..rest * n]);
         Ok(())
+    }
+}
+
+impl DnnlLinear {
+    /// Int8: each block of rows (as in [`Self::rows`]) quantized, multiplied into int32 sums
+    /// and finished into `dst` before the next block starts.
+    fn rows_int8(&self, src: &[f32], m: usize, dst: &mut [f32]) -> Result<(), String> {
+        let Some(w) = &self.int8 else {
+            return Err("int8 matmul without quantized weights".into());
+        };
+        let (k, n) = (self.k, self.n);
+        let finish = Finish {
+            gelu: self.epilogue.gelu,
+            accumulate: self.epilogue.accumulate,
+        };
+        let block = row_block();
+        INT8_SCRATCH.with(|scratch| {
+            let mut scratch = scratch
+                .try_borrow_mut()
+                .map_err(|_| "int8 scratch in use".to_string())?;
+            let (codes, sums, params) = &mut *scratch;
+            let mut r0 = 0;
+            while r0 < m {
+                let rows = block.min(m - r0);
+                let padded = if rows == block {
+                    block
+                } else {
+                    rows.div_ceil(TAIL_ROWS) * TAIL_ROWS
+                };
+                let b = self.block(padded)?;
+                if codes.len() < padded * k {
+                    codes.resize(padded * k, 0);
+                }
+                if sums.len() < padded * n {
+                    sums.resize(padded * n, 0);
+                }
+                if params.len() < rows {
+                    params.resize(rows, RowParams::default());
+                }
+                int8::quantize_rows(
+                    &src[r0 * k..(r0 + rows) * k],
+                    k,
+                    &mut params[..rows],
+                    &mut codes[..rows * k],
+                );
+                self.run_block(
+                    &b,
+                    codes.as_ptr() as *const c_void,
+                    sums.as_mut_ptr() as *mut c_void,
+                )?;
+                int8::dequantize_rows(
+                    &sums[..rows * n],
+                    &params[..rows],
+                    w,
+                    &self.bias_values,
+                    finish,
+                    &mut dst[r0 * n..(r0 + rows) * n],
+                );
+                r0 += rows;
+            }
+            Ok(())
+        })
     }
 }
 
@@ -397,15 +512,16 @@ fn block(
     bias_md: MdPtr,
 ) -> Result<Block, String> {
     let m = rows as i64;
-    let src_md = d.md(&[m, k as i64], io_dt(ty), TAG_AB)?;
-    let dst_md = d.md(&[m, n as i64], out_dt(epilogue.output), TAG_AB)?;
+    let src_md = d.md(&[m, k as i64], src_dt(ty), TAG_AB)?;
+    let dst_md = d.md(&[m, n as i64], dst_dt(ty, epilogue), TAG_AB)?;
+    let e = kernel_epilogue(ty, epilogue);
     let pd = d.matmul_pd(
         src_md.ptr(),
         weights_md,
         bias_md,
         dst_md.ptr(),
-        epilogue.gelu,
-        epilogue.accumulate,
+        e.gelu,
+        e.accumulate,
     )?;
     let prim = pd.primitive()?;
     Ok(Block {
@@ -504,6 +620,7 @@ mod tests {
         let x16: Vec<bf16> = x.iter().map(|&v| to_bf16(v)).collect();
         let cases = [
             (MatmulType::F32, Epilogue::PLAIN),
+            (MatmulType::Int8, Epilogue::PLAIN),
             (MatmulType::Bf16, Epilogue::PLAIN),
             (
                 MatmulType::Bf16,
@@ -521,7 +638,9 @@ mod tests {
             let lin = DnnlLinear::new(&w, &b, ty, epi).expect("linear");
             let run = |start: usize, len: usize| -> Vec<f32> {
                 let src = match ty {
-                    MatmulType::F32 => Src::F32(&x[start * k..(start + len) * k]),
+                    MatmulType::F32 | MatmulType::Int8 => {
+                        Src::F32(&x[start * k..(start + len) * k])
+                    }
                     MatmulType::Bf16 => Src::Bf16(&x16[start * k..(start + len) * k]),
                 };
                 match epi.output {
@@ -547,5 +666,93 @@ mod tests {
             // Full blocks, and tails of 192, 64, 256 rows.
             assert_eq!(lin.primitives(), 4, "{ty:?}");
         }
+    }
+
+    /// Int8 through oneDNN gives exactly the integer sums of the codes, finished by the same
+    /// pass (so no pair of u8 × s8 products saturated, even at codes 255 and ±63), and stays
+    /// within the quantization's error of f32 in every epilogue.
+    #[test]
+    fn int8_sums_are_exact_and_close_to_f32() {
+        use super::super::int8::{dequantize_rows, quantize_rows, quantize_weights};
+        if super::super::f32_support().is_err() {
+            return; // covered by tests/inference_paths.rs, which requires the library
+        }
+        let dev = Device::Cpu;
+        let (n, k, m) = (96usize, 384usize, 700usize);
+        let w = Tensor::randn(0f32, 0.2, (n, k), &dev).expect("w");
+        let b = Tensor::randn(0f32, 0.2, n, &dev).expect("b");
+        let mut x: Vec<f32> = Tensor::randn(0f32, 1.0, (m, k), &dev)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1())
+            .expect("x");
+        // Rows of large positive values (codes at 255 where the weights' are at ±63).
+        for v in &mut x[..8 * k] {
+            *v = v.abs() * 10.0;
+        }
+        let wv: Vec<f32> = w.flatten_all().and_then(|t| t.to_vec1()).expect("wv");
+        let bv: Vec<f32> = b.to_vec1().expect("bv");
+        let qw = quantize_weights(&wv, n, k);
+        let mut params = vec![RowParams::default(); m];
+        let mut codes = vec![0u8; m * k];
+        quantize_rows(&x, k, &mut params, &mut codes);
+        let acc: Vec<i32> = (0..m * n)
+            .map(|i| {
+                let (r, j) = (i / n, i % n);
+                (0..k)
+                    .map(|c| codes[r * k + c] as i32 * qw.codes[j * k + c] as i32)
+                    .sum()
+            })
+            .collect();
+        let gelu = Epilogue {
+            gelu: true,
+            ..Epilogue::PLAIN
+        };
+        for epi in [Epilogue::PLAIN, gelu, Epilogue::RESIDUAL] {
+            let lin = DnnlLinear::new(&w, &b, MatmulType::Int8, epi).expect("linear");
+            let residual: Vec<f32> = (0..m * n).map(|i| (i % 7) as f32).collect();
+            let mut y = residual.clone();
+            lin.run(Src::F32(&x), m, Dst::F32(&mut y)).expect("run");
+            let mut want = residual.clone();
+            let finish = Finish {
+                gelu: epi.gelu,
+                accumulate: epi.accumulate,
+            };
+            dequantize_rows(&acc, &params, &qw, &bv, finish, &mut want);
+            assert_eq!(
+                max_diff(&y, &want),
+                0.0,
+                "{epi:?}: not the exact integer sums"
+            );
+            let mut f32_ref = reference(
+                &x,
+                &w,
+                &b,
+                m,
+                Epilogue {
+                    accumulate: false,
+                    ..epi
+                },
+            );
+            if epi.accumulate {
+                for (v, r) in f32_ref.iter_mut().zip(&residual) {
+                    *v += r;
+                }
+            }
+            // Relative RMS error over the ordinary rows (quantization steps of about 1/255 of
+            // a row's range and 1/63 of a channel's largest weight).
+            let (mut se, mut ss) = (0f64, 0f64);
+            for i in 8 * n..m * n {
+                let e = (y[i] - f32_ref[i]) as f64;
+                se += e * e;
+                ss += (f32_ref[i] - if epi.accumulate { residual[i] } else { 0.0 }).powi(2) as f64;
+            }
+            let rel = (se / ss).sqrt();
+            assert!(rel < 0.03, "{epi:?}: relative RMS error {rel} against f32");
+        }
+        // Wrong types are refused.
+        let lin = DnnlLinear::new(&w, &b, MatmulType::Int8, Epilogue::PLAIN).expect("linear");
+        let x16: Vec<bf16> = x.iter().map(|&v| to_bf16(v)).collect();
+        let mut y = vec![0f32; m * n];
+        assert!(lin.run(Src::Bf16(&x16), m, Dst::F32(&mut y)).is_err());
     }
 }

@@ -2,10 +2,12 @@
 //! pinned `onednn-cpu-gomp` wheel; loaded at run time, so the binary builds and runs without
 //! it): linear layers whose bias, GELU and residual add run in the matmul's epilogue
 //! (`linear.rs`), in f32 or in bf16 on this CPU's matrix units (AMX-BF16 tiles, or
-//! AVX512-BF16), and the transformer layer built from them on raw buffers (`layer.rs`).
+//! AVX512-BF16) or in int8 (`int8.rs`: u8 rows times 7-bit weights, exact int32 sums), and the
+//! transformer layer built from them on raw buffers (`layer.rs`).
 //!
 //! `ffi.rs` holds the oneDNN C API of both major versions; `openmp.rs` how its threads wait.
 mod ffi;
+mod int8;
 mod layer;
 mod linear;
 pub mod openmp;
