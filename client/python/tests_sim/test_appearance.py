@@ -4,6 +4,7 @@ cup failures, the sweep's cells and AUC."""
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from dataclasses import replace
@@ -136,6 +137,47 @@ def test_sweep_cells_and_auc() -> None:
     assert sweep.roc_auc([0, 0.5], [1, 2, 3]) == 0.0
     assert sweep.roc_auc([1.0], [1.0]) == 0.5
     assert math.isnan(sweep.roc_auc([], [1.0]))
+
+
+def test_sweep_report_counts_cells_at_the_target_by_reward_and_success_probability(
+    tmp_path: Path,
+) -> None:
+    def row(task: str, cell: str, kind: str, r: float, p: float, band: bool = False) -> dict:
+        return {
+            "task": task, "instruction": task, "cell": cell, "kind": kind,
+            "azimuth_offset": 0, "elevation": -40, "distance": 1.3, "heldout_band": band,
+            "successes": 8, "failures": 8, "late_changes": 0, "auc_reward": r,
+            "auc_success_probability": p, "mean_reward_success": 0.5, "mean_reward_failure": 0.2,
+        }  # fmt: skip
+
+    rows = [
+        row("close_drawer", "a", "camera", 0.95, 0.85),
+        row("close_drawer", "b", "camera", 0.70, 0.92, band=True),
+        row("close_drawer", "c", "distance", 0.90, math.nan),
+        row("close_drawer", "d", "lighting", 0.10, 0.10),
+        row("push_cup_away", "a", "camera", 0.81, 0.79),
+    ]
+    s = sweep.summary(rows)
+    drawer, cup = s["close_drawer"], s["push_cup_away"]
+    # Drawer target 0.90: cameras a and c reach it by reward; by probability b only (c: n/a).
+    assert (drawer["at_target"], drawer["p_at_target"], drawer["cells"]) == (2, 1, 3)
+    assert drawer["camera_min"] == 0.70 and abs(drawer["p_camera_mean"] - 0.885) < 1e-9
+    assert drawer["appearance_mean"] == 0.10 and drawer["band_mean"] == 0.70
+    # The cups' target is 0.80.
+    assert (cup["at_target"], cup["p_at_target"]) == (1, 0)
+    # The report recomputes the summary from a run's auc.csv (older run.json summaries lack it).
+    run = tmp_path / "run"
+    run.mkdir()
+    sweep.write_run(rows, {"label": "m", "model_id": "m", "rule": "segment_middle"}, run)
+    meta = json.loads((run / "run.json").read_text())
+    del meta["summary"]["close_drawer"]["p_at_target"]
+    (run / "run.json").write_text(json.dumps(meta))
+    assert sweep.read_auc_csv(run / "auc.csv")[1]["heldout_band"] is True
+    assert sweep.main(["report", "--runs", str(run), "--out", str(tmp_path / "rep")]) == 0
+    table = (tmp_path / "rep" / "sweep_summary.md").read_text()
+    assert "| m | closing drawer | 0.850 | 0.700 | 2 | 0.700 | 0.100 | 3 | 0.885 | 0.850 | 1 |" in (
+        table
+    )
 
 
 def test_sweep_collect_is_balanced_visible_and_resumable(tmp_path: Path) -> None:

@@ -390,30 +390,67 @@ def _fmt(v: float) -> str:
     return "n/a" if isinstance(v, float) and math.isnan(v) else f"{v:.3f}"
 
 
-def _aucs(rows: list[dict[str, Any]], task: str, keep: Any) -> list[float]:
-    return [
-        r["auc_reward"]
-        for r in rows
-        if r["task"] == task and keep(r) and not math.isnan(r["auc_reward"])
-    ]
+def _count(v: float) -> str:
+    return "n/a" if isinstance(v, float) and math.isnan(v) else str(int(v))
+
+
+def _aucs(
+    rows: list[dict[str, Any]], task: str, keep: Any, field: str = "auc_reward"
+) -> list[float]:
+    return [r[field] for r in rows if r["task"] == task and keep(r) and not math.isnan(r[field])]
+
+
+# Issue 9's sweep targets: the AUC every visible camera cell should reach, per task.
+TARGET_AUC = {
+    "close_drawer": 0.90,
+    "move_faucet_handle": 0.90,
+    "push_cup_away": 0.80,
+    "push_cup_left_to_right": 0.80,
+}
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """Per task: mean and minimum reward AUC over visible camera cells, the held-out band's
-    mean, the appearance cells' mean."""
+    """Per task: mean and minimum AUC over the visible camera cells and how many reach the
+    task's target (`TARGET_AUC`), for the reward and (`p_…`) the success probability; the held-out
+    band's mean, the appearance cells' mean (reward)."""
     out: dict[str, dict[str, float]] = {}
     for task in sorted({r["task"] for r in rows}):
-        cam = _aucs(rows, task, lambda r: r["kind"] in ("camera", "distance"))
+        target = TARGET_AUC.get(task, 0.90)
+
+        def cameras(r: dict[str, Any]) -> bool:
+            return r["kind"] in ("camera", "distance")
+
+        cam = _aucs(rows, task, cameras)
+        pcam = _aucs(rows, task, cameras, "auc_success_probability")
         band = _aucs(rows, task, lambda r: r["heldout_band"])
         app = _aucs(rows, task, lambda r: r["kind"] in ("colours", "lighting"))
         out[task] = {
             "camera_mean": float(np.mean(cam)) if cam else math.nan,
             "camera_min": float(np.min(cam)) if cam else math.nan,
+            "at_target": float(sum(a >= target for a in cam)),
             "band_mean": float(np.mean(band)) if band else math.nan,
             "appearance_mean": float(np.mean(app)) if app else math.nan,
             "cells": float(len(cam)),
+            "p_camera_mean": float(np.mean(pcam)) if pcam else math.nan,
+            "p_camera_min": float(np.min(pcam)) if pcam else math.nan,
+            "p_at_target": float(sum(a >= target for a in pcam)),
         }
     return out
+
+
+def read_auc_csv(path: Path) -> list[dict[str, Any]]:
+    """The rows `write_run` wrote to auc.csv, with their numbers and flags parsed back."""
+    rows: list[dict[str, Any]] = []
+    with path.open(newline="") as f:
+        for r in csv.DictReader(f):
+            row: dict[str, Any] = dict(r)
+            for k in ("azimuth_offset", "elevation", "distance", "auc_reward"):
+                row[k] = float(r[k]) if r[k] not in ("", "nan") else math.nan
+            p = r.get("auc_success_probability", "")
+            row["auc_success_probability"] = float(p) if p not in ("", "nan") else math.nan
+            row["heldout_band"] = r["heldout_band"] == "True"
+            rows.append(row)
+    return rows
 
 
 def summary_line(rows: list[dict[str, Any]], label: str) -> str:
@@ -495,29 +532,41 @@ def heatmap(rows: list[dict[str, Any]], label: str, path: Path) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    """One row per model: per task the mean and minimum AUC over the camera cells, the held-out
-    band's mean, the appearance cells' mean."""
+    """One row per model: per task the mean and minimum AUC over the camera cells and the cells
+    at the target, the held-out band's mean, the appearance cells' mean, and the camera figures
+    of the success probability (recomputed from each run's auc.csv, so older runs get them)."""
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     table: list[dict[str, Any]] = []
     for run in args.runs:
         meta = json.loads((run / "run.json").read_text())
-        for task, v in meta["summary"].items():
+        auc = run / "auc.csv"
+        s = summary(read_auc_csv(auc)) if auc.is_file() else meta["summary"]
+        for task, v in s.items():
             table.append({"model": meta["label"], "task": task, **v})
-    keys = ["model", "task", "camera_mean", "camera_min", "band_mean", "appearance_mean", "cells"]
+    keys = ["model", "task", "camera_mean", "camera_min", "at_target", "band_mean"]
+    keys += ["appearance_mean", "cells", "p_camera_mean", "p_camera_min", "p_at_target"]
     with (out / "sweep_summary.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
         w.writerows(table)
     lines = [
-        "| model | task | cameras: mean AUC | min | held-out band | colours + lighting | cells |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
+        "AUC of the reward over the visible camera cells (mean, minimum, cells at the target: "
+        "0.90 for drawer and faucet, 0.80 for the cups), the held-out band and the colours + "
+        "lighting cells; then the camera cells by the success probability.",
+        "",
+        "| model | task | cameras: mean AUC | min | at target | held-out band "
+        "| colours + lighting | cells | success prob.: mean | min | at target |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in table:
+        p_at = r.get("p_at_target", math.nan)
         lines.append(
             f"| {r['model']} | {get_task(r['task']).instruction} | {_fmt(r['camera_mean'])} | "
-            f"{_fmt(r['camera_min'])} | {_fmt(r['band_mean'])} | {_fmt(r['appearance_mean'])} | "
-            f"{int(r['cells'])} |"
+            f"{_fmt(r['camera_min'])} | {_count(r.get('at_target', math.nan))} | "
+            f"{_fmt(r['band_mean'])} | {_fmt(r['appearance_mean'])} | {int(r['cells'])} | "
+            f"{_fmt(r.get('p_camera_mean', math.nan))} | {_fmt(r.get('p_camera_min', math.nan))} | "
+            f"{_count(p_at)} |"
         )
     (out / "sweep_summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
