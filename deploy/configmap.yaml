@@ -11,6 +11,8 @@ data:
   A2R_METRICS_ADDR: "0.0.0.0:9464"
   A2R_MODEL_DIR: "/models/adapt2reward-metaworld"
   A2R_BACKBONES: "/models/backbones"
+  # bf16 on nodes with AMX-BF16/AVX512-BF16 (f32 elsewhere, with a warning); "int8" trades
+  # noisier rewards for 1.3-1.4x f32's throughput on AVX2-only nodes (README, Measured).
   A2R_PRECISION: "bf16"
   A2R_MAX_MESSAGE_BYTES: "268435456"
   A2R_MAX_TRAJECTORIES: "1024"
