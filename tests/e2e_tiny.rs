@@ -787,6 +787,28 @@ fn without_onednn_the_server_serves_in_f32_and_says_why() {
 }
 
 #[test]
+fn without_onednn_an_int8_server_serves_in_f32_and_says_why() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 12);
+    let missing = tmp.path().join("no-such-libdnnl.so.2");
+    let missing = missing.to_str().expect("utf8");
+    let server = ServerProc::start_with_env(
+        &model,
+        &["--precision", "int8"],
+        &[("A2R_DNNL_LIBRARY", missing)],
+    );
+    rt().block_on(async {
+        let mut c = serving_client(&server.addr).await;
+        assert_eq!(c.info().await.expect("info").precision, "f32");
+    });
+    let log = server.log_text();
+    assert!(
+        log.contains("int8 unavailable") && log.contains(missing),
+        "no reason logged:\n{log}"
+    );
+}
+
+#[test]
 fn an_int8_server_says_so_and_scores_close_to_an_f32_one() {
     let tmp = tempfile::tempdir().expect("tmp");
     let model = tiny_model(tmp.path(), 12);

@@ -58,6 +58,21 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .fold(0f32, f32::max)
 }
 
+/// The rewards of 8 trajectories of frames `seed` from the tiny model in f32 and from `model`
+/// (prepared in another precision), and the frames.
+fn against_f32(
+    dir: &std::path::Path,
+    model: &mut RewardModel,
+    seed: u32,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut f32_model = tiny(dir);
+    f32_model.prepare_inference(Precision::F32).expect("f32");
+    let data = frames(&f32_model, 8 * f32_model.config.frames, seed);
+    let a = rewards(&mut f32_model, data.clone());
+    let b = rewards(model, data.clone());
+    (a, b, data)
+}
+
 fn cpu_has_bf16() -> bool {
     std::fs::read_to_string("/proc/cpuinfo")
         .map(|s| s.contains(" avx512_bf16") || s.contains(" amx_bf16"))
@@ -96,8 +111,6 @@ fn fused_f32_layers_give_the_training_layers_scores() {
 #[test]
 fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let mut f32_model = tiny(tmp.path());
-    f32_model.prepare_inference(Precision::F32).expect("f32");
     let mut bf16_model = tiny(tmp.path());
     let support = adapt2reward::model::onednn::bf16_support();
     if !cpu_has_bf16() {
@@ -116,10 +129,7 @@ fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
     );
     bf16_model.prepare_inference(Precision::Bf16).expect("bf16");
     assert_eq!(bf16_model.frame_encoder.precision(), Some(Precision::Bf16));
-    let t = f32_model.config.frames;
-    let data = frames(&f32_model, 8 * t, 2);
-    let a = rewards(&mut f32_model, data.clone());
-    let b = rewards(&mut bf16_model, data);
+    let (a, b, _) = against_f32(tmp.path(), &mut bf16_model, 2);
     let d = max_abs_diff(&a, &b);
     assert!(
         d > 0.0,
@@ -131,8 +141,6 @@ fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
 #[test]
 fn int8_runs_on_onednn_and_stays_close_to_f32() {
     let tmp = tempfile::tempdir().expect("tmp");
-    let mut f32_model = tiny(tmp.path());
-    f32_model.prepare_inference(Precision::F32).expect("f32");
     let mut int8_model = tiny(tmp.path());
     // CI installs oneDNN (libdnnl2), so int8 must run; it needs nothing of the CPU.
     adapt2reward::model::onednn::f32_support().expect("oneDNN must be installed");
@@ -143,10 +151,7 @@ fn int8_runs_on_onednn_and_stays_close_to_f32() {
         .inference_backend()
         .expect("backend");
     assert!(backend.starts_with("oneDNN"), "{backend}");
-    let t = f32_model.config.frames;
-    let data = frames(&f32_model, 8 * t, 2);
-    let a = rewards(&mut f32_model, data.clone());
-    let b = rewards(&mut int8_model, data.clone());
+    let (a, b, data) = against_f32(tmp.path(), &mut int8_model, 2);
     let d = max_abs_diff(&a, &b);
     assert!(
         d > 0.0,

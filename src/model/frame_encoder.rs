@@ -249,11 +249,8 @@ impl FrameEncoder {
     pub fn prepare_inference(&mut self, precision: Precision) -> Result<()> {
         let onednn = |ty: MatmulType| -> Result<Inference> {
             let msg = candle_core::Error::Msg;
-            // `A2R_INT8_F32_LAYERS` (layer indices, e.g. `0,11`): layers an int8 encoder
-            // keeps in f32 (the measurements' knob; none by default).
-            let kept: Vec<usize> = std::env::var("A2R_INT8_F32_LAYERS")
-                .map(|v| v.split(',').filter_map(|i| i.trim().parse().ok()).collect())
-                .unwrap_or_default();
+            // Layers an int8 encoder keeps in f32 (a measurement knob; none by default).
+            let kept = &super::onednn::int8_knobs().f32_layers;
             let layers = self
                 .layers
                 .iter()

@@ -164,9 +164,10 @@ pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
     x.broadcast_div(&norm)
 }
 
-/// erf(x) for f32 (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7).
+/// erf(x) for f32 (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7), with the exponential `exp`
+/// (`f32::exp`, or a vector-friendly one: the int8 layers' `int8::exp_neg`).
 #[inline(always)]
-fn erf_f32(x: f32) -> f32 {
+fn erf_f32_with(x: f32, exp: impl Fn(f32) -> f32) -> f32 {
     let s = x.signum();
     let a = x.abs();
     let t = 1.0 / (1.0 + 0.327_591_1 * a);
@@ -174,8 +175,14 @@ fn erf_f32(x: f32) -> f32 {
         - (((((1.061_405_4 * t - 1.453_152_1) * t) + 1.421_413_8) * t - 0.284_496_74) * t
             + 0.254_829_6)
             * t
-            * (-a * a).exp();
+            * exp(-a * a);
     s * y
+}
+
+/// Exact GELU, x Φ(x) with Φ through [`erf_f32_with`] and `exp`.
+#[inline(always)]
+pub(crate) fn gelu_erf_f32_with(x: f32, exp: impl Fn(f32) -> f32) -> f32 {
+    0.5 * x * (1.0 + erf_f32_with(x * std::f32::consts::FRAC_1_SQRT_2, exp))
 }
 
 /// Exact (erf) GELU, multi-threaded on CPU, with a backward pass.
@@ -204,7 +211,7 @@ impl candle_core::CustomOp1 for GeluErf {
             .zip(src.par_chunks(1 << 14))
             .for_each(|(o, i)| {
                 for (o, &x) in o.iter_mut().zip(i) {
-                    *o = 0.5 * x * (1.0 + erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
+                    *o = gelu_erf_f32_with(x, f32::exp);
                 }
             });
         Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))

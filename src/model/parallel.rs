@@ -100,6 +100,37 @@ pub fn for_each_chunk_mut<T: Send>(
     });
 }
 
+/// The body of [`for_each_chunk_pair_mut`]: (chunk index, chunk of `a`, chunk of `b`).
+pub type PairBody<'f, A, B> = dyn Fn(usize, &mut [A], &mut [B]) + Sync + 'f;
+
+/// `f(i, chunk i of a, chunk i of b)` over `a` in chunks of `chunk_a` values and `b` in chunks
+/// of `chunk_b` (the same number of chunks: e.g. a block's per-row parameters and its rows), in
+/// parallel.
+pub fn for_each_chunk_pair_mut<A: Send, B: Send>(
+    a: &mut [A],
+    chunk_a: usize,
+    b: &mut [B],
+    chunk_b: usize,
+    f: &PairBody<'_, A, B>,
+) {
+    let (chunk_a, chunk_b) = (chunk_a.max(1), chunk_b.max(1));
+    assert_eq!(
+        a.len().div_ceil(chunk_a),
+        b.len().div_ceil(chunk_b),
+        "paired chunks"
+    );
+    let (len_b, ptr_b) = (b.len(), Shared(b.as_mut_ptr()));
+    let ptr_b = &ptr_b;
+    for_each_chunk_mut(a, chunk_a, &move |i, part_a| {
+        let start = i * chunk_b;
+        let n = chunk_b.min(len_b - start);
+        // SAFETY: chunk i of `b` is [start, start + n), disjoint from every other task's, and
+        // `b` is borrowed mutably for the whole call.
+        let part_b = unsafe { std::slice::from_raw_parts_mut(ptr_b.0.add(start), n) };
+        f(i, part_a, part_b)
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -132,6 +163,24 @@ mod tests {
         });
         for (j, x) in v.iter().enumerate() {
             assert_eq!(*x, j / 64 + 1, "value {j}");
+        }
+    }
+
+    #[test]
+    fn paired_chunks_are_the_same_index_and_disjoint() {
+        // 103 rows of 5 values and their 103 parameters, 16 rows a task (the last one 7).
+        let mut rows = vec![0usize; 103 * 5];
+        let mut params = vec![0usize; 103];
+        for_each_chunk_pair_mut(&mut params, 16, &mut rows, 16 * 5, &|i, p, r| {
+            assert_eq!(r.len(), p.len() * 5);
+            p.iter_mut().for_each(|x| *x += i + 1);
+            r.iter_mut().for_each(|x| *x += i + 1);
+        });
+        for (j, x) in params.iter().enumerate() {
+            assert_eq!(*x, j / 16 + 1, "parameter {j}");
+        }
+        for (j, x) in rows.iter().enumerate() {
+            assert_eq!(*x, j / 80 + 1, "value {j}");
         }
     }
 }

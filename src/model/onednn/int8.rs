@@ -10,67 +10,106 @@
 //!
 //! The weights use 7 bits: without VNNI (AVX2, AVX-512 without it) the u8 × s8 products are
 //! summed in pairs into 16 bits with saturation (`vpmaddubsw`), and 2 · 255 · 63 < 2¹⁵ keeps every
-//! pair exact, so the integer sums are exact on every CPU and the result does not depend on
-//! which one ran it. A row's own scale keeps DINOv2's few large tokens ([CLS], high-norm
-//! patches) from flattening the rest.
+//! pair exact, so the integer sums are exact wherever they run (`linear.rs`'s
+//! `int8_sums_are_exact_and_close_to_f32` compares them with the integer products). A row's own
+//! scale keeps DINOv2's few large tokens ([CLS], high-norm patches) from flattening the rest.
+//!
+//! [`knobs`] holds the settings the measurements varied (README § Measured), read once.
 use crate::model::kernels::{isa, Isa};
-use crate::model::parallel::for_each_chunk_mut;
+use crate::model::layers::gelu_erf_f32_with;
+use crate::model::parallel::{for_each_chunk_mut, for_each_chunk_pair_mut};
 
 /// The largest weight code: 7 bits (see the module header).
 pub const WEIGHT_LEVELS: f32 = 63.0;
 /// The largest input code: 8 bits.
 pub const INPUT_LEVELS: f32 = 255.0;
-
-/// (largest weight code, largest input code): 7-bit weights and 8-bit inputs, or with
-/// `A2R_INT8_SPLIT=w8a7` 8-bit weights (±127) and 7-bit inputs (0..=127), which keeps the pairs'
-/// sums below 2¹⁵ too (the measurements' knob).
-pub fn levels() -> (f32, f32) {
-    static L: std::sync::OnceLock<(f32, f32)> = std::sync::OnceLock::new();
-    *L.get_or_init(|| match std::env::var("A2R_INT8_SPLIT").as_deref() {
-        Ok("w8a7") => (127.0, 127.0),
-        _ => (WEIGHT_LEVELS, INPUT_LEVELS),
-    })
-}
 /// Rows per parallel task of the passes here.
 const ROWS_PER_TASK: usize = 16;
 
-/// The weights [N, K] as s8 codes, with each output channel's scale and code sum.
-#[derive(Debug, Clone)]
-pub struct QuantizedWeights {
-    /// [N, K] row-major (oneDNN's B [K, N] in `ba`).
-    pub codes: Vec<i8>,
-    pub scale: Vec<f32>,
-    /// Σ_k codes[n, k], for the rows' zero points.
-    pub code_sum: Vec<i32>,
+/// The int8 path's measurement knobs, from the environment (none set: the defaults).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Int8Knobs {
+    /// The largest weight and input codes: [`WEIGHT_LEVELS`] and [`INPUT_LEVELS`], or with
+    /// `A2R_INT8_SPLIT=w8a7` 127 and 127 (8-bit weights, 7-bit inputs; the pairs' sums stay
+    /// below 2¹⁵ too).
+    pub weight_levels: f32,
+    pub input_levels: f32,
+    /// Fold each LayerNorm's scales into the matmul it feeds (`A2R_INT8_SMOOTH=0`: off).
+    pub smooth: bool,
+    /// Projections kept in f32 in every int8 layer (`A2R_INT8_F32=qkv,out,fc1,fc2`).
+    pub f32_projections: Vec<String>,
+    /// Layers kept in f32 in an int8 encoder (`A2R_INT8_F32_LAYERS=0,11`).
+    pub f32_layers: Vec<usize>,
 }
 
-/// Quantizes `w` [N, K] per output channel (symmetric, [`WEIGHT_LEVELS`]).
-pub fn quantize_weights(w: &[f32], n: usize, k: usize) -> QuantizedWeights {
+/// The knobs, read from the environment on first use.
+pub fn knobs() -> &'static Int8Knobs {
+    static K: std::sync::OnceLock<Int8Knobs> = std::sync::OnceLock::new();
+    K.get_or_init(|| {
+        let var = |name: &str| std::env::var(name).unwrap_or_default();
+        let list = |name: &str| -> Vec<String> {
+            var(name)
+                .split(',')
+                .map(|s| s.trim().to_string())
+                .filter(|s| !s.is_empty())
+                .collect()
+        };
+        let (weight_levels, input_levels) = match var("A2R_INT8_SPLIT").as_str() {
+            "w8a7" => (127.0, 127.0),
+            _ => (WEIGHT_LEVELS, INPUT_LEVELS),
+        };
+        Int8Knobs {
+            weight_levels,
+            input_levels,
+            smooth: var("A2R_INT8_SMOOTH") != "0",
+            f32_projections: list("A2R_INT8_F32"),
+            f32_layers: list("A2R_INT8_F32_LAYERS")
+                .iter()
+                .filter_map(|i| i.parse().ok())
+                .collect(),
+        }
+    })
+}
+
+/// What the finishing pass needs of each output channel: the weights' scale, the sum of its
+/// weight codes (for the rows' zero points) and the bias.
+#[derive(Debug, Clone)]
+pub struct Channels {
+    pub scale: Vec<f32>,
+    pub code_sum: Vec<i32>,
+    pub bias: Vec<f32>,
+}
+
+/// Quantizes `w` [N, K] per output channel (symmetric, `knobs().weight_levels`): the codes
+/// [N, K] row-major (oneDNN's B [K, N] in `ba`) and the channels (with `bias` [N]).
+pub fn quantize_weights(w: &[f32], bias: Vec<f32>, n: usize, k: usize) -> (Vec<i8>, Channels) {
+    let levels = knobs().weight_levels;
     let mut codes = vec![0i8; n * k];
     let mut scale = vec![1f32; n];
     let mut code_sum = vec![0i32; n];
     for (j, row) in w.chunks_exact(k).enumerate().take(n) {
         let amax = row.iter().fold(0f32, |m, &x| m.max(x.abs()));
         if amax > 0.0 && amax.is_finite() {
-            scale[j] = amax / levels().0;
+            scale[j] = amax / levels;
         }
         let inv = 1.0 / scale[j];
         let mut sum = 0i32;
         for (c, &x) in codes[j * k..(j + 1) * k].iter_mut().zip(row) {
-            let q = (x * inv).round_ties_even().clamp(-levels().0, levels().0) as i8;
+            let q = (x * inv).round_ties_even().clamp(-levels, levels) as i8;
             *c = q;
             sum += q as i32;
         }
         code_sum[j] = sum;
     }
-    QuantizedWeights {
-        codes,
+    let channels = Channels {
         scale,
         code_sum,
-    }
+        bias,
+    };
+    (codes, channels)
 }
 
-/// A row's scale and zero point: [min(x, 0), max(x, 0)] onto 0..=255 (the input codes).
+/// A row's scale and zero point: [min(x, 0), max(x, 0)] onto the input codes (0..=255).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RowParams {
     pub scale: f32,
@@ -78,7 +117,7 @@ pub struct RowParams {
 }
 
 #[inline(always)]
-fn params_of(row: &[f32]) -> RowParams {
+fn params_of(row: &[f32], top: f32) -> RowParams {
     let (mut lo, mut hi) = (0f32, 0f32);
     for &x in row {
         lo = if x < lo { x } else { lo };
@@ -91,7 +130,6 @@ fn params_of(row: &[f32]) -> RowParams {
             zero: 0,
         };
     }
-    let top = levels().1;
     let scale = range / top;
     RowParams {
         scale,
@@ -100,10 +138,9 @@ fn params_of(row: &[f32]) -> RowParams {
 }
 
 #[inline(always)]
-fn quantize_row(row: &[f32], p: RowParams, q: &mut [u8]) {
+fn quantize_row(row: &[f32], p: RowParams, top: f32, q: &mut [u8]) {
     let inv = 1.0 / p.scale;
     let z = p.zero as f32;
-    let top = levels().1;
     for (q, &x) in q.iter_mut().zip(row) {
         // NaN clamps to 0 through the cast.
         *q = (x * inv + z).round_ties_even().clamp(0.0, top) as u8;
@@ -112,13 +149,14 @@ fn quantize_row(row: &[f32], p: RowParams, q: &mut [u8]) {
 
 #[inline(always)]
 fn quantize_block(src: &[f32], k: usize, params: &mut [RowParams], q: &mut [u8]) {
+    let top = knobs().input_levels;
     for ((row, p), q) in src
         .chunks_exact(k)
         .zip(params.iter_mut())
         .zip(q.chunks_exact_mut(k))
     {
-        *p = params_of(row);
-        quantize_row(row, *p, q);
+        *p = params_of(row, top);
+        quantize_row(row, *p, top, q);
     }
 }
 
@@ -133,17 +171,11 @@ pub fn quantize_rows(src: &[f32], k: usize, params: &mut [RowParams], q: &mut [u
     let m = params.len();
     assert_eq!(src.len(), m * k, "int8 input");
     assert_eq!(q.len(), m * k, "int8 codes");
-    // One task quantizes ROWS_PER_TASK rows: the parameters' chunk i and the codes' chunk i.
-    let codes = Shared(q.as_mut_ptr());
-    let codes = &codes;
     let avx2 = isa() != Isa::Plain;
-    for_each_chunk_mut(params, ROWS_PER_TASK, &|i, p| {
+    // Task i: rows [16 i, 16 i + 16), their parameters and their codes.
+    for_each_chunk_pair_mut(params, ROWS_PER_TASK, q, ROWS_PER_TASK * k, &|i, p, q| {
         let r0 = i * ROWS_PER_TASK;
-        let rows = p.len();
-        // SAFETY: rows [r0, r0 + rows) of `q`, disjoint from every other task's; `q` is
-        // borrowed mutably for the whole call.
-        let q = unsafe { std::slice::from_raw_parts_mut(codes.0.add(r0 * k), rows * k) };
-        let s = &src[r0 * k..(r0 + rows) * k];
+        let s = &src[r0 * k..(r0 + p.len()) * k];
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY: AVX2 and FMA were detected at run time.
@@ -155,11 +187,6 @@ pub fn quantize_rows(src: &[f32], k: usize, params: &mut [RowParams], q: &mut [u
     });
 }
 
-/// A pointer that may cross threads: each task touches only its own rows.
-struct Shared<T>(*mut T);
-// SAFETY: the tasks write disjoint ranges.
-unsafe impl<T: Send> Sync for Shared<T> {}
-
 /// What [`dequantize_rows`] does after the bias.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Finish {
@@ -168,8 +195,8 @@ pub struct Finish {
     pub accumulate: bool,
 }
 
-/// e^x for x ≤ 0, branch-free (so that it vectorizes): 2^n · e^r with |r| ≤ ln2/2, degree-6
-/// polynomial; relative error below 3e-7; arguments below −87 give e^−87 (≈ 1.6e−38).
+/// e^x for x ≤ 0, branch-free: 2^n · e^r with |r| ≤ ln2/2, degree-6 polynomial; relative error
+/// below 3e-7; arguments below −87 give e^−87 (≈ 1.6e−38).
 #[inline(always)]
 fn exp_neg(x: f32) -> f32 {
     let x = x.max(-87.0);
@@ -182,34 +209,29 @@ fn exp_neg(x: f32) -> f32 {
     p * f32::from_bits((((n as i32) + 127) as u32) << 23)
 }
 
-/// GELU(x) = x Φ(x), Φ through erf (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7).
+/// GELU through the model's erf (`layers.rs`) with [`exp_neg`].
 #[inline(always)]
 fn gelu(x: f32) -> f32 {
-    let a = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
-    let t = 1.0 / (1.0 + 0.327_591_1 * a);
-    let poly = ((((1.061_405_4 * t - 1.453_152_1) * t + 1.421_413_8) * t - 0.284_496_74) * t
-        + 0.254_829_6)
-        * t;
-    let erf_abs = 1.0 - poly * exp_neg(-a * a);
-    let erf = if x < 0.0 { -erf_abs } else { erf_abs };
-    0.5 * x * (1.0 + erf)
+    gelu_erf_f32_with(x, exp_neg)
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn dequantize_block(
     acc: &[i32],
-    n: usize,
     params: &[RowParams],
-    w: &QuantizedWeights,
-    bias: &[f32],
+    c: &Channels,
     finish: Finish,
     dst: &mut [f32],
 ) {
+    let n = c.scale.len();
     for ((a, p), o) in acc.chunks_exact(n).zip(params).zip(dst.chunks_exact_mut(n)) {
         let z = p.zero;
-        for ((((o, &a), &t), &cs), &b) in
-            o.iter_mut().zip(a).zip(&w.scale).zip(&w.code_sum).zip(bias)
+        for ((((o, &a), &t), &cs), &b) in o
+            .iter_mut()
+            .zip(a)
+            .zip(&c.scale)
+            .zip(&c.code_sum)
+            .zip(&c.bias)
         {
             let mut y = (p.scale * t) * (a - z * cs) as f32 + b;
             if finish.gelu {
@@ -222,33 +244,29 @@ fn dequantize_block(
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
 unsafe fn dequantize_block_avx2(
     acc: &[i32],
-    n: usize,
     params: &[RowParams],
-    w: &QuantizedWeights,
-    bias: &[f32],
+    c: &Channels,
     finish: Finish,
     dst: &mut [f32],
 ) {
-    dequantize_block(acc, n, params, w, bias, finish, dst)
+    dequantize_block(acc, params, c, finish, dst)
 }
 
 /// `dst` [M, N] from the int32 sums `acc` [M, N] of the rows quantized with `params`.
 pub fn dequantize_rows(
     acc: &[i32],
     params: &[RowParams],
-    w: &QuantizedWeights,
-    bias: &[f32],
+    c: &Channels,
     finish: Finish,
     dst: &mut [f32],
 ) {
-    let n = w.scale.len();
+    let n = c.scale.len();
     let m = params.len();
     assert_eq!(acc.len(), m * n, "int8 sums");
     assert_eq!(dst.len(), m * n, "int8 output");
-    assert_eq!(bias.len(), n, "int8 bias");
+    assert_eq!(c.bias.len(), n, "int8 bias");
     let avx2 = isa() != Isa::Plain;
     for_each_chunk_mut(dst, ROWS_PER_TASK * n, &|i, o| {
         let r0 = i * ROWS_PER_TASK;
@@ -258,11 +276,11 @@ pub fn dequantize_rows(
         #[cfg(target_arch = "x86_64")]
         if avx2 {
             // SAFETY: AVX2 and FMA were detected at run time.
-            unsafe { dequantize_block_avx2(a, n, p, w, bias, finish, o) };
+            unsafe { dequantize_block_avx2(a, p, c, finish, o) };
             return;
         }
         let _ = avx2;
-        dequantize_block(a, n, p, w, bias, finish, o)
+        dequantize_block(a, p, c, finish, o)
     });
 }
 
@@ -276,12 +294,12 @@ mod tests {
         let w: Vec<f32> = (0..n * k)
             .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
             .collect();
-        let q = quantize_weights(&w, n, k);
+        let (all_codes, q) = quantize_weights(&w, vec![0.0; n], n, k);
         for j in 0..n {
             let row = &w[j * k..(j + 1) * k];
             let amax = row.iter().fold(0f32, |m, &x| m.max(x.abs()));
             assert!((q.scale[j] - amax / 63.0).abs() < 1e-7);
-            let codes = &q.codes[j * k..(j + 1) * k];
+            let codes = &all_codes[j * k..(j + 1) * k];
             assert!(codes.iter().all(|&c| (-63..=63).contains(&c)));
             assert_eq!(q.code_sum[j], codes.iter().map(|&c| c as i32).sum::<i32>());
             for (&x, &c) in row.iter().zip(codes) {
@@ -304,7 +322,7 @@ mod tests {
                 );
             }
         }
-        // A constant-zero row and a NaN do not poison anything.
+        // A constant-zero row gets scale 1 and codes 0.
         let mut p1 = vec![RowParams::default(); 1];
         let mut c1 = vec![7u8; 4];
         quantize_rows(&[0.0; 4], 4, &mut p1, &mut c1);
@@ -318,6 +336,18 @@ mod tests {
                 &[0u8; 4][..]
             )
         );
+        // A NaN takes code 0 and leaves its row's parameters to the other values.
+        let mut p2 = vec![RowParams::default(); 2];
+        let mut c2 = vec![7u8; 8];
+        quantize_rows(
+            &[f32::NAN, 1.0, -1.0, 0.0, 0.0, 1.0, -1.0, 0.0],
+            4,
+            &mut p2,
+            &mut c2,
+        );
+        assert_eq!(p2[0], p2[1]);
+        assert_eq!(c2[0], 0);
+        assert_eq!(&c2[1..4], &c2[5..8]);
     }
 
     #[test]
@@ -340,7 +370,7 @@ mod tests {
         let x: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.11).cos() * 3.0).collect();
         let w: Vec<f32> = (0..n * k).map(|i| (i as f32 * 0.23).sin()).collect();
         let bias: Vec<f32> = (0..n).map(|j| j as f32 * 0.1).collect();
-        let qw = quantize_weights(&w, n, k);
+        let (wcodes, qw) = quantize_weights(&w, bias.clone(), n, k);
         let mut params = vec![RowParams::default(); m];
         let mut codes = vec![0u8; m * k];
         quantize_rows(&x, k, &mut params, &mut codes);
@@ -348,7 +378,7 @@ mod tests {
         for r in 0..m {
             for j in 0..n {
                 acc[r * n + j] = (0..k)
-                    .map(|i| codes[r * k + i] as i32 * qw.codes[j * k + i] as i32)
+                    .map(|i| codes[r * k + i] as i32 * wcodes[j * k + i] as i32)
                     .sum();
             }
         }
@@ -367,7 +397,7 @@ mod tests {
             },
         ] {
             let mut dst = vec![0.5f32; m * n];
-            dequantize_rows(&acc, &params, &qw, &bias, finish, &mut dst);
+            dequantize_rows(&acc, &params, &qw, finish, &mut dst);
             for r in 0..m {
                 for j in 0..n {
                     // The decoded values' product, in f64.
@@ -375,7 +405,7 @@ mod tests {
                     let mut y: f64 = (0..k)
                         .map(|i| {
                             let xv = p.scale as f64 * (codes[r * k + i] as f64 - p.zero as f64);
-                            xv * qw.scale[j] as f64 * qw.codes[j * k + i] as f64
+                            xv * qw.scale[j] as f64 * wcodes[j * k + i] as f64
                         })
                         .sum::<f64>()
                         + bias[j] as f64;
@@ -390,7 +420,6 @@ mod tests {
                         (got - y).abs() < 1e-4 * (1.0 + y.abs()),
                         "{r},{j}: {got} vs {y}"
                     );
-                    // And close to the f32 product itself.
                 }
             }
         }

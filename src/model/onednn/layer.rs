@@ -88,9 +88,9 @@ impl OnednnLayer {
             accumulate: false,
             output: g_out,
         };
-        let kept = int8_kept_f32();
+        let knobs = super::int8::knobs();
         let lin = |name: &str, (wt, b): &(Tensor, Tensor), e| {
-            let ty = if ty == MatmulType::Int8 && kept.iter().any(|k| k == name) {
+            let ty = if ty == MatmulType::Int8 && knobs.f32_projections.iter().any(|k| k == name) {
                 MatmulType::F32
             } else {
                 ty
@@ -98,7 +98,7 @@ impl OnednnLayer {
             DnnlLinear::new(wt, b, ty, e)
         };
         // Int8: each LayerNorm's per-channel scale moves into the matmul it feeds (below).
-        let smooth = ty == MatmulType::Int8 && int8_smoothing();
+        let smooth = ty == MatmulType::Int8 && knobs.smooth;
         let (norm1, qkv_w) = if smooth {
             smooth_into(&w.norm1, &w.qkv).map_err(|e| e.to_string())?
         } else {
@@ -199,20 +199,6 @@ impl OnednnLayer {
         self.fc2.run(T::src(g), m, Dst::F32(x))?;
         Ok(())
     }
-}
-
-/// The projections an int8 layer keeps in f32 (`A2R_INT8_F32`, a comma list of `qkv`, `out`,
-/// `fc1`, `fc2`; none by default): the knob of the measurements in README § Measured.
-fn int8_kept_f32() -> Vec<String> {
-    std::env::var("A2R_INT8_F32")
-        .map(|v| v.split(',').map(|s| s.trim().to_string()).collect())
-        .unwrap_or_default()
-}
-
-/// Whether int8 layers fold their LayerNorms' scales into the next matmul (`A2R_INT8_SMOOTH=0`
-/// turns it off, for measurement).
-fn int8_smoothing() -> bool {
-    std::env::var("A2R_INT8_SMOOTH").map_or(true, |v| v != "0")
 }
 
 /// SmoothQuant's migration (Xiao et al., 2023) with the LayerNorm as the activations' scale:
@@ -332,7 +318,7 @@ mod tests {
         let w = Tensor::randn(0f32, 0.1, (n, d), &dev).expect("w");
         let bias = Tensor::randn(0f32, 0.1, n, &dev).expect("bias");
         let ((g2, b2), (w2, bias2)) =
-            smooth_into(&(g.clone(), b.clone()), &(w.clone(), bias)).expect("smooth");
+            smooth_into(&(g.clone(), b.clone()), &(w.clone(), bias.clone())).expect("smooth");
         let z = Tensor::randn(0f32, 1.0, (m, d), &dev).expect("normalized rows");
         let product = |g: &Tensor, b: &Tensor, w: &Tensor| -> Vec<f32> {
             z.broadcast_mul(g)
@@ -349,7 +335,8 @@ mod tests {
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
         assert!(diff < 1e-4, "smoothing changed the product by {diff}");
-        assert_eq!(bias2.to_vec1::<f32>().ok(), bias2.to_vec1::<f32>().ok());
+        // The matmul's own bias is untouched (the migration scales its inputs' channels only).
+        assert_eq!(bias2.to_vec1::<f32>().ok(), bias.to_vec1::<f32>().ok());
         // The outlier channel's share of the LayerNorm's largest scale fell.
         let g2v: Vec<f32> = g2.to_vec1().expect("g2");
         let spread = |v: &[f32]| {

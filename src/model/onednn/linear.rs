@@ -3,7 +3,7 @@
 //! where the CPU has them, AVX512-BF16 otherwise). Bias, GELU and the residual add run in the
 //! matmul's epilogue (post-ops), so none of them is a pass of its own. In int8 (f32 in and out,
 //! `int8.rs`) each block of rows is quantized, multiplied into int32 sums by oneDNN, and turned
-//! back into f32 with the bias, GELU and residual in one pass while the block is in cache.
+//! back into f32 with the bias, GELU and residual in one pass, before the next block starts.
 //!
 //! Weights are converted and reordered once, at load, into the layout the kernel wants. Rows run
 //! in blocks of [`ROW_BLOCK`] through one primitive built for that M, and the rest in one block
@@ -18,7 +18,7 @@ use candle_core::Tensor;
 use half::bf16;
 
 use super::ffi::*;
-use super::int8::{self, Finish, QuantizedWeights, RowParams};
+use super::int8::{self, Channels, Finish, RowParams};
 use crate::model::kernels::to_bf16;
 
 /// The number types of a [`DnnlLinear`].
@@ -130,16 +130,33 @@ pub struct DnnlLinear {
     /// The full blocks' primitive: its weights layout, chosen by oneDNN, is every block's.
     full: Arc<Block>,
     weights: Memory<'static>,
-    /// The bias as oneDNN's (f32 and bf16; int8 adds it in its own pass).
-    bias_md: Option<Md>,
-    bias: Option<Memory<'static>>,
-    /// The f32 bias `bias` points into (kept alive for it); int8's pass reads it.
-    bias_values: Vec<f32>,
-    /// Int8: the weights' scales and code sums (the codes themselves live in `weights`).
-    int8: Option<QuantizedWeights>,
+    finishing: Finishing,
     /// Index 0: full blocks; index i ≥ 1: blocks of i·TAIL_ROWS rows.
     blocks: Mutex<Vec<Option<Arc<Block>>>>,
     implementation: String,
+}
+
+/// How a layer's bias (and in int8 its weights' scales) reach the output.
+enum Finishing {
+    /// In oneDNN's epilogue (f32, bf16): the bias's descriptor, its memory, and the values the
+    /// memory points into (kept alive for it).
+    Onednn {
+        md: Md,
+        memory: Memory<'static>,
+        _values: Vec<f32>,
+    },
+    /// In int8's own pass (`int8::dequantize_rows`; the codes themselves live in `weights`).
+    Int8(Channels),
+}
+
+impl Finishing {
+    /// The bias descriptor oneDNN's primitives take (null for int8: no bias there).
+    fn bias_md(&self) -> MdPtr {
+        match self {
+            Finishing::Onednn { md, .. } => md.ptr(),
+            Finishing::Int8(_) => std::ptr::null(),
+        }
+    }
 }
 
 // SAFETY: the handles are oneDNN objects usable from any thread; streams are per thread.
@@ -224,22 +241,26 @@ impl DnnlLinear {
             MatmulType::Bf16 => w.iter().map(|&x| to_bf16(x)).collect(),
             _ => Vec::new(),
         };
-        let mut quantized = match ty {
-            MatmulType::Int8 => Some(int8::quantize_weights(&w, n, k)),
-            _ => None,
+        // Int8: the codes go to oneDNN (below), the channels to the finishing pass.
+        let (mut codes, channels) = match ty {
+            MatmulType::Int8 => {
+                let (codes, channels) = int8::quantize_weights(&w, bias.clone(), n, k);
+                (codes, Some(channels))
+            }
+            _ => (Vec::new(), None),
         };
-        let plain_ptr = match (ty, &mut quantized) {
-            (MatmulType::Bf16, _) => w16.as_mut_ptr() as *mut c_void,
-            (MatmulType::Int8, Some(q)) => q.codes.as_mut_ptr() as *mut c_void,
-            _ => w.as_mut_ptr() as *mut c_void,
+        let plain_ptr = match ty {
+            MatmulType::Bf16 => w16.as_mut_ptr() as *mut c_void,
+            MatmulType::Int8 => codes.as_mut_ptr() as *mut c_void,
+            MatmulType::F32 => w.as_mut_ptr() as *mut c_void,
         };
         let (kk, nn) = (k as i64, n as i64);
         // The weights as oneDNN's B [K, N]: candle's [N, K] row-major is B column-major (`ba`).
         let plain = d.md(&[kk, nn], weights_dt(ty), d.tag_ba())?;
         let any = d.md(&[kk, nn], weights_dt(ty), TAG_ANY)?;
-        let bias_md = match ty {
-            MatmulType::Int8 => None,
-            _ => Some(d.md(&[1, nn], DT_F32, TAG_AB)?),
+        let bias_md = match channels.is_some() {
+            true => None,
+            false => Some(d.md(&[1, nn], DT_F32, TAG_AB)?),
         };
         let bias_ptr = bias_md.as_ref().map_or(std::ptr::null(), |m| m.ptr());
         let full = Arc::new(block(
@@ -258,14 +279,16 @@ impl DnnlLinear {
         // Reorder the plain weights into the kernel's layout, once.
         let weights = d.memory(weights_md, usize::MAX as *mut c_void)?; // DNNL_MEMORY_ALLOCATE
         d.reorder(plain.ptr(), plain_ptr, weights_md, &weights)?;
-        let bias_mem = match &bias_md {
-            Some(md) => Some(d.memory(md.ptr(), bias.as_ptr() as *mut c_void)?),
-            None => None,
+        drop(codes); // reordered into `weights`
+        let finishing = match (channels, bias_md) {
+            (Some(c), _) => Finishing::Int8(c),
+            (None, Some(md)) => Finishing::Onednn {
+                memory: d.memory(md.ptr(), bias.as_ptr() as *mut c_void)?,
+                md,
+                _values: bias,
+            },
+            (None, None) => return Err("a matmul without bias descriptor or channels".into()),
         };
-        if let Some(q) = &mut quantized {
-            // Reordered into `weights`; only the scales and sums are needed from here on.
-            q.codes = Vec::new();
-        }
         let mut blocks: Vec<Option<Arc<Block>>> =
             (0..=row_block() / TAIL_ROWS).map(|_| None).collect();
         blocks[0] = Some(full.clone());
@@ -276,10 +299,7 @@ impl DnnlLinear {
             epilogue,
             full,
             weights,
-            bias_md,
-            bias: bias_mem,
-            bias_values: bias,
-            int8: quantized,
+            finishing,
             blocks: Mutex::new(blocks),
             implementation,
         })
@@ -328,7 +348,7 @@ impl DnnlLinear {
             self.ty,
             self.epilogue,
             weights_md,
-            self.bias_md.as_ref().map_or(std::ptr::null(), |m| m.ptr()),
+            self.finishing.bias_md(),
         )?);
         blocks[index] = Some(b.clone());
         Ok(b)
@@ -352,10 +372,10 @@ impl DnnlLinear {
                 memory: dst_mem.mem,
             },
         ];
-        if let Some(bias) = &self.bias {
+        if let Finishing::Onednn { memory, .. } = &self.finishing {
             args.push(ExecArg {
                 arg: ARG_BIAS,
-                memory: bias.mem,
+                memory: memory.mem,
             });
         }
         d.execute(b.prim, &args)
@@ -397,51 +417,57 @@ impl DnnlLinear {
         dst: &mut [D],
     ) -> Result<(), String> {
         let (k, n) = (self.k, self.n);
-        let block = row_block();
-        let full = m / block;
-        if full > 0 {
-            let b = self.block(block)?;
-            for i in 0..full {
-                let s = src[i * block * k..].as_ptr() as *const c_void;
-                let o = dst[i * block * n..].as_mut_ptr() as *mut c_void;
-                self.run_block(&b, s, o)?;
-            }
-        }
-        let rest = m - full * block;
-        if rest == 0 {
-            return Ok(());
-        }
-        let rows = rest.div_ceil(TAIL_ROWS) * TAIL_ROWS;
-        let b = self.block(rows)?;
-        let (src, dst) = (&src[full * block * k..], &mut dst[full * block * n..]);
-        if rows == rest {
-            return self.run_block(
-                &b,
-                src.as_ptr() as *const c_void,
-                dst.as_mut_ptr() as *mut c_void,
+        for (r0, rows, padded) in row_blocks(m) {
+            let b = self.block(padded)?;
+            let (src, dst) = (
+                &src[r0 * k..(r0 + rows) * k],
+                &mut dst[r0 * n..(r0 + rows) * n],
             );
+            if rows == padded {
+                self.run_block(
+                    &b,
+                    src.as_ptr() as *const c_void,
+                    dst.as_mut_ptr() as *mut c_void,
+                )?;
+                continue;
+            }
+            let mut s = vec![S::default(); padded * k];
+            s[..rows * k].copy_from_slice(src);
+            let mut o = vec![D::default(); padded * n];
+            if self.epilogue.accumulate {
+                o[..rows * n].copy_from_slice(dst);
+            }
+            self.run_block(
+                &b,
+                s.as_ptr() as *const c_void,
+                o.as_mut_ptr() as *mut c_void,
+            )?;
+            dst.copy_from_slice(&o[..rows * n]);
         }
-        let mut s = vec![S::default(); rows * k];
-        s[..rest * k].copy_from_slice(src);
-        let mut o = vec![D::default(); rows * n];
-        if kernel_epilogue(self.ty, self.epilogue).accumulate {
-            o[..rest * n].copy_from_slice(dst);
-        }
-        self.run_block(
-            &b,
-            s.as_ptr() as *const c_void,
-            o.as_mut_ptr() as *mut c_void,
-        )?;
-        dst.copy_from_slice(&o[..rest * n]);
         Ok(())
     }
+}
+
+/// The blocks `m` rows run in, as (first row, rows, rows of its primitive): full blocks of
+/// [`row_block`] rows, then the rest in one block padded to a multiple of [`TAIL_ROWS`].
+fn row_blocks(m: usize) -> impl Iterator<Item = (usize, usize, usize)> {
+    let block = row_block();
+    (0..m.div_ceil(block)).map(move |i| {
+        let (r0, rows) = (i * block, block.min(m - i * block));
+        let padded = if rows == block {
+            block
+        } else {
+            rows.div_ceil(TAIL_ROWS) * TAIL_ROWS
+        };
+        (r0, rows, padded)
+    })
 }
 
 impl DnnlLinear {
     /// Int8: each block of rows (as in [`Self::rows`]) quantized, multiplied into int32 sums
     /// and finished into `dst` before the next block starts.
     fn rows_int8(&self, src: &[f32], m: usize, dst: &mut [f32]) -> Result<(), String> {
-        let Some(w) = &self.int8 else {
+        let Finishing::Int8(channels) = &self.finishing else {
             return Err("int8 matmul without quantized weights".into());
         };
         let (k, n) = (self.k, self.n);
@@ -449,20 +475,12 @@ impl DnnlLinear {
             gelu: self.epilogue.gelu,
             accumulate: self.epilogue.accumulate,
         };
-        let block = row_block();
         INT8_SCRATCH.with(|scratch| {
             let mut scratch = scratch
                 .try_borrow_mut()
                 .map_err(|_| "int8 scratch in use".to_string())?;
             let (codes, sums, params) = &mut *scratch;
-            let mut r0 = 0;
-            while r0 < m {
-                let rows = block.min(m - r0);
-                let padded = if rows == block {
-                    block
-                } else {
-                    rows.div_ceil(TAIL_ROWS) * TAIL_ROWS
-                };
+            for (r0, rows, padded) in row_blocks(m) {
                 let b = self.block(padded)?;
                 if codes.len() < padded * k {
                     codes.resize(padded * k, 0);
@@ -487,12 +505,10 @@ impl DnnlLinear {
                 int8::dequantize_rows(
                     &sums[..rows * n],
                     &params[..rows],
-                    w,
-                    &self.bias_values,
+                    channels,
                     finish,
                     &mut dst[r0 * n..(r0 + rows) * n],
                 );
-                r0 += rows;
             }
             Ok(())
         })
@@ -691,7 +707,7 @@ mod tests {
         }
         let wv: Vec<f32> = w.flatten_all().and_then(|t| t.to_vec1()).expect("wv");
         let bv: Vec<f32> = b.to_vec1().expect("bv");
-        let qw = quantize_weights(&wv, n, k);
+        let (wcodes, qw) = quantize_weights(&wv, bv, n, k);
         let mut params = vec![RowParams::default(); m];
         let mut codes = vec![0u8; m * k];
         quantize_rows(&x, k, &mut params, &mut codes);
@@ -699,7 +715,7 @@ mod tests {
             .map(|i| {
                 let (r, j) = (i / n, i % n);
                 (0..k)
-                    .map(|c| codes[r * k + c] as i32 * qw.codes[j * k + c] as i32)
+                    .map(|c| codes[r * k + c] as i32 * wcodes[j * k + c] as i32)
                     .sum()
             })
             .collect();
@@ -717,7 +733,7 @@ mod tests {
                 gelu: epi.gelu,
                 accumulate: epi.accumulate,
             };
-            dequantize_rows(&acc, &params, &qw, &bv, finish, &mut want);
+            dequantize_rows(&acc, &params, &qw, finish, &mut want);
             assert_eq!(
                 max_diff(&y, &want),
                 0.0,

@@ -12,6 +12,7 @@ mod layer;
 mod linear;
 pub mod openmp;
 
+pub use int8::{knobs as int8_knobs, Int8Knobs};
 pub use layer::{run_layers, run_layers_on, run_layers_with, LayerWeights, OnednnLayer, Scratch};
 pub use linear::{DnnlLinear, Dst, Epilogue, MatmulType, Output, Src, ROW_BLOCK, TAIL_ROWS};
 

@@ -409,6 +409,10 @@ TARGET_AUC = {
 }
 
 
+def _camera_cell(r: dict[str, Any]) -> bool:
+    return r["kind"] in ("camera", "distance")
+
+
 def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Per task: mean and minimum AUC over the visible camera cells and how many reach the
     task's target (`TARGET_AUC`), for the reward and (`p_…`) the success probability; the held-out
@@ -416,12 +420,8 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     for task in sorted({r["task"] for r in rows}):
         target = TARGET_AUC.get(task, 0.90)
-
-        def cameras(r: dict[str, Any]) -> bool:
-            return r["kind"] in ("camera", "distance")
-
-        cam = _aucs(rows, task, cameras)
-        pcam = _aucs(rows, task, cameras, "auc_success_probability")
+        cam = _aucs(rows, task, _camera_cell)
+        pcam = _aucs(rows, task, _camera_cell, "auc_success_probability")
         band = _aucs(rows, task, lambda r: r["heldout_band"])
         app = _aucs(rows, task, lambda r: r["kind"] in ("colours", "lighting"))
         out[task] = {
