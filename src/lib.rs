@@ -14,6 +14,7 @@ pub mod model;
 pub mod paths;
 pub mod preprocess;
 pub mod sampling;
+pub mod weight_average;
 pub mod weights;
 
 pub use config::ModelConfig;

@@ -100,6 +100,17 @@ enum Cmd {
     Train(Box<train::TrainArgs>),
     /// Evaluate a model on a robot-episode dataset split.
     Eval(train::EvalArgs),
+    /// Average the adapters of models of one lineage, weight by weight (WiSE-FT, model
+    /// soups): e.g. a fine-tuned model and the model it was fine-tuned from.
+    AverageModels {
+        /// A model directory and its weight, as DIR=WEIGHT (repeat; weights are normalised).
+        #[arg(long = "model", required = true, value_parser = parse_ingredient)]
+        models: Vec<adapt2reward::weight_average::Ingredient>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        model_id: String,
+    },
     /// Time local scoring of N trajectories of T frames (no server).
     Bench {
         #[arg(long, env = "A2R_MODEL_DIR")]
@@ -124,6 +135,18 @@ enum Cmd {
         #[arg(long)]
         dump_tokens: Option<std::path::PathBuf>,
     },
+}
+
+/// `DIR=WEIGHT` of `a2r average-models --model`.
+fn parse_ingredient(s: &str) -> Result<adapt2reward::weight_average::Ingredient, String> {
+    let (dir, w) = s
+        .rsplit_once('=')
+        .ok_or_else(|| format!("{s:?}: expected DIR=WEIGHT"))?;
+    let weight: f64 = w.parse().map_err(|e| format!("{s:?}: weight {w:?}: {e}"))?;
+    Ok(adapt2reward::weight_average::Ingredient {
+        model_dir: PathBuf::from(dir),
+        weight,
+    })
 }
 
 /// The real backbones in `dir` as a model source, at an optional image size.
@@ -259,6 +282,23 @@ fn main() -> anyhow::Result<()> {
         Cmd::Dataset { cmd } => dataset::run(cmd)?,
         Cmd::Train(a) => train::run_train(*a)?,
         Cmd::Eval(a) => train::run_eval(a)?,
+        Cmd::AverageModels {
+            models,
+            out,
+            model_id,
+        } => {
+            let m = adapt2reward::weight_average::average_models(
+                &models,
+                &[paths::backbones_dir()],
+                &out,
+                &model_id,
+            )?;
+            println!(
+                "wrote {} (adapter sha256 {})",
+                out.display(),
+                m.files.adapter.sha256
+            );
+        }
         Cmd::Bench {
             model_dir,
             trajectories,
