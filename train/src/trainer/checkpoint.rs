@@ -19,7 +19,7 @@ impl Run {
         if let Some(vm) = &self.frame_vars {
             vm.save(tmp.join("frame_encoder.safetensors"))?;
         }
-        save_tensors(&self.opt.state(), &tmp.join("optimizer.safetensors"))?;
+        save_tensors(&self.opt.state()?, &tmp.join("optimizer.safetensors"))?;
         let state = CheckpointState {
             epoch,
             step: self.opt.step,
@@ -77,7 +77,7 @@ impl Run {
         self.opt.load_state(
             load_tensors(&dir.join("optimizer.safetensors"))?,
             state.step,
-        );
+        )?;
         self.clusters = state.clusters;
         self.failure_keys = state.failure_keys;
         Ok(state.epoch + 1)
