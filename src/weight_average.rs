@@ -2,16 +2,17 @@
 //! Wortsman et al. 2022): the adapter of a fine-tuned model and of the model it was fine-tuned
 //! from, mixed key by key with given weights, written as a new model directory. Only models of
 //! one lineage average meaningfully; what can be checked is checked: the same configuration,
-//! backbones, failure-prompt tasks, and the same adapter keys with the same shapes.
+//! backbones and failure-prompt tasks, and each adapter passes the server's checked load.
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Tensor};
+use candle_core::{Device, Tensor};
 use serde_json::json;
 
 use crate::error::{Error, Result};
 use crate::manifest::{checked_path, FileRef, Manifest, MANIFEST};
-use crate::weights::{load_tensors, save_tensors};
+use crate::model::Adapter;
+use crate::weights::{load_tensors, save_tensors, CheckedWeights};
 
 /// One model of an average and its weight (weights are normalised to sum to 1).
 #[derive(Debug, Clone)]
@@ -89,49 +90,20 @@ pub fn average_models(
             ));
         }
         let path = checked_path(dir, search, &m.files.adapter)?;
-        let tensors = load_tensors(&path)?;
+        // The check the server makes at load: every key the configuration asks for, with its
+        // shape and dtype, and no other (errors name the file and the key). All ingredients
+        // share the configuration, so their adapters then share keys and shapes.
+        CheckedWeights::open(&path)?.load(&Device::Cpu, &[], |vb| {
+            Adapter::load(&base.config, base.failure_prompt_tasks.len(), vb)
+        })?;
         let w = ing.weight / total;
-        if !sum.is_empty() {
-            if let Some(key) = sum.keys().find(|k| !tensors.contains_key(*k)) {
-                return Err(Error::MissingKey {
-                    path,
-                    key: key.clone(),
-                });
-            }
-            if let Some(key) = tensors.keys().find(|k| !sum.contains_key(*k)) {
-                return Err(Error::UnexpectedKey {
-                    path,
-                    key: key.clone(),
-                });
-            }
-        }
-        let first_model = sum.is_empty();
-        for (key, t) in tensors {
-            if t.dtype() != DType::F32 {
-                return Err(Error::DtypeMismatch {
-                    path,
-                    key,
-                    found: format!("{:?}", t.dtype()),
-                });
-            }
+        for (key, t) in load_tensors(&path)? {
             let scaled = t.affine(w, 0.0)?;
-            if first_model {
-                sum.insert(key, scaled);
-                continue;
-            }
-            let acc = sum.get_mut(&key).ok_or_else(|| Error::MissingKey {
-                path: path.clone(),
-                key: key.clone(),
-            })?;
-            if acc.dims() != scaled.dims() {
-                return Err(Error::ShapeMismatch {
-                    path,
-                    key,
-                    expected: acc.dims().to_vec(),
-                    found: scaled.dims().to_vec(),
-                });
-            }
-            *acc = (&*acc + &scaled)?;
+            let summed = match sum.remove(&key) {
+                Some(acc) => (acc + scaled)?,
+                None => scaled,
+            };
+            sum.insert(key, summed);
         }
         sources.push(json!({
             "model_dir": dir.display().to_string(),

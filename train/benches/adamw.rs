@@ -24,14 +24,14 @@ fn main() -> anyhow::Result<()> {
     let mut names: Vec<&String> = tensors.keys().collect();
     names.sort();
     let values: usize = tensors.values().map(|t| t.elem_count()).sum();
-    let params = |_: ()| -> anyhow::Result<Vec<(String, Var)>> {
+    let params = || -> anyhow::Result<Vec<(String, Var)>> {
         names
             .iter()
             .map(|n| Ok(((*n).clone(), Var::from_tensor(&tensors[*n])?)))
             .collect()
     };
-    let fused_vars = params(())?;
-    let ref_vars = params(())?;
+    let fused_vars = params()?;
+    let ref_vars = params()?;
     let grads: Vec<Tensor> = names
         .iter()
         .map(|n| (&tensors[*n] * 1e-3).map_err(anyhow::Error::from))

@@ -65,7 +65,6 @@ impl AdamW {
         let c2 = 1.0 - b2.powi(t);
         for g in &self.groups {
             let lr = g.config.lr * lr_scale;
-            let decay = (g.config.weight_decay > 0.0).then_some(lr * g.config.weight_decay);
             let k = Constants {
                 b1: b1 as f32,
                 one_minus_b1: (1.0 - b1) as f32,
@@ -81,14 +80,17 @@ impl AdamW {
                 let Some(grad) = grads.get(var.as_tensor()) else {
                     continue;
                 };
+                // Decay on matrices only.
+                let decays = var.rank() >= 2 && g.config.weight_decay > 0.0;
                 let k = Constants {
-                    decay: decay.filter(|_| var.rank() >= 2).map(|d| d as f32),
+                    decay: decays.then_some((lr * g.config.weight_decay) as f32),
                     ..k
                 };
                 let theta = var.as_tensor();
                 let shape = theta.shape().clone();
                 let len = shape.elem_count();
-                let first = !self.moments.contains_key(name);
+                // Zero moments give the formula's first step to the bit: 0 · β + g(1 − β) is
+                // g(1 − β), whose `+ 0` already made any −0 a +0.
                 let moments = self.moments.entry(name.clone()).or_insert_with(|| Moments {
                     m: vec![0.0; len],
                     v: vec![0.0; len],
@@ -105,19 +107,9 @@ impl AdamW {
                 let mut next = vec![0.0f32; len];
                 with_values(theta, |theta| {
                     with_values(grad, |grad| {
-                        adamw_update(
-                            theta,
-                            &mut next,
-                            &mut moments.m,
-                            &mut moments.v,
-                            grad,
-                            first,
-                            &k,
-                        )
+                        adamw_update(theta, &mut next, &mut moments.m, &mut moments.v, grad, &k)
                     })
-                    .and_then(|r| r)
-                })
-                .and_then(|r| r)?;
+                })??;
                 var.set(&Tensor::from_vec(next, shape, theta.device())?)?;
             }
         }
@@ -127,8 +119,8 @@ impl AdamW {
     /// Moments by name (`m.NAME`, `v.NAME`), for checkpoints.
     pub fn state(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
+        let dev = Device::Cpu;
         for (k, mo) in &self.moments {
-            let dev = Device::Cpu;
             out.insert(
                 format!("m.{k}"),
                 Tensor::from_slice(&mo.m, mo.shape.clone(), &dev)?,
@@ -200,33 +192,20 @@ fn with_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     Ok(f(&t.flatten_all()?.to_vec1::<f32>()?))
 }
 
-/// AdamW on one parameter's values, in chunks on rayon's threads. Each element's arithmetic is
-/// the whole-tensor formula's (`x * a + b` for candle's scalar operations, whose `+ 0` turns
-/// −0 into +0 as it does there), so the chunking cannot change a bit.
+/// AdamW on one parameter's values (all of one length, checked by the caller), in chunks on
+/// rayon's threads. Each element's arithmetic is the whole-tensor formula's (`x * a + b` for
+/// candle's scalar operations, whose `+ 0` turns −0 into +0 as it does there), so the chunking
+/// cannot change a bit.
 fn adamw_update(
     theta: &[f32],
     out: &mut [f32],
     m: &mut [f32],
     v: &mut [f32],
     g: &[f32],
-    first: bool,
     k: &Constants,
-) -> Result<()> {
+) {
     use rayon::prelude::*;
     const CHUNK: usize = 1 << 16;
-    let n = out.len();
-    if [theta.len(), m.len(), v.len(), g.len()]
-        .iter()
-        .any(|&l| l != n)
-    {
-        return Err(candle_core::Error::Msg(format!(
-            "AdamW: {n} values, parameter {}, moments {} and {}, gradient {}",
-            theta.len(),
-            m.len(),
-            v.len(),
-            g.len()
-        )));
-    }
     out.par_chunks_mut(CHUNK)
         .zip(theta.par_chunks(CHUNK))
         .zip(m.par_chunks_mut(CHUNK))
@@ -237,11 +216,8 @@ fn adamw_update(
                 let gi = g[i];
                 let gm = gi * k.one_minus_b1 + 0.0;
                 let gv = (gi * gi) * k.one_minus_b2 + 0.0;
-                let (mi, vi) = if first {
-                    (gm, gv)
-                } else {
-                    ((m[i] * k.b1 + 0.0) + gm, (v[i] * k.b2 + 0.0) + gv)
-                };
+                let mi = (m[i] * k.b1 + 0.0) + gm;
+                let vi = (v[i] * k.b2 + 0.0) + gv;
                 let update = (mi * k.inv_c1 + 0.0) / ((vi * k.inv_c2 + 0.0).sqrt() * 1.0 + k.eps);
                 let old = theta[i];
                 let mut next = old - (update * k.lr + 0.0);
@@ -253,7 +229,6 @@ fn adamw_update(
                 v[i] = vi;
             }
         });
-    Ok(())
 }
 
 /// AdamW on one variable as whole-tensor candle operations: the formula [`AdamW::step`] computes
