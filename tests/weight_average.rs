@@ -1,6 +1,7 @@
 //! `a2r average-models` (src/weight_average.rs) on tiny random-weight models (mechanics): the
 //! written adapter is the weighted mean key by key, the averaged model loads and scores, and
-//! models that cannot be averaged are refused with an error naming the file and what differs.
+//! models that cannot be averaged (other tasks, configuration or backbones; a missing key, a
+//! wrong shape or dtype; bad weights) are refused with an error naming the file and what differs.
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -192,5 +193,78 @@ fn models_that_cannot_be_averaged_are_refused_naming_the_file() {
     assert!(e.to_string().contains("not negative"), "{e}");
     let e = average_models(&[ingredient(&a, 0.0)], &[], &out, "x").expect_err("zero sum");
     assert!(e.to_string().contains("sum to 0"), "{e}");
+    assert!(!out.exists(), "nothing written on refusal");
+}
+
+/// Rewrites `dir`'s adapter with `edit` applied, and its manifest's hash.
+fn edit_adapter(dir: &Path, edit: impl FnOnce(&mut HashMap<String, Tensor>)) {
+    let mut tensors = adapter_of(dir);
+    edit(&mut tensors);
+    adapt2reward::weights::save_tensors(&tensors, &dir.join("adapter.safetensors")).expect("save");
+    let mut m = Manifest::read(dir).expect("manifest");
+    m.files.adapter = FileRef::of(&dir.join("adapter.safetensors")).expect("hash");
+    m.write(dir).expect("write");
+}
+
+#[test]
+fn configuration_backbones_shapes_and_dtypes_are_checked() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (a, b) = two_models(tmp.path());
+    let out = tmp.path().join("avg");
+    let avg = |other: &Path| {
+        average_models(
+            &[ingredient(&a, 1.0), ingredient(other, 1.0)],
+            &[],
+            &out,
+            "x",
+        )
+    };
+
+    // Another configuration (T = 2 frames), the same backbones.
+    let c = tmp.path().join("c");
+    adapt2reward::init::init_model_with(
+        &c,
+        BackboneSource::Tiny,
+        &tasks(),
+        5,
+        None,
+        adapt2reward::init::FrameSettings {
+            frames: Some(2),
+            ..Default::default()
+        },
+    )
+    .expect("c");
+    let e = avg(&c).expect_err("other configuration").to_string();
+    assert!(e.contains("configuration differs"), "{e}");
+
+    // Other backbones (another seed's tiny ones), the same configuration.
+    let d = tmp.path().join("d");
+    init_model(&d, BackboneSource::Tiny, &tasks(), 6, None).expect("d");
+    let e = avg(&d).expect_err("other backbones").to_string();
+    assert!(e.contains("backbones differ"), "{e}");
+
+    // A tensor of the wrong shape, then of the wrong dtype: the checked load names the key.
+    let key = adapter_of(&b).keys().min().expect("a key").clone();
+    edit_adapter(&b, |t| {
+        let wrong = Tensor::zeros(7, candle_core::DType::F32, &Device::Cpu).expect("t");
+        t.insert(key.clone(), wrong);
+    });
+    match avg(&b) {
+        Err(Error::ShapeMismatch { path, key: k, .. }) => {
+            assert_eq!((path, k), (b.join("adapter.safetensors"), key.clone()))
+        }
+        other => panic!("expected a shape mismatch, got {other:?}"),
+    }
+    let good = adapter_of(&a)[&key].clone();
+    edit_adapter(&b, |t| {
+        let half = good.to_dtype(candle_core::DType::F16).expect("f16");
+        t.insert(key.clone(), half);
+    });
+    match avg(&b) {
+        Err(Error::DtypeMismatch { path, key: k, .. }) => {
+            assert_eq!((path, k), (b.join("adapter.safetensors"), key.clone()))
+        }
+        other => panic!("expected a dtype mismatch, got {other:?}"),
+    }
     assert!(!out.exists(), "nothing written on refusal");
 }
