@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use adapt2reward_train::data::splits::SplitSpec;
 use adapt2reward_train::eval::{evaluate, markdown, EvalConfig};
-use adapt2reward_train::trainer::{train, HumanData, TrainConfig};
+use adapt2reward_train::trainer::{fill_cache, train, HumanData, TrainConfig};
 use anyhow::Context;
 use clap::Args;
 
@@ -83,6 +83,11 @@ pub struct TrainArgs {
     /// trained model on more data; its failure-prompt tasks must be the run's).
     #[arg(long)]
     init_adapter_from_base: bool,
+    /// Encode every training video (clean and each cached augmented copy) into the token
+    /// cache, then stop without training: the run's later `a2r train` finds them on disk.
+    /// Resumable. Prints how many files it computed and how many were cached already.
+    #[arg(long)]
+    fill_cache_only: bool,
 }
 
 /// `a2r eval`.
@@ -217,6 +222,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
         !cfg.robot_data.as_os_str().is_empty(),
         "--robot-data (or robot_data in --config) is required"
     );
+    if a.fill_cache_only {
+        return fill_cache_only(cfg);
+    }
     let bar = indicatif::ProgressBar::new(0);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -245,6 +253,21 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
     })?;
     bar.finish();
     println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+/// `a2r train --fill-cache-only`: the token cache of the run's videos, with progress.
+fn fill_cache_only(cfg: TrainConfig) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let fill = fill_cache(cfg, |done, total| {
+        if done % 200 == 0 || done == total {
+            eprintln!(
+                "cached {done}/{total} token files [{:.0} s]",
+                started.elapsed().as_secs_f64()
+            );
+        }
+    })?;
+    println!("{}", serde_json::to_string_pretty(&fill)?);
     Ok(())
 }
 

@@ -7,6 +7,9 @@
 # their closed loop uses), the cup tasks smooth ones. Resumable (rerun to continue).
 # Output: $OUT (default $DATA/hard); sets-<task>.jsonl has every set's scores and outcomes.
 # ROUND=r seeds another round (e.g. mined with the model fine-tuned on round 0).
+# CEM=N widens each set by mine's two CEM groups of N candidates (the reward's refit and the
+# oracle's last round; --cem); KEEP=k candidates of each outcome kept (default 3); ONLY="task …"
+# mines only those tasks.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/metaworld}
@@ -21,6 +24,9 @@ PORT=${PORT:-50199}
 ROUND=${ROUND:-0}
 SETS_DRAWER=${SETS_DRAWER:-100}
 SETS_OTHER=${SETS_OTHER:-40}
+CEM=${CEM:-0}
+KEEP=${KEEP:-3}
+ONLY=${ONLY:-}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 A2R_METRICS_ADDR=off "$BIN/a2r-server" --addr "127.0.0.1:$PORT" --model-dir "$MODEL" \
   > "$OUT.server.log" 2>&1 &
@@ -28,9 +34,10 @@ pid=$!
 trap 'kill $pid; wait $pid || true' EXIT
 mine() {
   local task=$1 sets=$2 proposal=$3 s=$SECONDS
+  [ -z "$ONLY" ] || [[ " $ONLY " == *" $task "* ]] || return 0
   "$PY" -m adapt2reward_sim.metaworld.mine --addr "127.0.0.1:$PORT" --task "$task" \
-    --sets "$sets" --proposal "$proposal" --candidates 32 --keep 3 --seed "$ROUND" \
-    --out "$OUT" 2>&1 | tail -n 1
+    --sets "$sets" --proposal "$proposal" --candidates 32 --keep "$KEEP" --seed "$ROUND" \
+    --cem "$CEM" --out "$OUT" 2>&1 | tail -n 1
   echo "mined $task: $((SECONDS - s)) s"
 }
 mkdir -p "$OUT"

@@ -184,6 +184,15 @@ if wanted rank-ft-lr03-a2r-112x84; then
 fi
 hard_ft rank-ft-lr03-a2r-112x84 randomized-hard "${EPOCHS_HARD:-3}" "" \
   --config "$RUNS/finetune-lr03.json" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
+# A second mining round (issue 9, the cups in closed loop): the default (rank-ft) fine-tuned
+# again from its own adapter, with the ranking loss, on sets it mined itself ($HARD2:
+# mine_hard.sh with MODEL=models/adapt2reward-metaworld ROUND=1, the cup tasks' sets widened by
+# CEM groups, CEM=32 KEEP=4), EPOCHS_HARD2 (default 2) x STEPS steps.
+HARD2=${HARD2:-$DATA/hard2}
+if wanted rank2-ft-a2r-112x84; then
+  HARD=$HARD2 BASE86=models/adapt2reward-metaworld hard_ft rank2-ft-a2r-112x84 randomized-hard2 \
+    "${EPOCHS_HARD2:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

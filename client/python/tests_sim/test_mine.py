@@ -6,11 +6,14 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from adapt2reward_client import RewardClient
 from adapt2reward_client.episodes import EpisodeDataset
 from adapt2reward_sim.metaworld import mine
+from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
+from adapt2reward_sim.vmpc import PlanConfig, rollout_many
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from helpers import init_tiny_model, start_server, stop_server
@@ -83,3 +86,52 @@ def test_mine_writes_the_sets_picks_with_their_stored_frames_and_resumes(tmp_pat
         assert len((out / "sets-close_drawer.jsonl").read_text().splitlines()) == 2
     finally:
         stop_server(server)
+
+
+def test_refit_samples_around_the_best_scored_candidates() -> None:
+    """The CEM refit's Gaussian sits on the elites: candidates at +0.5 scored high, the rest at
+    -0.5 scored low, so the samples centre on +0.5 (the elites' spread is ~0 plus 1e-3)."""
+    cands = np.concatenate([np.full((5, 3, 2, 4), 0.5), np.full((45, 3, 2, 4), -0.5)])
+    scores = [1.0] * 5 + [0.0] * 45
+    out = mine.refit(np.random.default_rng(0), cands, scores, 7, 0.1)
+    assert out.shape == (7, 3, 2, 4)
+    assert np.abs(out - 0.5).max() < 0.01
+
+
+def test_mine_with_cem_groups_scores_the_whole_set(tmp_path: Path) -> None:
+    """``--cem``: each set holds the first round, the reward's CEM group and the oracle's, all
+    scored; the oracle group's first half is its last round's best by the oracle (its oracle
+    scores, recomputed by rolling them out again, are at least the drawn half's), and the picks
+    are made over the whole set."""
+    model = init_tiny_model(tmp_path / "tiny", seed=3)
+    server = start_server(model, tmp_path / "server")
+    out = tmp_path / "cem"
+    args = ["--addr", server.address, "--task", "push_cup_left_to_right", "--sets", "1"]
+    args += ["--candidates", "4", "--keep", "3", "--proposal", "smooth", "--cem", "4"]
+    args += ["--oracle-candidates", "8", "--oracle-rounds", "2", "--out", str(out)]
+    try:
+        assert mine.main(args) == 0
+        (s,) = [
+            json.loads(x)
+            for x in (out / "sets-push_cup_left_to_right.jsonl").read_text().splitlines()
+        ]
+        assert s["groups"] == {"proposals": 4, "reward_cem": 4, "oracle_cem": 4}
+        assert s["candidates"] == 12
+        assert len(s["rewards"]) == len(s["success"]) == len(s["success_probability"]) == 12
+        best_fails = [i for i in np.argsort(-np.asarray(s["rewards"])) if not s["success"][i]][:3]
+        kept = EpisodeDataset.open(out).records
+        assert sorted(r.metadata["candidate"] for r in kept if not r.success) == sorted(best_fails)
+    finally:
+        stop_server(server)
+
+    # The oracle group on its own, from the same scene, state and generator as a set would use.
+    env = MetaWorldTaskEnv("push_cup_left_to_right", "train", scene_seed=0)
+    env.reset(5)
+    state = env.save_state()
+    cfg = PlanConfig(candidates=4, frames=60, frames_per_video=4, proposal="smooth")
+    shape = (cfg.frames, cfg.steps_per_frame, env.action_dim)
+    ref = mine.Refine(6, oracle_candidates=10, oracle_rounds=2)
+    group = mine.oracle_group(env, state, np.random.default_rng(1), cfg, shape, ref)
+    assert group.shape == (6, *shape)
+    oracle = [o for _, o, _ in rollout_many(env, state, group, [], cfg.steps_per_frame)]
+    assert min(oracle[:3]) >= max(oracle[3:])

@@ -17,20 +17,7 @@ impl Run {
     /// Frame tokens [n, P, D] of every frame of a video (or of augmented copy `copy` > 0), from
     /// the disk cache (frozen encoder).
     pub(super) fn cached_tokens(&self, v: &Video, dir: &Path, copy: usize) -> Result<Tensor> {
-        let (path, aug) = if copy == 0 {
-            (token_cache::file(dir, &v.key, ""), None)
-        } else {
-            // The copy's draw depends only on the video, the copy and the augmentation config,
-            // so runs sharing the cache see the same copies.
-            let conf = serde_json::to_string(&self.cfg.augment).unwrap_or_default();
-            let stem = v.key.replace('/', "__");
-            let key = fnv1a(format!("{stem}|{copy}|{conf}").as_bytes());
-            let mut r = rand::rngs::StdRng::seed_from_u64(key);
-            (
-                token_cache::file(dir, &v.key, &format!(".aug{copy}-{:08x}", key as u32)),
-                Some(AugmentDraw::sample(&self.cfg.augment, &mut r)),
-            )
-        };
+        let (path, aug) = self.cache_entry(v, dir, copy);
         let positions = self.model.config.temporal.positions_per_frame();
         if let Some(x) = token_cache::load(&path, positions) {
             return Ok(x);
@@ -45,6 +32,41 @@ impl Run {
         let tokens = self.model.frame_tokens(&images)?.detach();
         token_cache::store(&path, &tokens)?;
         Ok(tokens)
+    }
+
+    /// The tokens of [`Run::cached_tokens`] if the cache holds them (nothing computed).
+    pub(super) fn cached_tokens_if_present(
+        &self,
+        v: &Video,
+        dir: &Path,
+        copy: usize,
+    ) -> Option<Tensor> {
+        let (path, _) = self.cache_entry(v, dir, copy);
+        token_cache::load(&path, self.model.config.temporal.positions_per_frame())
+    }
+
+    /// The cache file of a video's clean tokens (`copy` 0) or of augmented copy `copy`, with
+    /// that copy's augmentation draw.
+    pub(super) fn cache_entry(
+        &self,
+        v: &Video,
+        dir: &Path,
+        copy: usize,
+    ) -> (PathBuf, Option<AugmentDraw>) {
+        if copy == 0 {
+            (token_cache::file(dir, &v.key, ""), None)
+        } else {
+            // The copy's draw depends only on the video, the copy and the augmentation config,
+            // so runs sharing the cache see the same copies.
+            let conf = serde_json::to_string(&self.cfg.augment).unwrap_or_default();
+            let stem = v.key.replace('/', "__");
+            let key = fnv1a(format!("{stem}|{copy}|{conf}").as_bytes());
+            let mut r = rand::rngs::StdRng::seed_from_u64(key);
+            (
+                token_cache::file(dir, &v.key, &format!(".aug{copy}-{:08x}", key as u32)),
+                Some(AugmentDraw::sample(&self.cfg.augment, &mut r)),
+            )
+        }
     }
 
     pub(super) fn preprocess(

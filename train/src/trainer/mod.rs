@@ -385,6 +385,50 @@ pub struct TrainSummary {
 /// Trains; `resume` continues from the latest checkpoint in `cfg.out`. `stop_after_epochs`
 /// ends the run early (after that many epochs of this invocation) without writing the model,
 /// as an interruption would. `progress` sees every step.
+/// What [`fill_cache`] did: token files computed and written, and those already cached.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct CacheFill {
+    pub computed: usize,
+    pub present: usize,
+}
+
+/// Encodes every training video (the contrastive pools' and the candidate sets'), clean and
+/// each cached augmented copy, into the frozen-encoder token cache, without training: a run
+/// started afterwards (or alongside another job, e.g. while its candidate sets are still being
+/// mined) finds its tokens on disk and steps at a steady rate from the first step. Resumable:
+/// files already cached are read, not recomputed. `progress(done, total)` after each file.
+/// Fails for a run without a cache (trained frame blocks).
+pub fn fill_cache(cfg: TrainConfig, mut progress: impl FnMut(usize, usize)) -> Result<CacheFill> {
+    let run = Run::new(cfg)?;
+    let dir = run.cache_dir.clone().ok_or_else(|| {
+        Error::InvalidInput(
+            "--fill-cache-only: this run trains frame blocks and caches no tokens".into(),
+        )
+    })?;
+    let mut videos: Vec<&Video> = run.videos.iter().collect();
+    for set in &run.sets {
+        videos.extend(set.successes.iter().chain(&set.failures));
+    }
+    let copies = run.cfg.cached_augmentations + 1;
+    let total = videos.len() * copies;
+    let mut fill = CacheFill {
+        computed: 0,
+        present: 0,
+    };
+    for (i, v) in videos.iter().enumerate() {
+        for copy in 0..copies {
+            if run.cached_tokens_if_present(v, &dir, copy).is_some() {
+                fill.present += 1;
+            } else {
+                run.cached_tokens(v, &dir, copy)?;
+                fill.computed += 1;
+            }
+            progress(i * copies + copy + 1, total);
+        }
+    }
+    Ok(fill)
+}
+
 pub fn train(
     cfg: TrainConfig,
     resume: bool,

@@ -385,3 +385,104 @@ fn a_step_encodes_each_tasks_prompts_once() {
         run.tasks.len()
     );
 }
+
+/// `fill_cache` writes one token file per video and copy (clean + each cached augmented
+/// copy), the candidate sets' videos included; a second fill computes nothing; and a run's
+/// training tokens are the filled ones (read, not recomputed: equal to the bit).
+#[test]
+fn fill_cache_caches_every_video_and_copy_once() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cache = tmp.path().join("cache");
+    let tweak = |c: &mut TrainConfig| {
+        c.cache_dir = Some(cache.clone());
+        c.temporal_jitter = false;
+        c.cached_augmentations = 2;
+        c.losses.rank = 1.0;
+    };
+    // Writes the model and the data, then puts some episodes into candidate sets.
+    drop(tiny_run(tmp.path(), |_| {}));
+    into_candidate_sets(tmp.path());
+    // Each task's first set back into the pools: videos of both kinds.
+    edit_records(tmp.path(), |r| {
+        let id = r["metadata"]["candidate_set"]
+            .as_str()
+            .unwrap_or("")
+            .to_string();
+        if id.ends_with("-0") {
+            r["metadata"]
+                .as_object_mut()
+                .expect("metadata")
+                .remove("candidate_set");
+        }
+    });
+    let run = tiny_run(tmp.path(), tweak);
+    let in_sets: usize = run
+        .sets
+        .iter()
+        .map(|s| s.successes.len() + s.failures.len())
+        .sum();
+    assert!(in_sets > 0 && !run.videos.is_empty());
+    let videos = run.videos.len() + in_sets;
+    let mut cfg = TrainConfig::default();
+    cfg.base_model = tmp.path().join("base");
+    cfg.backbones = vec![];
+    cfg.robot_data = tmp.path().join("data");
+    cfg.out = tmp.path().join("run");
+    cfg.batch_human = 0;
+    tweak(&mut cfg);
+    let files = |d: &Path| {
+        walk_files(d)
+            .into_iter()
+            .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+            .count()
+    };
+    // tiny_run's clustering cached the failures' clean tokens already.
+    let before = files(&cache);
+    let mut calls = 0;
+    let first = fill_cache(cfg.clone(), |done, total| {
+        calls += 1;
+        assert_eq!(total, videos * 3);
+        assert_eq!(done, calls);
+    })
+    .expect("fill");
+    assert_eq!(calls, videos * 3);
+    assert_eq!(first.computed + first.present, videos * 3);
+    assert_eq!(first.present, before);
+    assert_eq!(files(&cache), videos * 3);
+    let second = fill_cache(cfg, |_, _| {}).expect("fill again");
+    assert_eq!(
+        second,
+        CacheFill {
+            computed: 0,
+            present: videos * 3
+        }
+    );
+    // The run reads what the fill wrote: the same tokens as computing them afresh.
+    let dir = run.cache_dir.clone().expect("cache dir");
+    let v = &run.videos[0];
+    let cached = run.cached_tokens_if_present(v, &dir, 2).expect("filled");
+    let frames = run.load_frames(v).expect("frames");
+    let idx = run.input.indices(frames.t);
+    let (_, aug) = run.cache_entry(v, &dir, 2);
+    let fresh = run
+        .model
+        .frame_tokens(&run.preprocess(&frames, &idx, aug).expect("input"))
+        .expect("tokens");
+    let d = (cached - fresh).expect("diff").abs().expect("abs");
+    assert_eq!(scalar(&d.max_all().expect("max")), 0.0);
+}
+
+fn walk_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(dir) {
+        for e in entries.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.extend(walk_files(&p));
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out
+}

@@ -19,7 +19,17 @@ as dataset episodes (source ``planner_hard``, variant ``randomized``) with the s
 (``candidate_set``: one scene and start state, what the trainer's ranking loss compares
 within), rank and score within the set in the metadata. Labels are the task's criterion, as
 everywhere. Sets are seeded by (``--seed``, set index) and recorded in ``sets.jsonl``, so a
-rerun resumes. Only the sampled frames are rendered to score; the kept candidates are rolled
+rerun resumes.
+
+``--cem N`` widens a set to what a CEM planner sees (the cup tasks: a set of first-round
+proposals rarely holds a success, and in closed loop CEM climbs the reward to failures it
+overrates). Two more groups of N candidates join the first round's, from the same start
+state: N sampled from a CEM refit on the *served reward's* elites of the first round (the
+candidates a planner would try next: where an overrated failure is found), and N from the end
+of a CEM run on the *oracle* (``--oracle-candidates`` physics-only rollouts per round,
+``--oracle-rounds`` rounds; of its last round the N/2 best by the oracle and N/2 others drawn
+at random are rendered and scored): near-successes and successes. The picks are then made
+over the whole set. Only the sampled frames are rendered to score; the kept candidates are rolled
 out again with all stored frames (bit-identical, ``batch_rollout``).
 """
 
@@ -29,7 +39,7 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +60,16 @@ SOURCE = "planner_hard"
 SET_SEED_BASE = 7_000_000
 """Set i of ``--seed`` s uses scene and start seed ``SET_SEED_BASE + s * 1_000_003 + i``: apart
 from ``collect``'s attempt seeds and ``metaworld.evaluate``'s trial seeds."""
+
+
+@dataclass(frozen=True)
+class Refine:
+    """``--cem``: the two CEM groups added to each set (see the module's header)."""
+
+    candidates: int
+    oracle_candidates: int = 200
+    oracle_rounds: int = 3
+    elite_fraction: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -84,6 +104,41 @@ def positions(stored: Sequence[int], wanted: Sequence[int]) -> list[int]:
     return [at[f] for f in wanted]
 
 
+def refit(
+    rng: np.random.Generator, cands: np.ndarray, score: Sequence[float], n: int, frac: float
+) -> np.ndarray:
+    """``n`` candidates from a Gaussian fitted to the best-``score``d ``frac`` of ``cands`` (as
+    ``vmpc.plan_and_execute``'s CEM rounds), clipped to the action range."""
+    k = max(2, int(frac * len(cands)))
+    elite = cands[np.argsort(-np.asarray(score, dtype=np.float64), kind="stable")[:k]]
+    mean, std = elite.mean(axis=0), elite.std(axis=0) + 1e-3
+    return np.clip(rng.normal(mean, std, (n, *cands.shape[1:])), -1, 1)
+
+
+def oracle_group(
+    env: MetaWorldTaskEnv,
+    state: object,
+    rng: np.random.Generator,
+    cfg: PlanConfig,
+    shape: tuple[int, int, int],
+    ref: Refine,
+) -> np.ndarray:
+    """``ref.candidates`` candidates from the last round of a physics-only CEM on the oracle:
+    the best half by the oracle and the rest drawn at random from the others."""
+    oracle_cfg = replace(cfg, candidates=ref.oracle_candidates)
+    cands = np.clip(proposals(rng, oracle_cfg, shape), -1, 1)
+    oracle: list[float] = []
+    for r in range(ref.oracle_rounds):
+        if r > 0:
+            cands = refit(rng, cands, oracle, ref.oracle_candidates, ref.elite_fraction)
+        oracle = [o for _, o, _ in rollout_many(env, state, cands, [], cfg.steps_per_frame)]
+    order = np.argsort(-np.asarray(oracle, dtype=np.float64), kind="stable")
+    best = min(ref.candidates // 2, len(order))
+    drawn = min(ref.candidates - best, len(order) - best)
+    rest = rng.choice(order[best:], size=drawn, replace=False)
+    return cands[np.concatenate([order[:best], rest])]
+
+
 def mine_set(
     client: RewardClient,
     env: MetaWorldTaskEnv,
@@ -93,9 +148,11 @@ def mine_set(
     stored: Sequence[int],
     keep: int,
     field: str,
+    ref: Refine | None = None,
 ) -> tuple[list[Pick], list[np.ndarray], dict[str, object]]:
-    """One set: a random scene and start state, G proposals scored, the picks rolled out again
-    with the stored frames. Returns the picks, their videos and the set's record."""
+    """One set: a random scene and start state, G proposals scored (with ``ref``, the two CEM
+    groups too), the picks rolled out again with the stored frames. Returns the picks, their
+    videos and the set's record."""
     scene = random_scene(seed)
     env.set_scene(scene.variant, scene.lighting)
     env.set_task(oriented_task(get_task(task), scene.variant.camera))
@@ -103,16 +160,31 @@ def mine_set(
     state = env.save_state()
     rng = np.random.default_rng([seed, 0xA11])
     shape = (cfg.frames, cfg.steps_per_frame, env.action_dim)
-    cands = np.clip(proposals(rng, cfg, shape), -1, 1)
     sampled = sample_indices(cfg.sampling, cfg.frames, cfg.frames_per_video)
-    out = rollout_many(env, state, cands, sampled, cfg.steps_per_frame)
-    success = [bool(ok) for _, _, ok in out]
-    scores = client.score(env.task.instruction, [v for v, _, _ in out], sample=False)
-    rewards = [float(s.reward) for s in scores]
-    probs = [
-        float(s.success_probability if s.success_probability is not None else s.reward)
-        for s in scores
-    ]
+    instruction = env.task.instruction
+    groups: list[np.ndarray] = [np.clip(proposals(rng, cfg, shape), -1, 1)]
+    success: list[bool] = []
+    rewards: list[float] = []
+    probs: list[float] = []
+
+    def score(cands: np.ndarray) -> None:
+        out = rollout_many(env, state, cands, sampled, cfg.steps_per_frame)
+        success.extend(bool(ok) for _, _, ok in out)
+        scores = client.score(instruction, [v for v, _, _ in out], sample=False)
+        rewards.extend(float(s.reward) for s in scores)
+        probs.extend(
+            float(s.success_probability if s.success_probability is not None else s.reward)
+            for s in scores
+        )
+
+    score(groups[0])
+    if ref is not None:
+        by = rewards if field == "reward" else probs
+        groups.append(refit(rng, groups[0], by, ref.candidates, ref.elite_fraction))
+        score(groups[1])
+        groups.append(oracle_group(env, state, rng, cfg, shape, ref))
+        score(groups[2])
+    cands = np.concatenate(groups)
     picks = choose(rewards if field == "reward" else probs, success, keep)
     videos: list[np.ndarray] = []
     if picks:
@@ -123,10 +195,11 @@ def mine_set(
             if ok != p.success:
                 raise RuntimeError(f"set {seed}: candidate {p.index} replayed to another outcome")
             videos.append(video)
+    sizes = [len(g) for g in groups]
     record: dict[str, object] = {
         "task": task,
         "seed": seed,
-        "candidates": len(out),
+        "candidates": len(cands),
         "successes": int(sum(success)),
         "top1_success": bool(success[int(np.argmax(rewards))]),
         "picked": [p.index for p in picks],
@@ -135,6 +208,9 @@ def mine_set(
         "success": success,
         "scene": scene.describe(),
     }
+    if ref is not None:
+        # Candidates [0, g0) are the first round, then the reward's CEM group, then the oracle's.
+        record["groups"] = {"proposals": sizes[0], "reward_cem": sizes[1], "oracle_cem": sizes[2]}
     return picks, videos, record
 
 
@@ -186,8 +262,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--field", choices=["reward", "success_probability"], default="reward")
     ap.add_argument("--segment-frames", type=parse_offsets, default=[3, 8, 15])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--cem", type=int, default=0, help="candidates in each CEM group (0: the first round only)"
+    )
+    ap.add_argument("--oracle-candidates", type=int, default=200)
+    ap.add_argument("--oracle-rounds", type=int, default=3)
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    ref = Refine(args.cem, args.oracle_candidates, args.oracle_rounds) if args.cem > 0 else None
     client, cfg = served_plan(args.addr, args.candidates, args.proposal)
     per_env = stored_frames_at(cfg.frames, cfg.frames_per_video, args.segment_frames)
     stored = [f - 1 for f in per_env]
@@ -207,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
             if seed in done:
                 continue
             picks, videos, record = mine_set(
-                client, env, spec.key, seed, cfg, stored, args.keep, args.field
+                client, env, spec.key, seed, cfg, stored, args.keep, args.field, ref
             )
             write_picks(writer, spec.key, seed, picks, videos, stored, args.field, record["scene"])
             f.write(json.dumps(record) + "\n")
