@@ -423,12 +423,14 @@ fn fill_cache_caches_every_video_and_copy_once() {
         .sum();
     assert!(in_sets > 0 && !run.videos.is_empty());
     let videos = run.videos.len() + in_sets;
-    let mut cfg = TrainConfig::default();
-    cfg.base_model = tmp.path().join("base");
-    cfg.backbones = vec![];
-    cfg.robot_data = tmp.path().join("data");
-    cfg.out = tmp.path().join("run");
-    cfg.batch_human = 0;
+    let mut cfg = TrainConfig {
+        base_model: tmp.path().join("base"),
+        backbones: vec![],
+        robot_data: tmp.path().join("data"),
+        out: tmp.path().join("run"),
+        batch_human: 0,
+        ..TrainConfig::default()
+    };
     tweak(&mut cfg);
     let files = |d: &Path| {
         walk_files(d)
