@@ -9,6 +9,9 @@
 # scripts/experiments/robust.sh` (the committed default's base, trained again from the same
 # data and seed), the held-out episodes ($DATA/heldout) and the sweep ($SWEEP).
 # Output: runs/soup-A/ (model), runs/eval9-soup-A/, runs/sweep/soup-A/, runs/ranking/soup-A/.
+# BASE86=DIR NAME=N mixes another model of the default's lineage with the default instead (e.g.
+# BASE86=runs/rank2-ft-a2r-112x84/model NAME=soup2: the second mining round's fine-tune), the
+# outputs then named N-A.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/metaworld}
@@ -22,13 +25,14 @@ ALPHAS=${ALPHAS:-0.5}
 BASE86=${BASE86:-$RUNS/mix-a2r-112x84-aug2-regions8x6/model}
 DEFAULT=${DEFAULT:-models/adapt2reward-metaworld}
 STEPS=${STEPS:-eval sweep ranking}
+NAME=${NAME:-soup}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 . scripts/experiments/sweep_score.sh
 [ -f "$BASE86/model.json" ] || { echo "soup: no 8x6 model at $BASE86 (see the header)" >&2; exit 1; }
 has() { case " $STEPS " in *" $1 "*) return 0 ;; *) return 1 ;; esac; }
 mkdir -p "$RUNS/sweep" "$RUNS/ranking"
 for a in $ALPHAS; do
-  name="soup-$a"
+  name="$NAME-$a"
   dir="$RUNS/$name"
   if [ ! -f "$dir/model.json" ]; then
     b=$("$PY" -c "print(1 - float('$a'))")
