@@ -13,15 +13,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from adapt2reward_sim.metaworld.ranking import within_auc
 
 GROUPS = ("proposals", "reward_cem", "oracle_cem")
-
-
-def auc(pos: np.ndarray, neg: np.ndarray) -> float | None:
-    """ROC-AUC of successes over failures (ties count half); None without both outcomes."""
-    if not len(pos) or not len(neg):
-        return None
-    return float(((pos[:, None] > neg[None, :]) + 0.5 * (pos[:, None] == neg[None, :])).mean())
 
 
 def summarise(path: Path) -> list[str]:
@@ -39,8 +33,8 @@ def summarise(path: Path) -> list[str]:
             n = int(sizes.get(g, 0))
             per[g].extend(zip(rw[at : at + n].tolist(), ok[at : at + n].tolist(), strict=True))
             at += n
-        a = auc(rw[ok], rw[~ok])
-        if a is not None:
+        a = within_auc(rw.tolist(), ok.tolist())
+        if not np.isnan(a):
             aucs.append(a)
         wins.extend(rw[ok].tolist())
         top1 += bool(r["top1_success"])

@@ -350,6 +350,12 @@ def proposals(rng: np.random.Generator, cfg: PlanConfig, shape: tuple[int, int, 
     return blocks[:, (np.arange(shape[0]) * k) // shape[0]]
 
 
+def cem_fit(elite: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The Gaussian a CEM round samples its next candidates from: the elites' mean and their
+    standard deviation plus 1e-3 (so it never collapses to a point)."""
+    return elite.mean(axis=0), elite.std(axis=0) + 1e-3
+
+
 def plan_and_execute(
     env: PlanningEnv,
     instruction: str,
@@ -435,7 +441,7 @@ def plan_and_execute(
         if r[k] > best_reward:
             best_reward, best_actions = float(r[k]), cands[k]
         elite = cands[np.argsort(-r)[: max(1, int(cfg.cem_elite_fraction * len(cands)))]]
-        mean, std = elite.mean(axis=0), elite.std(axis=0) + 1e-3
+        mean, std = cem_fit(elite)
     assert best_actions is not None
     _, oracle, success = rollout(env, state, best_actions, [], cfg.steps_per_frame, timing)
     return PlanResult(

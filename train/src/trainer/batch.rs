@@ -18,31 +18,34 @@ impl Run {
     /// the disk cache (frozen encoder).
     pub(super) fn cached_tokens(&self, v: &Video, dir: &Path, copy: usize) -> Result<Tensor> {
         let (path, aug) = self.cache_entry(v, dir, copy);
-        let positions = self.model.config.temporal.positions_per_frame();
-        if let Some(x) = token_cache::load(&path, positions) {
-            return Ok(x);
+        match self.cached_at(&path) {
+            Some(x) => Ok(x),
+            None => self.encode_to_cache(&self.load_frames(v)?, &path, aug),
         }
-        let frames = self.load_frames(v)?;
+    }
+
+    /// The tokens cached at `path`, if it holds tokens for this model's temporal encoder.
+    pub(super) fn cached_at(&self, path: &Path) -> Option<Tensor> {
+        token_cache::load(path, self.model.config.temporal.positions_per_frame())
+    }
+
+    /// Encodes a video's frames (those the cache holds: all, or the sampled ones without
+    /// temporal jitter) under `aug` with the frozen encoder and stores the tokens at `path`.
+    pub(super) fn encode_to_cache(
+        &self,
+        frames: &Frames,
+        path: &Path,
+        aug: Option<AugmentDraw>,
+    ) -> Result<Tensor> {
         let idx = if self.cfg.temporal_jitter {
             (0..frames.t).collect::<Vec<_>>()
         } else {
             self.input.indices(frames.t)
         };
-        let images = self.preprocess(&frames, &idx, aug)?;
+        let images = self.preprocess(frames, &idx, aug)?;
         let tokens = self.model.frame_tokens(&images)?.detach();
-        token_cache::store(&path, &tokens)?;
+        token_cache::store(path, &tokens)?;
         Ok(tokens)
-    }
-
-    /// The tokens of [`Run::cached_tokens`] if the cache holds them (nothing computed).
-    pub(super) fn cached_tokens_if_present(
-        &self,
-        v: &Video,
-        dir: &Path,
-        copy: usize,
-    ) -> Option<Tensor> {
-        let (path, _) = self.cache_entry(v, dir, copy);
-        token_cache::load(&path, self.model.config.temporal.positions_per_frame())
     }
 
     /// The cache file of a video's clean tokens (`copy` 0) or of augmented copy `copy`, with

@@ -382,9 +382,6 @@ pub struct TrainSummary {
     pub frame_encoder_backend: Option<String>,
 }
 
-/// Trains; `resume` continues from the latest checkpoint in `cfg.out`. `stop_after_epochs`
-/// ends the run early (after that many epochs of this invocation) without writing the model,
-/// as an interruption would. `progress` sees every step.
 /// What [`fill_cache`] did: token files computed and written, and those already cached.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct CacheFill {
@@ -401,9 +398,7 @@ pub struct CacheFill {
 pub fn fill_cache(cfg: TrainConfig, mut progress: impl FnMut(usize, usize)) -> Result<CacheFill> {
     let run = Run::new(cfg)?;
     let dir = run.cache_dir.clone().ok_or_else(|| {
-        Error::InvalidInput(
-            "--fill-cache-only: this run trains frame blocks and caches no tokens".into(),
-        )
+        Error::InvalidInput("fill_cache: this run trains frame blocks and caches no tokens".into())
     })?;
     let mut videos: Vec<&Video> = run.videos.iter().collect();
     for set in &run.sets {
@@ -415,20 +410,30 @@ pub fn fill_cache(cfg: TrainConfig, mut progress: impl FnMut(usize, usize)) -> R
         computed: 0,
         present: 0,
     };
-    for (i, v) in videos.iter().enumerate() {
+    for v in videos {
+        let mut frames = None;
         for copy in 0..copies {
-            if run.cached_tokens_if_present(v, &dir, copy).is_some() {
+            let (path, aug) = run.cache_entry(v, &dir, copy);
+            if run.cached_at(&path).is_some() {
                 fill.present += 1;
             } else {
-                run.cached_tokens(v, &dir, copy)?;
+                let f = match frames.take() {
+                    Some(f) => f,
+                    None => run.load_frames(v)?,
+                };
+                run.encode_to_cache(&f, &path, aug)?;
+                frames = Some(f);
                 fill.computed += 1;
             }
-            progress(i * copies + copy + 1, total);
+            progress(fill.computed + fill.present, total);
         }
     }
     Ok(fill)
 }
 
+/// Trains; `resume` continues from the latest checkpoint in `cfg.out`. `stop_after_epochs`
+/// ends the run early (after that many epochs of this invocation) without writing the model,
+/// as an interruption would. `progress` sees every step.
 pub fn train(
     cfg: TrainConfig,
     resume: bool,

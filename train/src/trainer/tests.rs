@@ -462,10 +462,10 @@ fn fill_cache_caches_every_video_and_copy_once() {
     // The run reads what the fill wrote: the same tokens as computing them afresh.
     let dir = run.cache_dir.clone().expect("cache dir");
     let v = &run.videos[0];
-    let cached = run.cached_tokens_if_present(v, &dir, 2).expect("filled");
+    let (path, aug) = run.cache_entry(v, &dir, 2);
+    let cached = run.cached_at(&path).expect("filled");
     let frames = run.load_frames(v).expect("frames");
     let idx = run.input.indices(frames.t);
-    let (_, aug) = run.cache_entry(v, &dir, 2);
     let fresh = run
         .model
         .frame_tokens(&run.preprocess(&frames, &idx, aug).expect("input"))

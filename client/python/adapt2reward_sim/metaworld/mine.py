@@ -49,7 +49,7 @@ from adapt2reward_client.episodes import EpisodeWriter
 from adapt2reward_client.sampling import sample_indices
 
 from ..collection import open_writer
-from ..vmpc import PlanConfig, proposals, rollout_many
+from ..vmpc import PlanConfig, cem_fit, proposals, rollout_many
 from .appearance import oriented_task, random_scene
 from .collect import parse_offsets, stored_frames_at
 from .env import MetaWorldTaskEnv
@@ -110,8 +110,7 @@ def refit(
     """``n`` candidates from a Gaussian fitted to the best-``score``d ``frac`` of ``cands`` (as
     ``vmpc.plan_and_execute``'s CEM rounds), clipped to the action range."""
     k = max(2, int(frac * len(cands)))
-    elite = cands[np.argsort(-np.asarray(score, dtype=np.float64), kind="stable")[:k]]
-    mean, std = elite.mean(axis=0), elite.std(axis=0) + 1e-3
+    mean, std = cem_fit(cands[np.argsort(-np.asarray(score, dtype=np.float64), kind="stable")[:k]])
     return np.clip(rng.normal(mean, std, (n, *cands.shape[1:])), -1, 1)
 
 
@@ -166,6 +165,8 @@ def mine_set(
     success: list[bool] = []
     rewards: list[float] = []
     probs: list[float] = []
+    # Filled in place as the groups are scored: what the refit and the picks rank by.
+    ranked_by = rewards if field == "reward" else probs
 
     def score(cands: np.ndarray) -> None:
         out = rollout_many(env, state, cands, sampled, cfg.steps_per_frame)
@@ -179,13 +180,12 @@ def mine_set(
 
     score(groups[0])
     if ref is not None:
-        by = rewards if field == "reward" else probs
-        groups.append(refit(rng, groups[0], by, ref.candidates, ref.elite_fraction))
+        groups.append(refit(rng, groups[0], ranked_by, ref.candidates, ref.elite_fraction))
         score(groups[1])
         groups.append(oracle_group(env, state, rng, cfg, shape, ref))
         score(groups[2])
     cands = np.concatenate(groups)
-    picks = choose(rewards if field == "reward" else probs, success, keep)
+    picks = choose(ranked_by, success, keep)
     videos: list[np.ndarray] = []
     if picks:
         again = rollout_many(
