@@ -1,4 +1,4 @@
-//! The frame encoder against this CPU's matmul peak: oneDNN's f32, bf16 and int8 matmuls (the ones the
+//! The frame encoder against this CPU's matmul peak: oneDNN's f32, bf16, int8 and bf16x3 matmuls (the ones the
 //! inference layers use) at the frame encoder's shapes (one 32-frame chunk at 112×84, 1,568
 //! rows) and at a large square shape (the peak: the best of them), then the whole frame encoder in f32 and bf16
 //! on the default model's weights if they are fetched (random weights otherwise), as GFLOP/s
@@ -43,8 +43,9 @@ fn matmul_gflops(ty: MatmulType, m: usize, k: usize, n: usize, reps: usize) -> f
     let mut y = vec![0f32; m * n];
     let s = median(reps, || {
         let src = match ty {
-            // Int8 layers take f32 and quantize it inside (counted in the time).
-            MatmulType::F32 | MatmulType::Int8 => Src::F32(&x),
+            // Int8 and bf16x3 layers take f32 and quantize or split it inside (counted in
+            // the time; bf16x3's rate counts the f32 product's FLOPs, not its 3·K).
+            MatmulType::F32 | MatmulType::Int8 | MatmulType::Bf16x3 => Src::F32(&x),
             MatmulType::Bf16 => Src::Bf16(&x16),
         };
         lin.run(src, m, Dst::F32(&mut y)).expect("run");
@@ -71,7 +72,12 @@ fn main() {
     // Int8 runs wherever oneDNN does (its rates include quantizing the inputs and finishing
     // the int32 sums).
     let types: Vec<MatmulType> = if bf16_ok {
-        vec![MatmulType::F32, MatmulType::Bf16, MatmulType::Int8]
+        vec![
+            MatmulType::F32,
+            MatmulType::Bf16,
+            MatmulType::Int8,
+            MatmulType::Bf16x3,
+        ]
     } else {
         vec![MatmulType::F32, MatmulType::Int8]
     };
@@ -119,6 +125,7 @@ fn main() {
             MatmulType::F32 => Precision::F32,
             MatmulType::Bf16 => Precision::Bf16,
             MatmulType::Int8 => Precision::Int8,
+            MatmulType::Bf16x3 => Precision::Bf16x3,
         };
         enc.prepare_inference(precision).expect("prepare");
         let s = median(5, || {
@@ -144,7 +151,7 @@ fn main() {
             .map(|i| ((i % 29) as f32 - 14.0) * 0.02)
             .collect();
         let a = match ty {
-            MatmulType::F32 | MatmulType::Int8 => {
+            MatmulType::F32 | MatmulType::Int8 | MatmulType::Bf16x3 => {
                 let mut dst = vec![0f32; frames * l * d];
                 median(20, || attention_into(&src, &mut dst, frames, l, heads))
             }
@@ -254,6 +261,7 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
         let precision = match ty {
             MatmulType::F32 | MatmulType::Int8 => Precision::F32,
             MatmulType::Bf16 => Precision::Bf16,
+            MatmulType::Bf16x3 => Precision::Bf16x3,
         };
         model.prepare_inference(precision).expect("prepare");
         let temporal = &model.adapter.temporal;

@@ -83,8 +83,8 @@ def main() -> int:
     ap.add_argument(
         "--service-precisions",
         default="f32,bf16",
-        help="the service's paths to time: f32, bf16, int8 (bf16 needs AVX512-BF16 or "
-        "AMX-BF16; `a2r bench` refuses it elsewhere)",
+        help="the service's paths to time: f32, bf16, bf16x3, int8 (bf16 and bf16x3 need "
+        "AVX512-BF16 or AMX-BF16; `a2r bench` refuses them elsewhere)",
     )
     ap.add_argument(
         "--skip-torch-bf16",
@@ -94,10 +94,12 @@ def main() -> int:
     )
     args = ap.parse_args()
     paths = [p for p in args.service_precisions.split(",") if p]
-    if not paths or any(p not in ("f32", "bf16", "int8") for p in paths):
-        ap.error(f"--service-precisions takes f32, bf16, int8; got {args.service_precisions!r}")
+    if not paths or any(p not in ("f32", "bf16", "bf16x3", "int8") for p in paths):
+        ap.error(
+            f"--service-precisions takes f32, bf16, bf16x3, int8; got {args.service_precisions!r}"
+        )
     # The full model in the fastest path asked for.
-    full_path = next(p for p in ("bf16", "int8", "f32") if p in paths)
+    full_path = next(p for p in ("bf16", "int8", "bf16x3", "f32") if p in paths)
     torch.set_num_threads(args.threads)
     cfg = json.loads((args.model_dir / "model.json").read_text())["config"]
     h, w = cfg["image_height"], cfg["image_width"]
@@ -157,8 +159,9 @@ def main() -> int:
             ratios[f"service {name} vs torch bf16 autocast"] = (
                 med["torch bf16 autocast"] / med[f"service {name}"]
             )
-    if "int8" in paths:
-        ratios["service int8 vs torch fp32"] = med["torch fp32"] / med["service int8"]
+    for name in ("int8", "bf16x3"):
+        if name in paths:
+            ratios[f"service {name} vs torch fp32"] = med["torch fp32"] / med[f"service {name}"]
     for k, v in ratios.items():
         print(f"  speed-up, {k}: {v:.2f}x")
     if args.out:

@@ -88,6 +88,12 @@ pub enum Precision {
     /// exact int32 sums; everything between the matmuls (and the patch embedding, the temporal
     /// encoder and the heads) stays f32. For CPUs without bf16 units (AVX2).
     Int8,
+    /// f32 accuracy on the bf16 matrix units: each f32 input and weight of the transformers'
+    /// matmuls split into a high and a low bf16 part (16 significant bits together), their
+    /// products hi·hi + lo·hi + hi·lo summed in f32 by one bf16 matmul over 3·K (the split
+    /// trick of 3xTF32 / bf16x3, Henry et al. 2019); everything else runs as in `f32`. Needs
+    /// what `bf16` needs.
+    Bf16x3,
 }
 
 impl Precision {
@@ -96,6 +102,7 @@ impl Precision {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
             Precision::Int8 => "int8",
+            Precision::Bf16x3 => "bf16x3",
         }
     }
 }
@@ -114,7 +121,10 @@ impl std::str::FromStr for Precision {
             "f32" => Ok(Precision::F32),
             "bf16" => Ok(Precision::Bf16),
             "int8" => Ok(Precision::Int8),
-            other => Err(format!("precision {other:?}: expected f32, bf16 or int8")),
+            "bf16x3" => Ok(Precision::Bf16x3),
+            other => Err(format!(
+                "precision {other:?}: expected f32, bf16, bf16x3 or int8"
+            )),
         }
     }
 }

@@ -840,6 +840,43 @@ fn an_int8_server_says_so_and_scores_close_to_an_f32_one() {
     assert!(log.contains("int8 frame encoder on oneDNN"), "{log}");
 }
 
+/// `--precision bf16x3` serves f32-accurate rewards where the CPU has bf16 units (advertised
+/// as bf16x3), and f32 with the reason logged where it has not.
+#[test]
+fn a_bf16x3_server_gives_f32s_rewards_or_says_why_not() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 12);
+    let split = ServerProc::start(&model, &["--precision", "bf16x3"]);
+    let f32_server = ServerProc::start(&model, &["--precision", "f32"]);
+    let has_bf16 = adapt2reward::model::onednn::bf16_support().is_ok();
+    let videos: Vec<Video> = (0..3).map(|i| moving_square(12, 40 * i)).collect();
+    rt().block_on(async {
+        let mut a = serving_client(&split.addr).await;
+        let mut b = serving_client(&f32_server.addr).await;
+        let want = if has_bf16 { "bf16x3" } else { "f32" };
+        assert_eq!(a.info().await.expect("info").precision, want);
+        let ra = a.score("closing drawer", &videos).await.expect("bf16x3");
+        let rb = b.score("closing drawer", &videos).await.expect("f32");
+        let d = ra
+            .iter()
+            .zip(&rb)
+            .map(|(x, y)| (x.reward - y.reward).abs())
+            .fold(0f32, f32::max);
+        // On the default model's 768 held-out episodes bf16x3's rewards are f32's to 9e-5 at
+        // most (bf16's: 4.6e-2; README § Measured).
+        assert!(d < 1e-4, "bf16x3 vs f32: {d}");
+    });
+    let log = split.log_text();
+    if has_bf16 {
+        assert!(log.contains("bf16x3 frame encoder on oneDNN"), "{log}");
+    } else {
+        assert!(
+            log.contains("bf16x3 unavailable"),
+            "no reason logged:\n{log}"
+        );
+    }
+}
+
 #[test]
 fn the_rust_client_retries_through_a_server_killed_and_restarted() {
     let tmp = tempfile::tempdir().expect("tmp");

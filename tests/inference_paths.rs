@@ -1,7 +1,8 @@
 //! The inference paths of the frame encoder and the batch scorer, on a tiny random-weight
 //! model (mechanics): the fused f32 layers give the training layers' scores; bf16 (oneDNN)
 //! runs wherever the CPU has bf16 units and stays close to f32, and says why where it cannot;
-//! int8 (oneDNN) runs wherever the library is and stays close to f32;
+//! int8 (oneDNN) runs wherever the library is and stays close to f32; bf16x3 runs where bf16
+//! does and gives f32's rewards to a hundredth of bf16's difference;
 //! one batch over several requests gives each request's own scores, encoding identical frames
 //! once.
 use adapt2reward::config::Precision;
@@ -138,6 +139,44 @@ fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
     assert!(d < 2e-2, "bf16 differs from f32 by {d}");
 }
 
+/// bf16x3 runs where bf16 does, and its rewards are f32's to within a hundredth of bf16's
+/// difference (measured on the same frames), but not bit-identical (its path ran).
+#[test]
+fn bf16x3_runs_where_bf16_does_and_gives_f32s_rewards() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut split_model = tiny(tmp.path());
+    if !cpu_has_bf16() {
+        let why = adapt2reward::model::onednn::bf16_support()
+            .expect_err("no bf16 units, yet bf16 is reported as supported");
+        let err = split_model
+            .prepare_inference(Precision::Bf16x3)
+            .expect_err("bf16x3 must fail without bf16 units");
+        assert!(err.to_string().contains(&why), "{err} / {why}");
+        return;
+    }
+    split_model
+        .prepare_inference(Precision::Bf16x3)
+        .expect("bf16x3");
+    assert_eq!(
+        split_model.frame_encoder.precision(),
+        Some(Precision::Bf16x3)
+    );
+    let mut bf16_model = tiny(tmp.path());
+    bf16_model.prepare_inference(Precision::Bf16).expect("bf16");
+    let (a, b, _) = against_f32(tmp.path(), &mut split_model, 2);
+    let (a2, c, _) = against_f32(tmp.path(), &mut bf16_model, 2);
+    assert_eq!(a, a2, "f32 is deterministic");
+    let (d_split, d_bf16) = (max_abs_diff(&a, &b), max_abs_diff(&a, &c));
+    assert!(
+        d_split > 0.0,
+        "bf16x3 gave f32's bits: its path did not run"
+    );
+    assert!(
+        d_split * 100.0 < d_bf16 && d_split < 1e-4,
+        "bf16x3 differs from f32 by {d_split} (bf16 by {d_bf16})"
+    );
+}
+
 #[test]
 fn int8_runs_on_onednn_and_stays_close_to_f32() {
     let tmp = tempfile::tempdir().expect("tmp");
@@ -168,6 +207,7 @@ fn a_batch_scores_each_request_as_alone_and_encodes_shared_frames_once() {
     batch_matches_alone(Precision::Int8);
     if cpu_has_bf16() {
         batch_matches_alone(Precision::Bf16);
+        batch_matches_alone(Precision::Bf16x3);
     }
 }
 

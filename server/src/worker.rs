@@ -137,9 +137,9 @@ fn load(
 ) -> Result<(adapt2reward::LoadedModel, Precision), String> {
     let mut loaded = load_model(dir, search, device)
         .map_err(|e| format!("cannot load model {}: {e}", dir.display()))?;
-    // bf16 needs the CPU's bf16 units and oneDNN, int8 oneDNN; without them, f32.
+    // bf16 and bf16x3 need the CPU's bf16 units and oneDNN, int8 oneDNN; without them, f32.
     let support = match settings.precision {
-        Precision::Bf16 => Some(adapt2reward::model::onednn::bf16_support()),
+        Precision::Bf16 | Precision::Bf16x3 => Some(adapt2reward::model::onednn::bf16_support()),
         Precision::Int8 => Some(adapt2reward::model::onednn::f32_support()),
         Precision::F32 => None,
     };

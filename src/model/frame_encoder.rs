@@ -289,6 +289,10 @@ impl FrameEncoder {
                 super::onednn::bf16_support().map_err(candle_core::Error::Msg)?;
                 onednn(MatmulType::Bf16)?
             }
+            Precision::Bf16x3 => {
+                super::onednn::bf16_support().map_err(candle_core::Error::Msg)?;
+                onednn(MatmulType::Bf16x3)?
+            }
             Precision::Int8 => {
                 super::onednn::f32_support().map_err(candle_core::Error::Msg)?;
                 onednn(MatmulType::Int8)?

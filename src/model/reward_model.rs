@@ -130,6 +130,7 @@ impl RewardModel {
         if super::onednn::f32_support().is_ok() {
             let ty = match precision {
                 crate::config::Precision::Bf16 => MatmulType::Bf16,
+                crate::config::Precision::Bf16x3 => MatmulType::Bf16x3,
                 // The temporal encoder stays f32 beside an int8 frame encoder.
                 crate::config::Precision::F32 | crate::config::Precision::Int8 => MatmulType::F32,
             };

@@ -1,5 +1,5 @@
-//! One DINOv2 layer at inference on raw buffers, its four projections on oneDNN (f32, bf16 or
-//! int8; int8 projections read and write f32 like the f32 ones): the hidden
+//! One DINOv2 layer at inference on raw buffers, its four projections on oneDNN (f32, bf16,
+//! int8 or bf16x3; int8 and bf16x3 projections read and write f32 like the f32 ones): the hidden
 //! state x [M, D] (f32) is updated in place, and every intermediate lives in a [`Scratch`]
 //! reused by every layer of one forward ([`run_layers`]).
 //!
@@ -81,7 +81,7 @@ impl OnednnLayer {
     pub fn new(w: &LayerWeights, ty: MatmulType) -> Result<Self, String> {
         let g_out = match ty {
             MatmulType::Bf16 => Output::Bf16,
-            MatmulType::F32 | MatmulType::Int8 => Output::F32,
+            MatmulType::F32 | MatmulType::Int8 | MatmulType::Bf16x3 => Output::F32,
         };
         let gelu = Epilogue {
             gelu: true,
@@ -149,8 +149,10 @@ impl OnednnLayer {
         s: &mut Scratch,
     ) -> Result<(), String> {
         match self.ty {
-            // Int8 layers take and give f32 (they quantize inside).
-            MatmulType::F32 | MatmulType::Int8 => self.forward_typed::<f32>(x, frames, tokens, s),
+            // Int8 and bf16x3 layers take and give f32 (they quantize or split inside).
+            MatmulType::F32 | MatmulType::Int8 | MatmulType::Bf16x3 => {
+                self.forward_typed::<f32>(x, frames, tokens, s)
+            }
             MatmulType::Bf16 => self.forward_typed::<bf16>(x, frames, tokens, s),
         }
     }

@@ -4,6 +4,9 @@
 //! matmul's epilogue (post-ops), so none of them is a pass of its own. In int8 (f32 in and out,
 //! `int8.rs`) each block of rows is quantized, multiplied into int32 sums by oneDNN, and turned
 //! back into f32 with the bias, GELU and residual in one pass, before the next block starts.
+//! In bf16x3 (f32 in and out, `split.rs`) each block of rows is split into high and low bf16
+//! parts and multiplied, over 3·K, against the weights' parts by one bf16 matmul whose f32
+//! epilogue is the f32 layer's.
 //!
 //! Weights are converted and reordered once, at load, into the layout the kernel wants. Rows run
 //! in blocks of [`ROW_BLOCK`] through one primitive built for that M, and the rest in one block
@@ -19,6 +22,7 @@ use half::bf16;
 
 use super::ffi::*;
 use super::int8::{self, Channels, Finish, RowParams};
+use super::split;
 use crate::model::kernels::to_bf16;
 
 /// The number types of a [`DnnlLinear`].
@@ -31,6 +35,9 @@ pub enum MatmulType {
     /// f32 in and out; inside, u8 rows (a scale and zero point each) times s8 weights (7 bits,
     /// a scale per output channel), int32 sums (`int8.rs`).
     Int8,
+    /// f32 in and out; inside, each row split into `[h | l | h]` bf16 parts against weights
+    /// `[h | h | l]` (`split.rs`), one bf16 matmul over 3·K, f32 accumulation and epilogue.
+    Bf16x3,
 }
 
 /// The output type of a [`DnnlLinear`].
@@ -179,8 +186,16 @@ impl std::fmt::Debug for DnnlLinear {
 fn src_dt(ty: MatmulType) -> std::ffi::c_int {
     match ty {
         MatmulType::F32 => DT_F32,
-        MatmulType::Bf16 => DT_BF16,
+        MatmulType::Bf16 | MatmulType::Bf16x3 => DT_BF16,
         MatmulType::Int8 => DT_U8,
+    }
+}
+
+/// The K of the oneDNN matmul of a layer of type `ty` with `k` input features.
+fn kernel_k(ty: MatmulType, k: usize) -> usize {
+    match ty {
+        MatmulType::Bf16x3 => 3 * k,
+        _ => k,
     }
 }
 
@@ -213,6 +228,9 @@ thread_local! {
     /// Int8's per-thread scratch: one block's codes, sums and row parameters.
     static INT8_SCRATCH: std::cell::RefCell<(Vec<u8>, Vec<i32>, Vec<RowParams>)> =
         const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+    /// Bf16x3's per-thread scratch: one block's split rows, and a padded block's output.
+    static SPLIT_SCRATCH: std::cell::RefCell<(Vec<bf16>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 impl DnnlLinear {
@@ -239,6 +257,11 @@ impl DnnlLinear {
         }
         let mut w16: Vec<bf16> = match ty {
             MatmulType::Bf16 => w.iter().map(|&x| to_bf16(x)).collect(),
+            MatmulType::Bf16x3 => {
+                let mut parts = vec![bf16::ZERO; 3 * w.len()];
+                split::split_rows(&w, k, split::Layout::Weights, &mut parts);
+                parts
+            }
             _ => Vec::new(),
         };
         // Int8: the codes go to oneDNN (below), the channels to the finishing pass.
@@ -250,11 +273,11 @@ impl DnnlLinear {
             _ => (Vec::new(), None),
         };
         let plain_ptr = match ty {
-            MatmulType::Bf16 => w16.as_mut_ptr() as *mut c_void,
+            MatmulType::Bf16 | MatmulType::Bf16x3 => w16.as_mut_ptr() as *mut c_void,
             MatmulType::Int8 => codes.as_mut_ptr() as *mut c_void,
             MatmulType::F32 => w.as_mut_ptr() as *mut c_void,
         };
-        let (kk, nn) = (k as i64, n as i64);
+        let (kk, nn) = (kernel_k(ty, k) as i64, n as i64);
         // The weights as oneDNN's B [K, N]: candle's [N, K] row-major is B column-major (`ba`).
         let plain = d.md(&[kk, nn], weights_dt(ty), d.tag_ba())?;
         let any = d.md(&[kk, nn], weights_dt(ty), TAG_ANY)?;
@@ -266,7 +289,7 @@ impl DnnlLinear {
         let full = Arc::new(block(
             d,
             row_block(),
-            k,
+            kernel_k(ty, k),
             n,
             ty,
             epilogue,
@@ -343,7 +366,7 @@ impl DnnlLinear {
         let b = Arc::new(block(
             d,
             rows,
-            self.k,
+            kernel_k(self.ty, self.k),
             self.n,
             self.ty,
             self.epilogue,
@@ -403,6 +426,7 @@ impl DnnlLinear {
             (MatmulType::Bf16, Src::Bf16(s), Output::F32, Dst::F32(o)) => self.rows(s, m, o),
             (MatmulType::Bf16, Src::Bf16(s), Output::Bf16, Dst::Bf16(o)) => self.rows(s, m, o),
             (MatmulType::Int8, Src::F32(s), Output::F32, Dst::F32(o)) => self.rows_int8(s, m, o),
+            (MatmulType::Bf16x3, Src::F32(s), Output::F32, Dst::F32(o)) => self.rows_split(s, m, o),
             _ => Err(format!(
                 "matmul {:?} with {:?}: wrong input or output type",
                 self.ty, self.epilogue
@@ -509,6 +533,56 @@ impl DnnlLinear {
                     finish,
                     &mut dst[r0 * n..(r0 + rows) * n],
                 );
+            }
+            Ok(())
+        })
+    }
+}
+
+impl DnnlLinear {
+    /// Bf16x3: each block of rows (as in [`Self::rows`]) split into its bf16 parts, then
+    /// multiplied over 3·K into `dst` (through a padded buffer for a padded block).
+    fn rows_split(&self, src: &[f32], m: usize, dst: &mut [f32]) -> Result<(), String> {
+        let (k, n) = (self.k, self.n);
+        SPLIT_SCRATCH.with(|scratch| {
+            let mut scratch = scratch
+                .try_borrow_mut()
+                .map_err(|_| "bf16x3 scratch in use".to_string())?;
+            let (parts, out) = &mut *scratch;
+            for (r0, rows, padded) in row_blocks(m) {
+                let b = self.block(padded)?;
+                // A padded block's extra rows keep what they held: a row's sums never depend
+                // on the others', and their outputs are dropped.
+                if parts.len() < padded * 3 * k {
+                    parts.resize(padded * 3 * k, bf16::ZERO);
+                }
+                split::split_rows(
+                    &src[r0 * k..(r0 + rows) * k],
+                    k,
+                    split::Layout::Input,
+                    &mut parts[..rows * 3 * k],
+                );
+                let dst = &mut dst[r0 * n..(r0 + rows) * n];
+                if rows == padded {
+                    self.run_block(
+                        &b,
+                        parts.as_ptr() as *const c_void,
+                        dst.as_mut_ptr() as *mut c_void,
+                    )?;
+                    continue;
+                }
+                if out.len() < padded * n {
+                    out.resize(padded * n, 0.0);
+                }
+                if self.epilogue.accumulate {
+                    out[..rows * n].copy_from_slice(dst);
+                }
+                self.run_block(
+                    &b,
+                    parts.as_ptr() as *const c_void,
+                    out.as_mut_ptr() as *mut c_void,
+                )?;
+                dst.copy_from_slice(&out[..rows * n]);
             }
             Ok(())
         })
@@ -637,6 +711,7 @@ mod tests {
         let cases = [
             (MatmulType::F32, Epilogue::PLAIN),
             (MatmulType::Int8, Epilogue::PLAIN),
+            (MatmulType::Bf16x3, Epilogue::RESIDUAL),
             (MatmulType::Bf16, Epilogue::PLAIN),
             (
                 MatmulType::Bf16,
@@ -654,7 +729,7 @@ mod tests {
             let lin = DnnlLinear::new(&w, &b, ty, epi).expect("linear");
             let run = |start: usize, len: usize| -> Vec<f32> {
                 let src = match ty {
-                    MatmulType::F32 | MatmulType::Int8 => {
+                    MatmulType::F32 | MatmulType::Int8 | MatmulType::Bf16x3 => {
                         Src::F32(&x[start * k..(start + len) * k])
                     }
                     MatmulType::Bf16 => Src::Bf16(&x16[start * k..(start + len) * k]),
@@ -681,6 +756,81 @@ mod tests {
             }
             // Full blocks, and tails of 192, 64, 256 rows.
             assert_eq!(lin.primitives(), 4, "{ty:?}");
+        }
+    }
+
+    /// Bf16x3 is f32-accurate: against sums in f64, its error is within a few times f32's and
+    /// a small fraction of bf16's, in every epilogue (the residual added to the destination).
+    #[test]
+    fn bf16x3_is_as_accurate_as_f32() {
+        if super::super::library(MatmulType::Bf16x3).is_err() {
+            return; // covered by tests/inference_paths.rs, which checks the CPU's flags
+        }
+        let dev = Device::Cpu;
+        let (n, k, m) = (96usize, 384usize, 700usize);
+        let w = Tensor::randn(0f32, 0.2, (n, k), &dev).expect("w");
+        let b = Tensor::randn(0f32, 0.2, n, &dev).expect("b");
+        let x: Vec<f32> = Tensor::randn(0f32, 1.0, (m, k), &dev)
+            .and_then(|t| t.flatten_all())
+            .and_then(|t| t.to_vec1())
+            .expect("x");
+        let wv: Vec<f32> = w.flatten_all().and_then(|t| t.to_vec1()).expect("wv");
+        let bv: Vec<f32> = b.to_vec1().expect("bv");
+        let exact: Vec<f64> = (0..m * n)
+            .map(|i| {
+                let (r, c) = (i / n, i % n);
+                let dot: f64 = (0..k)
+                    .map(|j| x[r * k + j] as f64 * wv[c * k + j] as f64)
+                    .sum();
+                dot + bv[c] as f64
+            })
+            .collect();
+        let err = |y: &[f32], base: &[f32]| -> f64 {
+            y.iter()
+                .zip(base)
+                .zip(&exact)
+                .map(|((&y, &r), &e)| (y as f64 - r as f64 - e).abs())
+                .fold(0f64, f64::max)
+        };
+        let residual: Vec<f32> = (0..m * n).map(|i| (i % 5) as f32 - 2.0).collect();
+        let zeros = vec![0f32; m * n];
+        let mut errors = Vec::new();
+        for ty in [MatmulType::F32, MatmulType::Bf16x3, MatmulType::Bf16] {
+            for epi in [Epilogue::PLAIN, Epilogue::RESIDUAL] {
+                let lin = DnnlLinear::new(&w, &b, ty, epi).expect("linear");
+                let base = if epi.accumulate { &residual } else { &zeros };
+                let mut y = base.clone();
+                match ty {
+                    MatmulType::Bf16 => {
+                        let x16: Vec<bf16> = x.iter().map(|&v| to_bf16(v)).collect();
+                        lin.run(Src::Bf16(&x16), m, Dst::F32(&mut y)).expect("run")
+                    }
+                    _ => lin.run(Src::F32(&x), m, Dst::F32(&mut y)).expect("run"),
+                }
+                errors.push((ty, epi.accumulate, err(&y, base)));
+            }
+        }
+        let of = |ty: MatmulType, acc: bool| {
+            errors
+                .iter()
+                .find(|e| e.0 == ty && e.1 == acc)
+                .map(|e| e.2)
+                .expect("measured")
+        };
+        for acc in [false, true] {
+            let (f, s, h) = (
+                of(MatmulType::F32, acc),
+                of(MatmulType::Bf16x3, acc),
+                of(MatmulType::Bf16, acc),
+            );
+            eprintln!(
+                "max error against f64, accumulate {acc}: f32 {f:e}, bf16x3 {s:e}, bf16 {h:e}"
+            );
+            // Sums of ~4 in size: f32 ≈ 1e-6, bf16 ≈ 1e-2, bf16x3 ≈ 2⁻¹⁶ of the products.
+            assert!(
+                s < 2e-4 && s < h / 50.0,
+                "bf16x3 error {s:e}, f32 {f:e}, bf16 {h:e}"
+            );
         }
     }
 
