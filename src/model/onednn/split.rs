@@ -76,46 +76,29 @@ unsafe fn split_row_avx512(x: &[f32], layout: Layout, dst: &mut [bf16]) {
     use std::arch::x86_64::*;
     let k = x.len();
     let whole = k / 16 * 16;
-    let base = dst.as_mut_ptr();
-    let (second, third) = match layout {
-        Layout::Input => (1, 0),
-        Layout::Weights => (0, 1),
-    };
-    let mut i = 0;
-    while i < whole {
+    let (first, rest) = dst.split_at_mut(k);
+    let (second, third) = rest.split_at_mut(k);
+    // l goes to the second third of an input row, the third of a weights row; h elsewhere.
+    let l_in_second = layout == Layout::Input;
+    for i in (0..whole).step_by(16) {
         let v = _mm512_loadu_ps(x.as_ptr().add(i));
-        let hp = base.add(i);
+        let hp = first.as_mut_ptr().add(i);
         <half::bf16 as Elem>::store16_avx512(hp, v);
-        // h back in f32: its 16 bits in the high half of each lane.
+        // h back in f32 (its 16 bits in the high half of each lane), then l = bf16(x − h).
         let h16 = _mm256_loadu_si256(hp as *const __m256i);
         let h = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h16)));
-        let lp = base.add(k + i);
+        let (lp, other) = if l_in_second {
+            (second.as_mut_ptr().add(i), third.as_mut_ptr().add(i))
+        } else {
+            (third.as_mut_ptr().add(i), second.as_mut_ptr().add(i))
+        };
         <half::bf16 as Elem>::store16_avx512(lp, _mm512_sub_ps(v, h));
-        // The third copy (and, for weights, the second) take h or l as already stored.
-        let (l16, target2, target3) = (
-            _mm256_loadu_si256(lp as *const __m256i),
-            base.add(k + i),
-            base.add(2 * k + i),
-        );
-        let pick = |which: usize| if which == 0 { h16 } else { l16 };
-        _mm256_storeu_si256(target2 as *mut __m256i, pick(second));
-        _mm256_storeu_si256(target3 as *mut __m256i, pick(third));
-        i += 16;
+        _mm256_storeu_si256(other as *mut __m256i, h16);
     }
-    // The tail, one by one (its three parts live at offsets whole, k + whole, 2k + whole).
     for (j, &v) in x.iter().enumerate().skip(whole) {
         let (h, l) = parts(v);
-        *base.add(j) = h;
-        match layout {
-            Layout::Input => {
-                *base.add(k + j) = l;
-                *base.add(2 * k + j) = h;
-            }
-            Layout::Weights => {
-                *base.add(k + j) = h;
-                *base.add(2 * k + j) = l;
-            }
-        }
+        first[j] = h;
+        (second[j], third[j]) = if l_in_second { (l, h) } else { (h, l) };
     }
 }
 
