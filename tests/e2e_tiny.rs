@@ -808,34 +808,43 @@ fn without_onednn_an_int8_server_serves_in_f32_and_says_why() {
     );
 }
 
-#[test]
-fn an_int8_server_says_so_and_scores_close_to_an_f32_one() {
-    let tmp = tempfile::tempdir().expect("tmp");
-    let model = tiny_model(tmp.path(), 12);
-    let int8 = ServerProc::start(&model, &["--precision", "int8"]);
-    let f32_server = ServerProc::start(&model, &["--precision", "f32"]);
+/// A server at `--precision precision` beside an f32 one on `model`: what it advertises, and
+/// its rewards' |difference| from the f32 server's on three moving-square videos.
+fn scored_beside_f32(model: &std::path::Path, precision: &str) -> (ServerProc, String, Vec<f32>) {
+    let server = ServerProc::start(model, &["--precision", precision]);
+    let f32_server = ServerProc::start(model, &["--precision", "f32"]);
     let videos: Vec<Video> = (0..3).map(|i| moving_square(12, 40 * i)).collect();
-    rt().block_on(async {
-        let mut a = serving_client(&int8.addr).await;
+    let (advertised, d) = rt().block_on(async {
+        let mut a = serving_client(&server.addr).await;
         let mut b = serving_client(&f32_server.addr).await;
-        // CI installs oneDNN, so int8 runs (it needs nothing of the CPU).
-        assert_eq!(a.info().await.expect("info").precision, "int8");
         assert_eq!(b.info().await.expect("info").precision, "f32");
-        let ra = a.score("closing drawer", &videos).await.expect("int8");
+        let advertised = a.info().await.expect("info").precision;
+        let ra = a.score("closing drawer", &videos).await.expect(precision);
         let rb = b.score("closing drawer", &videos).await.expect("f32");
         let d: Vec<f32> = ra
             .iter()
             .zip(&rb)
             .map(|(x, y)| (x.reward - y.reward).abs())
             .collect();
-        // A reward is a cosine; int8's error on the default model's held-out episodes is 1.8e-2
-        // on average (README § Measured).
-        assert!(d.iter().all(|&d| d < 5e-2), "int8 vs f32: {d:?}");
-        assert!(
-            d.iter().any(|&d| d > 0.0),
-            "int8 gave f32's bits: it did not run"
-        );
+        (advertised, d)
     });
+    (server, advertised, d)
+}
+
+#[test]
+fn an_int8_server_says_so_and_scores_close_to_an_f32_one() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 12);
+    let (int8, advertised, d) = scored_beside_f32(&model, "int8");
+    // CI installs oneDNN, so int8 runs (it needs nothing of the CPU).
+    assert_eq!(advertised, "int8");
+    // A reward is a cosine; int8's error on the default model's held-out episodes is 1.8e-2
+    // on average (README § Measured).
+    assert!(d.iter().all(|&d| d < 5e-2), "int8 vs f32: {d:?}");
+    assert!(
+        d.iter().any(|&d| d > 0.0),
+        "int8 gave f32's bits: it did not run"
+    );
     let log = int8.log_text();
     assert!(log.contains("int8 frame encoder on oneDNN"), "{log}");
 }
@@ -846,26 +855,13 @@ fn an_int8_server_says_so_and_scores_close_to_an_f32_one() {
 fn a_bf16x3_server_gives_f32s_rewards_or_says_why_not() {
     let tmp = tempfile::tempdir().expect("tmp");
     let model = tiny_model(tmp.path(), 12);
-    let split = ServerProc::start(&model, &["--precision", "bf16x3"]);
-    let f32_server = ServerProc::start(&model, &["--precision", "f32"]);
     let has_bf16 = adapt2reward::model::onednn::bf16_support().is_ok();
-    let videos: Vec<Video> = (0..3).map(|i| moving_square(12, 40 * i)).collect();
-    rt().block_on(async {
-        let mut a = serving_client(&split.addr).await;
-        let mut b = serving_client(&f32_server.addr).await;
-        let want = if has_bf16 { "bf16x3" } else { "f32" };
-        assert_eq!(a.info().await.expect("info").precision, want);
-        let ra = a.score("closing drawer", &videos).await.expect("bf16x3");
-        let rb = b.score("closing drawer", &videos).await.expect("f32");
-        let d = ra
-            .iter()
-            .zip(&rb)
-            .map(|(x, y)| (x.reward - y.reward).abs())
-            .fold(0f32, f32::max);
-        // On the default model's 768 held-out episodes bf16x3's rewards are f32's to 9e-5 at
-        // most (bf16's: 4.6e-2; README § Measured).
-        assert!(d < 1e-4, "bf16x3 vs f32: {d}");
-    });
+    let (split, advertised, d) = scored_beside_f32(&model, "bf16x3");
+    assert_eq!(advertised, if has_bf16 { "bf16x3" } else { "f32" });
+    let d = d.iter().copied().fold(0f32, f32::max);
+    // On the default model's 768 held-out episodes bf16x3's rewards are f32's to 9e-5 at
+    // most (bf16's: 4.6e-2; README § Measured).
+    assert!(d < 1e-4, "bf16x3 vs f32: {d}");
     let log = split.log_text();
     if has_bf16 {
         assert!(log.contains("bf16x3 frame encoder on oneDNN"), "{log}");

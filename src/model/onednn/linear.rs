@@ -4,9 +4,9 @@
 //! matmul's epilogue (post-ops), so none of them is a pass of its own. In int8 (f32 in and out,
 //! `int8.rs`) each block of rows is quantized, multiplied into int32 sums by oneDNN, and turned
 //! back into f32 with the bias, GELU and residual in one pass, before the next block starts.
-//! In bf16x3 (f32 in and out, `split.rs`) each block of rows is split into high and low bf16
-//! parts and multiplied, over 3·K, against the weights' parts by one bf16 matmul whose f32
-//! epilogue is the f32 layer's.
+//! In bf16x3 (f32 in and out, `split.rs`) the rows are split into high and low bf16 parts and
+//! multiplied, over 3·K, against the weights' parts by bf16 matmuls whose f32 epilogue is the
+//! f32 layer's.
 //!
 //! Weights are converted and reordered once, at load, into the layout the kernel wants. Rows run
 //! in blocks of [`ROW_BLOCK`] through one primitive built for that M, and the rest in one block
@@ -228,9 +228,9 @@ thread_local! {
     /// Int8's per-thread scratch: one block's codes, sums and row parameters.
     static INT8_SCRATCH: std::cell::RefCell<(Vec<u8>, Vec<i32>, Vec<RowParams>)> =
         const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
-    /// Bf16x3's per-thread scratch: one block's split rows, and a padded block's output.
-    static SPLIT_SCRATCH: std::cell::RefCell<(Vec<bf16>, Vec<f32>)> =
-        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+    /// Bf16x3's per-thread scratch: a call's split rows.
+    static SPLIT_SCRATCH: std::cell::RefCell<Vec<bf16>> =
+        const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl DnnlLinear {
@@ -434,13 +434,15 @@ impl DnnlLinear {
         }
     }
 
+    /// `m` rows of the kernel's input `src` (rows of [`kernel_k`] values: bf16x3's split
+    /// parts) into `dst`, block by block, a padded block through padded copies.
     fn rows<S: Copy + Default, D: Copy + Default>(
         &self,
         src: &[S],
         m: usize,
         dst: &mut [D],
     ) -> Result<(), String> {
-        let (k, n) = (self.k, self.n);
+        let (k, n) = (kernel_k(self.ty, self.k), self.n);
         for (r0, rows, padded) in row_blocks(m) {
             let b = self.block(padded)?;
             let (src, dst) = (
@@ -540,51 +542,20 @@ impl DnnlLinear {
 }
 
 impl DnnlLinear {
-    /// Bf16x3: each block of rows (as in [`Self::rows`]) split into its bf16 parts, then
-    /// multiplied over 3·K into `dst` (through a padded buffer for a padded block).
+    /// Bf16x3: the rows split into their bf16 parts (in this thread's scratch), then
+    /// multiplied over 3·K by [`Self::rows`].
     fn rows_split(&self, src: &[f32], m: usize, dst: &mut [f32]) -> Result<(), String> {
-        let (k, n) = (self.k, self.n);
+        let k = self.k;
         SPLIT_SCRATCH.with(|scratch| {
-            let mut scratch = scratch
+            let mut parts = scratch
                 .try_borrow_mut()
                 .map_err(|_| "bf16x3 scratch in use".to_string())?;
-            let (parts, out) = &mut *scratch;
-            for (r0, rows, padded) in row_blocks(m) {
-                let b = self.block(padded)?;
-                // A padded block's extra rows keep what they held: a row's sums never depend
-                // on the others', and their outputs are dropped.
-                if parts.len() < padded * 3 * k {
-                    parts.resize(padded * 3 * k, bf16::ZERO);
-                }
-                split::split_rows(
-                    &src[r0 * k..(r0 + rows) * k],
-                    k,
-                    split::Layout::Input,
-                    &mut parts[..rows * 3 * k],
-                );
-                let dst = &mut dst[r0 * n..(r0 + rows) * n];
-                if rows == padded {
-                    self.run_block(
-                        &b,
-                        parts.as_ptr() as *const c_void,
-                        dst.as_mut_ptr() as *mut c_void,
-                    )?;
-                    continue;
-                }
-                if out.len() < padded * n {
-                    out.resize(padded * n, 0.0);
-                }
-                if self.epilogue.accumulate {
-                    out[..rows * n].copy_from_slice(dst);
-                }
-                self.run_block(
-                    &b,
-                    parts.as_ptr() as *const c_void,
-                    out.as_mut_ptr() as *mut c_void,
-                )?;
-                dst.copy_from_slice(&out[..rows * n]);
+            if parts.len() < m * 3 * k {
+                parts.resize(m * 3 * k, bf16::ZERO);
             }
-            Ok(())
+            let parts = &mut parts[..m * 3 * k];
+            split::split_rows(src, k, split::Layout::Input, parts);
+            self.rows(parts, m, dst)
         })
     }
 }

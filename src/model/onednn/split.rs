@@ -52,20 +52,37 @@ pub fn parts(x: f32) -> (bf16, bf16) {
 }
 
 fn split_row(x: &[f32], layout: Layout, dst: &mut [bf16]) {
-    let k = x.len();
-    let (a, rest) = dst.split_at_mut(k);
-    let (b, c) = rest.split_at_mut(k);
+    let (first, second, third) = thirds(dst, x.len());
+    split_into(x, layout, first, second, third);
+}
+
+/// A row's three thirds of `k` values each.
+fn thirds(dst: &mut [bf16], k: usize) -> (&mut [bf16], &mut [bf16], &mut [bf16]) {
+    let (first, rest) = dst.split_at_mut(k);
+    let (second, third) = rest.split_at_mut(k);
+    (first, second, third)
+}
+
+/// The parts of `x` into the thirds: h into `first`, and l into `second` (input rows) or
+/// `third` (weights rows), h into the other.
+fn split_into(
+    x: &[f32],
+    layout: Layout,
+    first: &mut [bf16],
+    second: &mut [bf16],
+    third: &mut [bf16],
+) {
     for (i, &v) in x.iter().enumerate() {
         let (h, l) = parts(v);
-        a[i] = h;
-        match layout {
-            Layout::Input => (b[i], c[i]) = (l, h),
-            Layout::Weights => (b[i], c[i]) = (h, l),
-        }
+        first[i] = h;
+        (second[i], third[i]) = match layout {
+            Layout::Input => (l, h),
+            Layout::Weights => (h, l),
+        };
     }
 }
 
-/// [`split_row`] 16 values at a time (the rest one by one).
+/// [`split_row`] 16 values at a time (the rest by [`split_into`]).
 ///
 /// # Safety
 /// AVX-512F must be available; `dst` must hold 3·`x.len()` values.
@@ -74,10 +91,8 @@ fn split_row(x: &[f32], layout: Layout, dst: &mut [bf16]) {
 unsafe fn split_row_avx512(x: &[f32], layout: Layout, dst: &mut [bf16]) {
     use crate::model::kernels::Elem;
     use std::arch::x86_64::*;
-    let k = x.len();
-    let whole = k / 16 * 16;
-    let (first, rest) = dst.split_at_mut(k);
-    let (second, third) = rest.split_at_mut(k);
+    let whole = x.len() / 16 * 16;
+    let (first, second, third) = thirds(dst, x.len());
     // l goes to the second third of an input row, the third of a weights row; h elsewhere.
     let l_in_second = layout == Layout::Input;
     for i in (0..whole).step_by(16) {
@@ -95,11 +110,13 @@ unsafe fn split_row_avx512(x: &[f32], layout: Layout, dst: &mut [bf16]) {
         <half::bf16 as Elem>::store16_avx512(lp, _mm512_sub_ps(v, h));
         _mm256_storeu_si256(other as *mut __m256i, h16);
     }
-    for (j, &v) in x.iter().enumerate().skip(whole) {
-        let (h, l) = parts(v);
-        first[j] = h;
-        (second[j], third[j]) = if l_in_second { (l, h) } else { (h, l) };
-    }
+    split_into(
+        &x[whole..],
+        layout,
+        &mut first[whole..],
+        &mut second[whole..],
+        &mut third[whole..],
+    );
 }
 
 #[cfg(test)]
