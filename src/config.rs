@@ -3,6 +3,7 @@
 //! manifest.
 use serde::{Deserialize, Serialize};
 
+use crate::reward_rule::RewardRule;
 use crate::sampling::SamplingRule;
 
 /// DINOv2-style ViT frame encoder (HF `Dinov2Model` names).
@@ -207,6 +208,10 @@ pub struct ModelConfig {
     /// written before the rule was a setting: the segment middles).
     #[serde(default)]
     pub sampling: SamplingRule,
+    /// Which score is the served reward: the similarity (absent in manifests written before
+    /// the rule was a setting) or the success probability.
+    #[serde(default, skip_serializing_if = "RewardRule::is_default")]
+    pub reward: RewardRule,
     /// Shared embedding width of the video and text projections.
     pub embed_dim: usize,
     pub text_pooling: TextPooling,
@@ -238,6 +243,7 @@ impl ModelConfig {
             image_height: 84,
             frames: 4,
             sampling: SamplingRule::SegmentMiddle,
+            reward: RewardRule::Similarity,
             embed_dim: 256,
             text_pooling: TextPooling::Mean,
             max_text_tokens: 64,
@@ -290,6 +296,7 @@ impl ModelConfig {
             image_height: 42,
             frames: 4,
             sampling: SamplingRule::SegmentMiddle,
+            reward: RewardRule::Similarity,
             embed_dim: 16,
             text_pooling: TextPooling::Mean,
             max_text_tokens: 96,
@@ -383,6 +390,25 @@ mod tests {
         assert_eq!(back, cfg);
         let mut v = serde_json::to_value(&cfg).expect("json");
         v["sampling"] = "segment_start".into();
+        assert!(serde_json::from_value::<ModelConfig>(v).is_err());
+    }
+
+    #[test]
+    fn the_reward_rule_is_kept_out_of_manifests_that_use_the_similarity() {
+        // Old manifests (no key) mean the similarity and keep their content hashes: the key is
+        // written only for the success probability, and read back as it was written.
+        let mut cfg = ModelConfig::tiny(10);
+        let v = serde_json::to_value(&cfg).expect("json");
+        assert!(v.get("reward").is_none());
+        let back: ModelConfig = serde_json::from_value(v).expect("back");
+        assert_eq!(back.reward, RewardRule::Similarity);
+        cfg.reward = RewardRule::SuccessProbability;
+        let v = serde_json::to_value(&cfg).expect("json");
+        assert_eq!(v["reward"], "success_probability");
+        let back: ModelConfig = serde_json::from_value(v.clone()).expect("back");
+        assert_eq!(back, cfg);
+        let mut v = v;
+        v["reward"] = "log_odds".into();
         assert!(serde_json::from_value::<ModelConfig>(v).is_err());
     }
 }

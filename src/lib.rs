@@ -13,6 +13,7 @@ pub mod manifest;
 pub mod model;
 pub mod paths;
 pub mod preprocess;
+pub mod reward_rule;
 pub mod sampling;
 pub mod weight_average;
 pub mod weights;

@@ -873,6 +873,77 @@ fn a_bf16x3_server_gives_f32s_rewards_or_says_why_not() {
     }
 }
 
+/// A model set (`a2r set-reward`) to serve the success probability as its reward says so in
+/// `GetModelInfo` and serves it; the similarity is in every score either way, and it stays
+/// the reward of an instruction without a failure pool.
+#[test]
+fn a_success_probability_model_serves_it_as_the_reward_and_says_so() {
+    use a2r_client::proto::RewardRule;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let similarity = tiny_model(&tmp.path().join("similarity"), 12);
+    let probability = tiny_model(&tmp.path().join("probability"), 12);
+    let out = std::process::Command::new(common::bin("a2r"))
+        .args([
+            "set-reward",
+            "--reward",
+            "success-probability",
+            "--model-dir",
+        ])
+        .arg(&probability)
+        .output()
+        .expect("run a2r set-reward");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("similarity -> success-probability"),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let a = ServerProc::start(&similarity, &["--precision", "f32"]);
+    let b = ServerProc::start(&probability, &["--precision", "f32"]);
+    let videos: Vec<Video> = (0..3).map(|i| moving_square(12, 40 * i)).collect();
+    rt().block_on(async {
+        let mut ca = serving_client(&a.addr).await;
+        let mut cb = serving_client(&b.addr).await;
+        let (ia, ib) = (
+            ca.info().await.expect("info"),
+            cb.info().await.expect("info"),
+        );
+        assert_eq!(ia.reward(), RewardRule::Similarity);
+        assert_eq!(ib.reward(), RewardRule::SuccessProbability);
+        assert_ne!(
+            ia.content_hash, ib.content_hash,
+            "the rule is part of the model"
+        );
+        let sa = ca.score_batch("closing drawer", &videos).await.expect("a");
+        let sb = cb.score_batch("closing drawer", &videos).await.expect("b");
+        for (x, y) in sa.scores.iter().zip(&sb.scores) {
+            assert_eq!(x.reward, x.similarity);
+            let p = y.success_probability.expect("a pool instruction");
+            assert_eq!(y.reward, p);
+            assert_ne!(y.reward, y.similarity);
+            // Same weights: the same two scores, only the reward differs.
+            assert_eq!(y.similarity, x.similarity);
+            assert_eq!(y.success_probability, x.success_probability);
+        }
+        let rewards: Vec<f32> = sb.scores.iter().map(|s| s.reward).collect();
+        assert!(
+            rewards.iter().all(|r| (0.0..=1.0).contains(r)),
+            "{rewards:?}"
+        );
+        let unpooled = cb
+            .score_batch("pushing cup from left to right", &videos)
+            .await;
+        for s in unpooled.expect("no pool").scores {
+            assert_eq!(s.success_probability, None);
+            assert_eq!(s.reward, s.similarity);
+        }
+    });
+}
+
 #[test]
 fn the_rust_client_retries_through_a_server_killed_and_restarted() {
     let tmp = tempfile::tempdir().expect("tmp");

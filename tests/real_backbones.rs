@@ -277,9 +277,15 @@ fn default_model_serves_health_scores_cancels_and_drains() {
         let videos = vec![moving_square(60, 0), moving_square(60, 90)];
         let s = c.score("closing drawer", &videos).await.expect("score");
         assert_eq!(s.len(), 2);
+        // The default model serves the success probability as its reward (README, Results).
+        assert_eq!(
+            info.reward(),
+            a2r_client::proto::RewardRule::SuccessProbability
+        );
         for x in &s {
-            assert!(x.reward.is_finite() && x.reward.abs() <= 1.0 + 1e-5);
-            assert!(x.success_probability.is_some());
+            assert!(x.similarity.is_finite() && x.similarity.abs() <= 1.0 + 1e-5);
+            assert_eq!(Some(x.reward), x.success_probability);
+            assert!((0.0..=1.0).contains(&x.reward));
             assert_eq!(x.failure_similarities.len(), 3);
         }
         assert_ne!(s[0].reward, s[1].reward);

@@ -11,6 +11,7 @@ use adapt2reward::backbones::{fetch_backbones, FetchOptions};
 use adapt2reward::config::RegionGrid;
 use adapt2reward::init::{init_model, init_model_with, BackboneSource, FrameSettings};
 use adapt2reward::paths;
+use adapt2reward::reward_rule::RewardRule;
 use adapt2reward::sampling::SamplingRule;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
@@ -110,6 +111,15 @@ enum Cmd {
         out: PathBuf,
         #[arg(long)]
         model_id: String,
+    },
+    /// Set which score a model serves as its reward (its manifest's `config.reward`):
+    /// `similarity` (the video-instruction cosine) or `success-probability` (softmax over the
+    /// instruction and its failure prompts; the similarity where an instruction has no pool).
+    SetReward {
+        #[arg(long, env = "A2R_MODEL_DIR")]
+        model_dir: PathBuf,
+        #[arg(long)]
+        reward: RewardRule,
     },
     /// Time local scoring of N trajectories of T frames (no server).
     Bench {
@@ -297,6 +307,17 @@ fn main() -> anyhow::Result<()> {
                 "wrote {} (adapter sha256 {})",
                 out.display(),
                 m.files.adapter.sha256
+            );
+        }
+        Cmd::SetReward { model_dir, reward } => {
+            let mut m = adapt2reward::Manifest::read(&model_dir)?;
+            let was = m.config.reward;
+            m.config.reward = reward;
+            m.write(&model_dir)?;
+            println!(
+                "{}: reward {was} -> {reward} (content hash {})",
+                model_dir.display(),
+                m.content_hash()
             );
         }
         Cmd::Bench {

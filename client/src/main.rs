@@ -86,6 +86,7 @@ fn info_json(i: &a2r_client::proto::ModelInfo) -> serde_json::Value {
         "adapter_trained": i.adapter_trained,
         "frames_per_trajectory": i.frames_per_trajectory,
         "sampling": i.sampling().as_str_name(),
+        "reward": i.reward().as_str_name(),
         "image_width": i.image_width,
         "image_height": i.image_height,
         "failure_prompt_instructions": i.failure_prompt_instructions,
@@ -165,6 +166,7 @@ async fn main() -> anyhow::Result<()> {
                             serde_json::json!({
                                 "video": p.display().to_string(),
                                 "reward": s.reward,
+                                "similarity": s.similarity,
                                 "success_probability": s.success_probability,
                                 "failure_similarities": s.failure_similarities,
                             })
@@ -183,8 +185,8 @@ async fn main() -> anyhow::Result<()> {
                 Output::Table => {
                     println!("instruction: {instruction}   model: {}", batch.model_id);
                     println!(
-                        "{:<40} {:>9} {:>9}  failure similarities",
-                        "video", "reward", "p(success)"
+                        "{:<40} {:>9} {:>10} {:>10}  failure similarities",
+                        "video", "reward", "similarity", "p(success)"
                     );
                     for (p, s) in videos.iter().zip(&batch.scores) {
                         let prob = s
@@ -197,9 +199,10 @@ async fn main() -> anyhow::Result<()> {
                             .map(|v| format!("{v:.4}"))
                             .collect();
                         println!(
-                            "{:<40} {:>9.4} {:>9}  {}",
+                            "{:<40} {:>9.4} {:>10.4} {:>10}  {}",
                             p.display().to_string(),
                             s.reward,
+                            s.similarity,
                             prob,
                             fails.join(" ")
                         );

@@ -1,7 +1,8 @@
 //! What the server says about itself: `GetModelInfo`'s answer from the loaded model and the
 //! server's limits, and the reflection services.
+use adapt2reward::reward_rule::RewardRule;
 use adapt2reward::sampling::SamplingRule;
-use adapt2reward_proto::v1::{FrameSampling, ModelInfo, ServerLimits};
+use adapt2reward_proto::v1::{self as pb, FrameSampling, ModelInfo, ServerLimits};
 
 use crate::config::ServerArgs;
 use crate::worker::LoadedInfo;
@@ -12,6 +13,14 @@ fn frame_sampling(rule: SamplingRule) -> FrameSampling {
         SamplingRule::SegmentMiddle => FrameSampling::SegmentMiddle,
         SamplingRule::SegmentEnd => FrameSampling::SegmentEnd,
         SamplingRule::SegmentMiddleWithLast => FrameSampling::SegmentMiddleWithLast,
+    }
+}
+
+/// The proto value of the model's reward rule.
+fn reward_rule(rule: RewardRule) -> pb::RewardRule {
+    match rule {
+        RewardRule::Similarity => pb::RewardRule::Similarity,
+        RewardRule::SuccessProbability => pb::RewardRule::SuccessProbability,
     }
 }
 
@@ -44,6 +53,7 @@ pub fn model_info(loaded: &LoadedInfo, args: &ServerArgs) -> ModelInfo {
         frame_encoder: c.frame_encoder_name.clone(),
         text_encoder: c.text_encoder_name.clone(),
         precision: loaded.precision.to_string(),
+        reward: reward_rule(c.reward) as i32,
     }
 }
 

@@ -220,6 +220,7 @@ impl RewardSvc {
             .into_iter()
             .map(|s| TrajectoryScore {
                 reward: s.reward,
+                similarity: s.similarity,
                 success_probability: s.success_probability,
                 failure_similarities: s.failure_similarities,
             })

@@ -113,6 +113,7 @@ impl RewardModel {
         let all_cancelled = || live.iter().all(|&(i, _, _)| cancelled(i));
         let tokens = self.frame_tokens_cancellable(&images, &all_cancelled)?;
         let tau = self.temperature()?;
+        let rule = self.config.reward;
         for &(i, first, n) in &live {
             if cancelled(i) {
                 continue;
@@ -122,7 +123,7 @@ impl RewardModel {
                 let idx: Vec<u32> = index[first..first + n].iter().map(|&u| u as u32).collect();
                 let idx = Tensor::from_vec(idx, n, &device)?;
                 let video = self.video_features(&tokens.index_select(&idx, 0)?)?;
-                Ok(scores_from_features(&video, &feats, tau)?)
+                Ok(scores_from_features(&video, &feats, tau, rule)?)
             })();
             results[i] = Some(scored);
         }

@@ -14,6 +14,7 @@ use super::text_encoder::{splice_prompt, splice_prompts, TextEncoder, TextTokeni
 use crate::config::{ModelConfig, RegionGrid};
 
 use crate::instruction::normalize;
+use crate::reward_rule::RewardRule;
 
 /// The adapter: everything that is not a pretrained backbone.
 #[derive(Debug, Clone)]
@@ -64,7 +65,10 @@ pub struct InstructionFeatures {
 /// Score of one trajectory.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrajectoryScore {
+    /// The model's reward: the score its [`RewardRule`] names.
     pub reward: f32,
+    /// Cosine similarity of video and instruction features.
+    pub similarity: f32,
     pub success_probability: Option<f32>,
     pub failure_similarities: Vec<f32>,
 }
@@ -298,7 +302,12 @@ impl RewardModel {
         let tokens = self.frame_tokens_cancellable(images, cancelled)?;
         let video = self.video_features(&tokens)?;
         let tau = self.temperature()?;
-        Ok(scores_from_features(&video, &feats, tau)?)
+        Ok(scores_from_features(
+            &video,
+            &feats,
+            tau,
+            self.config.reward,
+        )?)
     }
 }
 
@@ -357,19 +366,22 @@ pub fn pool_frame_tokens_with_regions(
     Tensor::cat(&[&global, &regions], 1)
 }
 
-/// Rewards from video features [N, E] and an instruction's features at temperature τ.
+/// Scores from video features [N, E] and an instruction's features at temperature τ; the
+/// reward is the score `rule` names.
 pub fn scores_from_features(
     video: &Tensor,
     feats: &InstructionFeatures,
     tau: f64,
+    rule: RewardRule,
 ) -> Result<Vec<TrajectoryScore>> {
     let r = video.matmul(&feats.text.unsqueeze(1)?)?;
-    let reward: Vec<f32> = r.squeeze(1)?.to_vec1()?;
+    let similarity: Vec<f32> = r.squeeze(1)?.to_vec1()?;
     let Some(failures) = &feats.failures else {
-        return Ok(reward
+        return Ok(similarity
             .into_iter()
             .map(|r| TrajectoryScore {
-                reward: r,
+                reward: rule.reward(r, None),
+                similarity: r,
                 success_probability: None,
                 failure_similarities: Vec::new(),
             })
@@ -382,12 +394,13 @@ pub fn scores_from_features(
         .squeeze(1)?
         .to_vec1()?;
     let sims: Vec<Vec<f32>> = s.to_vec2()?;
-    Ok(reward
+    Ok(similarity
         .into_iter()
         .zip(sims)
         .zip(probs)
         .map(|((r, s), p)| TrajectoryScore {
-            reward: r,
+            reward: rule.reward(r, Some(p)),
+            similarity: r,
             success_probability: Some(p),
             failure_similarities: s,
         })

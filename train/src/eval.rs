@@ -17,6 +17,7 @@ use adapt2reward::instruction::normalize;
 use adapt2reward::manifest::load_model;
 use adapt2reward::model::reward_model::{scores_from_features, TrajectoryScore};
 use adapt2reward::preprocess::FrameRef;
+use adapt2reward::reward_rule::RewardRule;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -47,6 +48,10 @@ pub struct GroupReport {
     /// None where the task has no pool).
     #[serde(default)]
     pub auc_success_probability: Option<f64>,
+    /// ROC-AUC of the video-instruction similarity (the reward itself under the similarity
+    /// rule; reports written before the field: absent).
+    #[serde(default)]
+    pub auc_similarity: Option<f64>,
     pub mean_reward_success: Option<f64>,
     pub mean_reward_failure: Option<f64>,
     /// Successful videos whose best-scoring instruction (among the dataset's) is their own.
@@ -60,6 +65,9 @@ pub struct GroupReport {
 pub struct EvalReport {
     pub model_id: String,
     pub adapter_trained: bool,
+    /// The model's reward rule (which score the AUCs of `auc` and `rewards` are of).
+    #[serde(default)]
+    pub reward: RewardRule,
     pub episodes: usize,
     pub groups: Vec<GroupReport>,
     /// Mean of the groups' AUCs.
@@ -185,10 +193,11 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     // Every episode scored with every task text (the model's own scoring: reward, success
     // probability, failure-prompt similarities).
     let tau = model.temperature()?;
+    let rule = model.config.reward;
     let mut per_task: BTreeMap<String, Vec<TrajectoryScore>> = BTreeMap::new();
     for task in &tasks {
         let f = model.instruction_features(task)?;
-        per_task.insert(task.clone(), scores_from_features(&video, &f, tau)?);
+        per_task.insert(task.clone(), scores_from_features(&video, &f, tau, rule)?);
     }
     let mut groups: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
     for (i, r) in records.iter().enumerate() {
@@ -213,13 +222,19 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             &of(true, &|s| s.success_probability),
             &of(false, &|s| s.success_probability),
         );
+        let auc_similarity = roc_auc(
+            &of(true, &|s| Some(s.similarity)),
+            &of(false, &|s| Some(s.similarity)),
+        );
         let correct = idx
             .iter()
             .filter(|&&i| records[i].success)
             .filter(|&&i| {
-                let best = tasks
-                    .iter()
-                    .max_by(|a, b| per_task[*a][i].reward.total_cmp(&per_task[*b][i].reward));
+                let best = tasks.iter().max_by(|a, b| {
+                    per_task[*a][i]
+                        .similarity
+                        .total_cmp(&per_task[*b][i].similarity)
+                });
                 best == Some(task)
             })
             .count();
@@ -248,6 +263,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             failures: fail.len(),
             auc: roc_auc(&succ, &fail),
             auc_success_probability,
+            auc_similarity,
             mean_reward_success: mean(&succ),
             mean_reward_failure: mean(&fail),
             instruction_accuracy: (!succ.is_empty()).then(|| correct as f64 / succ.len() as f64),
@@ -258,6 +274,7 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     Ok(EvalReport {
         model_id: loaded.manifest.model_id.clone(),
         adapter_trained: loaded.manifest.adapter_trained,
+        reward: rule,
         episodes: records.len(),
         mean_auc: (!aucs.is_empty()).then(|| aucs.iter().sum::<f64>() / aucs.len() as f64),
         groups: out,
@@ -272,20 +289,25 @@ fn fmt(v: Option<f64>) -> String {
 /// The report as a markdown table.
 pub fn markdown(r: &EvalReport) -> String {
     let mut s = format!(
-        "model `{}` (adapter trained: {}), {} episodes, mean AUC {}\n\n\
-         | task | variant | successes | failures | AUC | AUC (success probability) | mean reward (success) | mean reward (failure) | instruction accuracy | failure clusters |\n\
-         | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
-        r.model_id, r.adapter_trained, r.episodes, fmt(r.mean_auc)
+        "model `{}` (adapter trained: {}; reward: {}), {} episodes, mean AUC {}\n\n\
+         | task | variant | successes | failures | AUC | AUC (success probability) | AUC (similarity) | mean reward (success) | mean reward (failure) | instruction accuracy | failure clusters |\n\
+         | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
+        r.model_id,
+        r.adapter_trained,
+        r.reward,
+        r.episodes,
+        fmt(r.mean_auc)
     );
     for g in &r.groups {
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:?} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:?} |\n",
             g.task,
             g.variant,
             g.successes,
             g.failures,
             fmt(g.auc),
             fmt(g.auc_success_probability),
+            fmt(g.auc_similarity),
             fmt(g.mean_reward_success),
             fmt(g.mean_reward_failure),
             fmt(g.instruction_accuracy),

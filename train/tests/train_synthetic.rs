@@ -12,6 +12,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use adapt2reward::init::{init_model, BackboneSource};
+use adapt2reward::reward_rule::RewardRule;
 use adapt2reward_train::clustering::purity;
 use adapt2reward_train::data::episodes::{
     write_synthetic, EpisodeInfo, EpisodeWriter, SynthOptions,
@@ -641,4 +642,47 @@ fn ablation_switches_and_shared_caches() {
     };
     close(&fresh, &first);
     assert_eq!(first.groups, cached.groups);
+}
+
+/// The model's reward rule decides what the evaluator's AUC is of: under the success
+/// probability each group's AUC is the success probability's, and `auc_similarity` is what the
+/// similarity rule reports as its AUC (an untrained tiny model with pools for both tasks).
+#[test]
+fn the_evaluator_reports_the_auc_of_the_models_reward_rule() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let tasks: Vec<String> = TASKS.iter().map(|s| s.to_string()).collect();
+    let model = tmp.path().join("model");
+    init_model(&model, BackboneSource::Tiny, &tasks, 3, None).expect("tiny model");
+    let data = write_robot(&tmp.path().join("robot"), 8, 5);
+    let eval = || {
+        evaluate(&EvalConfig {
+            model_dir: model.clone(),
+            backbones: vec![],
+            data: data.clone(),
+            split: SplitSpec::all(),
+            cache_dir: None,
+            precision: None,
+        })
+        .expect("evaluate")
+    };
+    let by_similarity = eval();
+    let mut m = adapt2reward::Manifest::read(&model).expect("manifest");
+    m.config.reward = RewardRule::SuccessProbability;
+    m.write(&model).expect("write manifest");
+    let by_p = eval();
+    assert_eq!(by_similarity.reward, RewardRule::Similarity);
+    assert_eq!(by_p.reward, RewardRule::SuccessProbability);
+    assert_eq!(by_p.groups.len(), TASKS.len());
+    for (x, y) in by_p.groups.iter().zip(&by_similarity.groups) {
+        assert!(x.auc_success_probability.is_some(), "{x:?}");
+        assert_eq!(x.auc, x.auc_success_probability);
+        assert_eq!(y.auc, y.auc_similarity);
+        assert_eq!(x.auc_similarity, y.auc);
+        assert_eq!(x.auc_success_probability, y.auc_success_probability);
+    }
+    assert!(
+        by_p.groups.iter().any(|g| g.auc != g.auc_similarity),
+        "the two scores rank these episodes alike: the test cannot tell the rules apart"
+    );
+    assert!(adapt2reward_train::eval::markdown(&by_p).contains("reward: success-probability"));
 }

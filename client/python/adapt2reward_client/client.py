@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import logging
 import queue
 import threading
@@ -70,6 +71,17 @@ class RewardServiceError(RuntimeError, grpc.RpcError):
         return (type(self), (self.code, self.details, self.status_code))
 
 
+class RewardRule(enum.IntEnum):
+    """Which score a model serves as its reward (mirrors the proto enum)."""
+
+    #: No rule reported (an older server: the similarity) or one newer than this client.
+    UNSPECIFIED = 0
+    #: The cosine similarity of video and instruction features, in [-1, 1].
+    SIMILARITY = 1
+    #: The success probability, in [0, 1] (the similarity where the instruction has no pool).
+    SUCCESS_PROBABILITY = 2
+
+
 @dataclass(frozen=True)
 class ServerLimits:
     """The server's request limits (``ServerLimits`` in the proto). Zero means "not set"."""
@@ -111,6 +123,9 @@ class ModelInfo:
     text_encoder: str
     #: The frame encoder's arithmetic on this server: "f32" or "bf16" ("" from older servers).
     precision: str = ""
+    #: Which score ``TrajectoryScore.reward`` is (``UNSPECIFIED`` from older servers: the
+    #: similarity).
+    reward: RewardRule = RewardRule.UNSPECIFIED
 
     @classmethod
     def from_proto(cls, msg: reward_pb2.ModelInfo) -> ModelInfo:
@@ -118,6 +133,10 @@ class ModelInfo:
             sampling = FrameSampling(int(msg.sampling))
         except ValueError:  # a rule newer than this client
             sampling = FrameSampling.UNSPECIFIED
+        try:
+            reward = RewardRule(int(msg.reward))
+        except ValueError:  # a rule newer than this client
+            reward = RewardRule.UNSPECIFIED
         return cls(
             model_id=msg.model_id,
             content_hash=msg.content_hash,
@@ -132,6 +151,7 @@ class ModelInfo:
             frame_encoder=msg.frame_encoder,
             text_encoder=msg.text_encoder,
             precision=msg.precision,
+            reward=reward,
         )
 
 
@@ -139,7 +159,8 @@ class ModelInfo:
 class TrajectoryScore:
     """The score of one trajectory.
 
-    ``reward`` is the cosine similarity of video and instruction features, in [-1, 1].
+    ``reward`` is the model's reward, the score its rule (``ModelInfo.reward``) names;
+    ``similarity`` the cosine similarity of video and instruction features, in [-1, 1].
     ``success_probability`` and ``failure_similarities`` are set only where the instruction has
     a failure-prompt pool (``None`` and ``()`` otherwise).
     """
@@ -147,6 +168,7 @@ class TrajectoryScore:
     reward: float
     success_probability: float | None
     failure_similarities: tuple[float, ...]
+    similarity: float = 0.0
 
     @classmethod
     def from_proto(cls, msg: reward_pb2.TrajectoryScore) -> TrajectoryScore:
@@ -156,6 +178,7 @@ class TrajectoryScore:
                 float(msg.success_probability) if msg.HasField("success_probability") else None
             ),
             failure_similarities=tuple(float(x) for x in msg.failure_similarities),
+            similarity=float(msg.similarity),
         )
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from helpers import DEFAULT_MODEL, start_server, stop_server
 
-from adapt2reward_client import RewardClient
+from adapt2reward_client import RewardClient, RewardRule
 
 
 def grpcurl() -> str:
@@ -57,8 +57,13 @@ def test_python_scores_a_60_frame_video(real_server: str) -> None:
         sampled = client.score("closing drawer", [video])
         full = client.score("closing drawer", [video], sample=False)
     assert len(sampled) == 1
-    assert -1.0 <= sampled[0].reward <= 1.0
+    # The default model serves the success probability as its reward (README, Results).
+    assert info.reward == RewardRule.SUCCESS_PROBABILITY
     assert sampled[0].success_probability is not None
+    assert sampled[0].reward == sampled[0].success_probability
+    assert 0.0 <= sampled[0].reward <= 1.0
+    assert -1.0 <= sampled[0].similarity <= 1.0
+    assert sampled[0].similarity != sampled[0].reward
     assert len(sampled[0].failure_similarities) == 3
     # Client-side sampling and the server's sampling of all 60 frames agree.
     assert abs(sampled[0].reward - full[0].reward) < 1e-5

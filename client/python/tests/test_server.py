@@ -1,18 +1,22 @@
 """End-to-end tests of the client against the real a2r-server on a tiny random model."""
 
 import math
+import shutil
 import socket
+import subprocess
 import time
+from pathlib import Path
 
 import grpc
 import numpy as np
 import pytest
-from helpers import assert_scores_close, blank_except
+from helpers import assert_scores_close, blank_except, find_binary, start_server, stop_server
 
 from adapt2reward_client import (
     FrameSampling,
     ModelInfo,
     RewardClient,
+    RewardRule,
     RewardServiceError,
     ScoreResult,
 )
@@ -31,6 +35,7 @@ def test_info(client: RewardClient):
     assert info is client.info(), "info() is cached"
     assert info.frames_per_trajectory == 4
     assert info.sampling == FrameSampling.SEGMENT_MIDDLE
+    assert info.reward == RewardRule.SIMILARITY
     assert info.model_id
     assert info.content_hash
     assert info.image_width > 0 and info.image_height > 0
@@ -59,6 +64,7 @@ def test_score_pool_instruction(client: RewardClient, make_video):
     (score,) = result.scores
     assert math.isfinite(score.reward)
     assert -1.0 <= score.reward <= 1.0
+    assert score.similarity == score.reward, "the similarity model's reward is the similarity"
     assert score.success_probability is not None
     assert 0.0 <= score.success_probability <= 1.0
     assert len(score.failure_similarities) == 3
@@ -69,6 +75,7 @@ def test_score_pool_instruction(client: RewardClient, make_video):
 def test_score_instruction_without_pool(client: RewardClient, make_video):
     (score,) = client.score(NO_POOL_INSTRUCTION, [make_video()])
     assert math.isfinite(score.reward) and -1.0 <= score.reward <= 1.0
+    assert score.similarity == score.reward
     assert score.success_probability is None
     assert score.failure_similarities == ()
 
@@ -193,3 +200,35 @@ def test_wait_for_health_times_out_without_server():
         with pytest.raises(RewardServiceError) as excinfo:
             c.health()
         assert excinfo.value.code == "UNAVAILABLE"
+
+
+def test_a_success_probability_model_serves_it_as_the_reward(
+    model_dir: Path, client: RewardClient, make_video, tmp_path: Path
+):
+    """``a2r set-reward`` on a copy of the session's model: its server says so and its rewards
+    are the success probabilities the similarity model computes for the same videos."""
+    copy = tmp_path / "model"
+    shutil.copytree(model_dir, copy)
+    rule = ["--reward", "success-probability"]
+    subprocess.run(
+        [str(find_binary("a2r")), "set-reward", "--model-dir", str(copy), *rule],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
+    server = start_server(copy, tmp_path / "server", ["--precision", "f32"])
+    try:
+        with RewardClient(server.address) as other:
+            assert other.info().reward == RewardRule.SUCCESS_PROBABILITY
+            videos = [make_video(), make_video(frames=9)]
+            theirs = other.score(POOL_INSTRUCTION, videos)
+            ours = client.score(POOL_INSTRUCTION, videos)
+            for a, b in zip(theirs, ours, strict=True):
+                assert b.success_probability is not None
+                assert a.reward == b.success_probability
+                assert a.similarity == b.similarity == b.reward
+            (unpooled,) = other.score(NO_POOL_INSTRUCTION, videos[:1])
+            assert unpooled.success_probability is None
+            assert unpooled.reward == unpooled.similarity
+    finally:
+        stop_server(server)

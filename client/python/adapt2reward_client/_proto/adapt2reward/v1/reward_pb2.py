@@ -24,15 +24,17 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1c\x61\x64\x61pt2reward/v1/reward.proto\x12\x0f\x61\x64\x61pt2reward.v1\"7\n\x08RawImage\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\x0c\n\x04rgb8\x18\x03 \x01(\x0c\"M\n\x05\x46rame\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12(\n\x03raw\x18\x02 \x01(\x0b\x32\x19.adapt2reward.v1.RawImageH\x00\x42\x07\n\x05image\"K\n\x0cPackedFrames\x12\x0e\n\x06\x66rames\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\r\n\x05width\x18\x03 \x01(\r\x12\x0c\n\x04rgb8\x18\x04 \x01(\x0c\"c\n\nTrajectory\x12&\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x16.adapt2reward.v1.Frame\x12-\n\x06packed\x18\x02 \x01(\x0b\x32\x1d.adapt2reward.v1.PackedFrames\"j\n\x0cScoreRequest\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12\x31\n\x0ctrajectories\x18\x02 \x03(\x0b\x32\x1b.adapt2reward.v1.Trajectory\x12\x12\n\nrequest_id\x18\x03 \x01(\t\"y\n\x0fTrajectoryScore\x12\x0e\n\x06reward\x18\x01 \x01(\x02\x12 \n\x13success_probability\x18\x02 \x01(\x02H\x00\x88\x01\x01\x12\x1c\n\x14\x66\x61ilure_similarities\x18\x03 \x03(\x02\x42\x16\n\x14_success_probability\"\xbe\x01\n\x10ResponseMetadata\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x15\n\rqueue_time_us\x18\x02 \x01(\x04\x12\x17\n\x0f\x63ompute_time_us\x18\x03 \x01(\x04\x12\x1d\n\x15\x66rames_per_trajectory\x18\x04 \x01(\r\x12\x16\n\x0e\x62\x61tch_requests\x18\x05 \x01(\r\x12\x14\n\x0c\x62\x61tch_frames\x18\x06 \x01(\r\x12\x1b\n\x13\x62\x61tch_unique_frames\x18\x07 \x01(\r\"\x8a\x01\n\rScoreResponse\x12\x30\n\x06scores\x18\x01 \x03(\x0b\x32 .adapt2reward.v1.TrajectoryScore\x12\x33\n\x08metadata\x18\x02 \x01(\x0b\x32!.adapt2reward.v1.ResponseMetadata\x12\x12\n\nrequest_id\x18\x03 \x01(\t\"\x15\n\x13GetModelInfoRequest\"\xc4\x01\n\x0cServerLimits\x12\x19\n\x11max_message_bytes\x18\x01 \x01(\x04\x12$\n\x1cmax_trajectories_per_request\x18\x02 \x01(\r\x12!\n\x19max_frames_per_trajectory\x18\x03 \x01(\r\x12\x1e\n\x16max_frames_per_request\x18\x04 \x01(\r\x12\x18\n\x10max_frame_pixels\x18\x05 \x01(\x04\x12\x16\n\x0emax_frame_side\x18\x06 \x01(\r\"\x85\x03\n\tModelInfo\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x14\n\x0c\x63ontent_hash\x18\x02 \x01(\t\x12\x17\n\x0f\x61\x64\x61pter_trained\x18\x03 \x01(\x08\x12\x1d\n\x15\x66rames_per_trajectory\x18\x04 \x01(\r\x12\x30\n\x08sampling\x18\x05 \x01(\x0e\x32\x1e.adapt2reward.v1.FrameSampling\x12\x13\n\x0bimage_width\x18\x06 \x01(\r\x12\x14\n\x0cimage_height\x18\x07 \x01(\r\x12#\n\x1b\x66\x61ilure_prompt_instructions\x18\x08 \x03(\t\x12\'\n\x1f\x66\x61ilure_prompts_per_instruction\x18\t \x01(\r\x12-\n\x06limits\x18\n \x01(\x0b\x32\x1d.adapt2reward.v1.ServerLimits\x12\x15\n\rframe_encoder\x18\x0b \x01(\t\x12\x14\n\x0ctext_encoder\x18\x0c \x01(\t\x12\x11\n\tprecision\x18\r \x01(\t*\x9f\x01\n\rFrameSampling\x12\x1e\n\x1a\x46RAME_SAMPLING_UNSPECIFIED\x10\x00\x12!\n\x1d\x46RAME_SAMPLING_SEGMENT_MIDDLE\x10\x01\x12\x1e\n\x1a\x46RAME_SAMPLING_SEGMENT_END\x10\x02\x12+\n\'FRAME_SAMPLING_SEGMENT_MIDDLE_WITH_LAST\x10\x03\x32\x88\x02\n\rRewardService\x12R\n\x11ScoreTrajectories\x12\x1d.adapt2reward.v1.ScoreRequest\x1a\x1e.adapt2reward.v1.ScoreResponse\x12Q\n\x0cStreamScores\x12\x1d.adapt2reward.v1.ScoreRequest\x1a\x1e.adapt2reward.v1.ScoreResponse(\x01\x30\x01\x12P\n\x0cGetModelInfo\x12$.adapt2reward.v1.GetModelInfoRequest\x1a\x1a.adapt2reward.v1.ModelInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1c\x61\x64\x61pt2reward/v1/reward.proto\x12\x0f\x61\x64\x61pt2reward.v1\"7\n\x08RawImage\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\x0c\n\x04rgb8\x18\x03 \x01(\x0c\"M\n\x05\x46rame\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12(\n\x03raw\x18\x02 \x01(\x0b\x32\x19.adapt2reward.v1.RawImageH\x00\x42\x07\n\x05image\"K\n\x0cPackedFrames\x12\x0e\n\x06\x66rames\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\r\n\x05width\x18\x03 \x01(\r\x12\x0c\n\x04rgb8\x18\x04 \x01(\x0c\"c\n\nTrajectory\x12&\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x16.adapt2reward.v1.Frame\x12-\n\x06packed\x18\x02 \x01(\x0b\x32\x1d.adapt2reward.v1.PackedFrames\"j\n\x0cScoreRequest\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12\x31\n\x0ctrajectories\x18\x02 \x03(\x0b\x32\x1b.adapt2reward.v1.Trajectory\x12\x12\n\nrequest_id\x18\x03 \x01(\t\"\x8d\x01\n\x0fTrajectoryScore\x12\x0e\n\x06reward\x18\x01 \x01(\x02\x12 \n\x13success_probability\x18\x02 \x01(\x02H\x00\x88\x01\x01\x12\x1c\n\x14\x66\x61ilure_similarities\x18\x03 \x03(\x02\x12\x12\n\nsimilarity\x18\x04 \x01(\x02\x42\x16\n\x14_success_probability\"\xbe\x01\n\x10ResponseMetadata\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x15\n\rqueue_time_us\x18\x02 \x01(\x04\x12\x17\n\x0f\x63ompute_time_us\x18\x03 \x01(\x04\x12\x1d\n\x15\x66rames_per_trajectory\x18\x04 \x01(\r\x12\x16\n\x0e\x62\x61tch_requests\x18\x05 \x01(\r\x12\x14\n\x0c\x62\x61tch_frames\x18\x06 \x01(\r\x12\x1b\n\x13\x62\x61tch_unique_frames\x18\x07 \x01(\r\"\x8a\x01\n\rScoreResponse\x12\x30\n\x06scores\x18\x01 \x03(\x0b\x32 .adapt2reward.v1.TrajectoryScore\x12\x33\n\x08metadata\x18\x02 \x01(\x0b\x32!.adapt2reward.v1.ResponseMetadata\x12\x12\n\nrequest_id\x18\x03 \x01(\t\"\x15\n\x13GetModelInfoRequest\"\xc4\x01\n\x0cServerLimits\x12\x19\n\x11max_message_bytes\x18\x01 \x01(\x04\x12$\n\x1cmax_trajectories_per_request\x18\x02 \x01(\r\x12!\n\x19max_frames_per_trajectory\x18\x03 \x01(\r\x12\x1e\n\x16max_frames_per_request\x18\x04 \x01(\r\x12\x18\n\x10max_frame_pixels\x18\x05 \x01(\x04\x12\x16\n\x0emax_frame_side\x18\x06 \x01(\r\"\xb2\x03\n\tModelInfo\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x14\n\x0c\x63ontent_hash\x18\x02 \x01(\t\x12\x17\n\x0f\x61\x64\x61pter_trained\x18\x03 \x01(\x08\x12\x1d\n\x15\x66rames_per_trajectory\x18\x04 \x01(\r\x12\x30\n\x08sampling\x18\x05 \x01(\x0e\x32\x1e.adapt2reward.v1.FrameSampling\x12\x13\n\x0bimage_width\x18\x06 \x01(\r\x12\x14\n\x0cimage_height\x18\x07 \x01(\r\x12#\n\x1b\x66\x61ilure_prompt_instructions\x18\x08 \x03(\t\x12\'\n\x1f\x66\x61ilure_prompts_per_instruction\x18\t \x01(\r\x12-\n\x06limits\x18\n \x01(\x0b\x32\x1d.adapt2reward.v1.ServerLimits\x12\x15\n\rframe_encoder\x18\x0b \x01(\t\x12\x14\n\x0ctext_encoder\x18\x0c \x01(\t\x12\x11\n\tprecision\x18\r \x01(\t\x12+\n\x06reward\x18\x0e \x01(\x0e\x32\x1b.adapt2reward.v1.RewardRule*\x9f\x01\n\rFrameSampling\x12\x1e\n\x1a\x46RAME_SAMPLING_UNSPECIFIED\x10\x00\x12!\n\x1d\x46RAME_SAMPLING_SEGMENT_MIDDLE\x10\x01\x12\x1e\n\x1a\x46RAME_SAMPLING_SEGMENT_END\x10\x02\x12+\n\'FRAME_SAMPLING_SEGMENT_MIDDLE_WITH_LAST\x10\x03*j\n\nRewardRule\x12\x1b\n\x17REWARD_RULE_UNSPECIFIED\x10\x00\x12\x1a\n\x16REWARD_RULE_SIMILARITY\x10\x01\x12#\n\x1fREWARD_RULE_SUCCESS_PROBABILITY\x10\x02\x32\x88\x02\n\rRewardService\x12R\n\x11ScoreTrajectories\x12\x1d.adapt2reward.v1.ScoreRequest\x1a\x1e.adapt2reward.v1.ScoreResponse\x12Q\n\x0cStreamScores\x12\x1d.adapt2reward.v1.ScoreRequest\x1a\x1e.adapt2reward.v1.ScoreResponse(\x01\x30\x01\x12P\n\x0cGetModelInfo\x12$.adapt2reward.v1.GetModelInfoRequest\x1a\x1a.adapt2reward.v1.ModelInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'adapt2reward.v1.reward_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_FRAMESAMPLING']._serialized_start=1543
-  _globals['_FRAMESAMPLING']._serialized_end=1702
+  _globals['_FRAMESAMPLING']._serialized_start=1609
+  _globals['_FRAMESAMPLING']._serialized_end=1768
+  _globals['_REWARDRULE']._serialized_start=1770
+  _globals['_REWARDRULE']._serialized_end=1876
   _globals['_RAWIMAGE']._serialized_start=49
   _globals['_RAWIMAGE']._serialized_end=104
   _globals['_FRAME']._serialized_start=106
@@ -43,18 +45,18 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_TRAJECTORY']._serialized_end=361
   _globals['_SCOREREQUEST']._serialized_start=363
   _globals['_SCOREREQUEST']._serialized_end=469
-  _globals['_TRAJECTORYSCORE']._serialized_start=471
-  _globals['_TRAJECTORYSCORE']._serialized_end=592
-  _globals['_RESPONSEMETADATA']._serialized_start=595
-  _globals['_RESPONSEMETADATA']._serialized_end=785
-  _globals['_SCORERESPONSE']._serialized_start=788
-  _globals['_SCORERESPONSE']._serialized_end=926
-  _globals['_GETMODELINFOREQUEST']._serialized_start=928
-  _globals['_GETMODELINFOREQUEST']._serialized_end=949
-  _globals['_SERVERLIMITS']._serialized_start=952
-  _globals['_SERVERLIMITS']._serialized_end=1148
-  _globals['_MODELINFO']._serialized_start=1151
-  _globals['_MODELINFO']._serialized_end=1540
-  _globals['_REWARDSERVICE']._serialized_start=1705
-  _globals['_REWARDSERVICE']._serialized_end=1969
+  _globals['_TRAJECTORYSCORE']._serialized_start=472
+  _globals['_TRAJECTORYSCORE']._serialized_end=613
+  _globals['_RESPONSEMETADATA']._serialized_start=616
+  _globals['_RESPONSEMETADATA']._serialized_end=806
+  _globals['_SCORERESPONSE']._serialized_start=809
+  _globals['_SCORERESPONSE']._serialized_end=947
+  _globals['_GETMODELINFOREQUEST']._serialized_start=949
+  _globals['_GETMODELINFOREQUEST']._serialized_end=970
+  _globals['_SERVERLIMITS']._serialized_start=973
+  _globals['_SERVERLIMITS']._serialized_end=1169
+  _globals['_MODELINFO']._serialized_start=1172
+  _globals['_MODELINFO']._serialized_end=1606
+  _globals['_REWARDSERVICE']._serialized_start=1879
+  _globals['_REWARDSERVICE']._serialized_end=2143
 # @@protoc_insertion_point(module_scope)

@@ -13,10 +13,19 @@ class FrameSampling(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     FRAME_SAMPLING_SEGMENT_MIDDLE: _ClassVar[FrameSampling]
     FRAME_SAMPLING_SEGMENT_END: _ClassVar[FrameSampling]
     FRAME_SAMPLING_SEGMENT_MIDDLE_WITH_LAST: _ClassVar[FrameSampling]
+
+class RewardRule(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    REWARD_RULE_UNSPECIFIED: _ClassVar[RewardRule]
+    REWARD_RULE_SIMILARITY: _ClassVar[RewardRule]
+    REWARD_RULE_SUCCESS_PROBABILITY: _ClassVar[RewardRule]
 FRAME_SAMPLING_UNSPECIFIED: FrameSampling
 FRAME_SAMPLING_SEGMENT_MIDDLE: FrameSampling
 FRAME_SAMPLING_SEGMENT_END: FrameSampling
 FRAME_SAMPLING_SEGMENT_MIDDLE_WITH_LAST: FrameSampling
+REWARD_RULE_UNSPECIFIED: RewardRule
+REWARD_RULE_SIMILARITY: RewardRule
+REWARD_RULE_SUCCESS_PROBABILITY: RewardRule
 
 class RawImage(_message.Message):
     __slots__ = ("width", "height", "rgb8")
@@ -67,14 +76,16 @@ class ScoreRequest(_message.Message):
     def __init__(self, instruction: _Optional[str] = ..., trajectories: _Optional[_Iterable[_Union[Trajectory, _Mapping]]] = ..., request_id: _Optional[str] = ...) -> None: ...
 
 class TrajectoryScore(_message.Message):
-    __slots__ = ("reward", "success_probability", "failure_similarities")
+    __slots__ = ("reward", "success_probability", "failure_similarities", "similarity")
     REWARD_FIELD_NUMBER: _ClassVar[int]
     SUCCESS_PROBABILITY_FIELD_NUMBER: _ClassVar[int]
     FAILURE_SIMILARITIES_FIELD_NUMBER: _ClassVar[int]
+    SIMILARITY_FIELD_NUMBER: _ClassVar[int]
     reward: float
     success_probability: float
     failure_similarities: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, reward: _Optional[float] = ..., success_probability: _Optional[float] = ..., failure_similarities: _Optional[_Iterable[float]] = ...) -> None: ...
+    similarity: float
+    def __init__(self, reward: _Optional[float] = ..., success_probability: _Optional[float] = ..., failure_similarities: _Optional[_Iterable[float]] = ..., similarity: _Optional[float] = ...) -> None: ...
 
 class ResponseMetadata(_message.Message):
     __slots__ = ("model_id", "queue_time_us", "compute_time_us", "frames_per_trajectory", "batch_requests", "batch_frames", "batch_unique_frames")
@@ -125,7 +136,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_message_bytes: _Optional[int] = ..., max_trajectories_per_request: _Optional[int] = ..., max_frames_per_trajectory: _Optional[int] = ..., max_frames_per_request: _Optional[int] = ..., max_frame_pixels: _Optional[int] = ..., max_frame_side: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("model_id", "content_hash", "adapter_trained", "frames_per_trajectory", "sampling", "image_width", "image_height", "failure_prompt_instructions", "failure_prompts_per_instruction", "limits", "frame_encoder", "text_encoder", "precision")
+    __slots__ = ("model_id", "content_hash", "adapter_trained", "frames_per_trajectory", "sampling", "image_width", "image_height", "failure_prompt_instructions", "failure_prompts_per_instruction", "limits", "frame_encoder", "text_encoder", "precision", "reward")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     CONTENT_HASH_FIELD_NUMBER: _ClassVar[int]
     ADAPTER_TRAINED_FIELD_NUMBER: _ClassVar[int]
@@ -139,6 +150,7 @@ class ModelInfo(_message.Message):
     FRAME_ENCODER_FIELD_NUMBER: _ClassVar[int]
     TEXT_ENCODER_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     content_hash: str
     adapter_trained: bool
@@ -152,4 +164,5 @@ class ModelInfo(_message.Message):
     frame_encoder: str
     text_encoder: str
     precision: str
-    def __init__(self, model_id: _Optional[str] = ..., content_hash: _Optional[str] = ..., adapter_trained: bool = ..., frames_per_trajectory: _Optional[int] = ..., sampling: _Optional[_Union[FrameSampling, str]] = ..., image_width: _Optional[int] = ..., image_height: _Optional[int] = ..., failure_prompt_instructions: _Optional[_Iterable[str]] = ..., failure_prompts_per_instruction: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., frame_encoder: _Optional[str] = ..., text_encoder: _Optional[str] = ..., precision: _Optional[str] = ...) -> None: ...
+    reward: RewardRule
+    def __init__(self, model_id: _Optional[str] = ..., content_hash: _Optional[str] = ..., adapter_trained: bool = ..., frames_per_trajectory: _Optional[int] = ..., sampling: _Optional[_Union[FrameSampling, str]] = ..., image_width: _Optional[int] = ..., image_height: _Optional[int] = ..., failure_prompt_instructions: _Optional[_Iterable[str]] = ..., failure_prompts_per_instruction: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., frame_encoder: _Optional[str] = ..., text_encoder: _Optional[str] = ..., precision: _Optional[str] = ..., reward: _Optional[_Union[RewardRule, str]] = ...) -> None: ...
