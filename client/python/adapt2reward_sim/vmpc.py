@@ -60,12 +60,17 @@ class BatchRolloutEnv(Protocol):
 RewardSource = Callable[[str, Sequence[np.ndarray], Sequence[float]], np.ndarray]
 
 
+#: What a planner can maximise of the server's scores (``--reward-field``).
+REWARD_FIELDS = ("reward", "similarity", "success_probability")
+
+
 def server_reward(client: RewardClient, field: str = "reward") -> RewardSource:
     """Rewards from the reward service (the client splits by the server's limits). `field`:
-    ``reward`` (the similarity v·t) or ``success_probability`` (where the instruction has a
-    failure-prompt pool; the similarity otherwise)."""
-    if field not in ("reward", "success_probability"):
-        raise ValueError(f"unknown reward field {field!r}")
+    ``reward`` (the model's reward, by its rule: ``client.info().reward``), ``similarity`` (v·t)
+    or ``success_probability`` (where the instruction has a failure-prompt pool; the similarity
+    otherwise)."""
+    if field not in REWARD_FIELDS:
+        raise ValueError(f"unknown reward field {field!r}; expected one of {REWARD_FIELDS}")
 
     def score(
         instruction: str, videos: Sequence[np.ndarray], _oracle: Sequence[float]
@@ -78,9 +83,12 @@ def server_reward(client: RewardClient, field: str = "reward") -> RewardSource:
 
 
 def _reward_field(score: TrajectoryScore, field: str) -> float:
-    """``score``'s ``field``: the reward, or the success probability where there is one."""
+    """``score``'s ``field`` (one of ``REWARD_FIELDS``); the success probability falls back to
+    the similarity where the instruction has no pool."""
+    if field == "reward":
+        return float(score.reward)
     p = score.success_probability
-    return float(p) if field == "success_probability" and p is not None else float(score.reward)
+    return float(p) if field == "success_probability" and p is not None else float(score.similarity)
 
 
 class StreamingServerReward:

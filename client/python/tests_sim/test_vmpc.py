@@ -14,15 +14,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from adapt2reward_client import TrajectoryScore
 from adapt2reward_sim.metaworld.env import MetaWorldTaskEnv
 from adapt2reward_sim.vmpc import (
+    REWARD_FIELDS,
     PlanConfig,
     RewardSource,
     RolloutPool,
+    _reward_field,
     oracle_reward,
     plan_and_execute,
     proposals,
     rollout,
+    server_reward,
 )
 
 _CLIENT_TESTS = Path(__file__).resolve().parents[1] / "tests"
@@ -208,3 +212,18 @@ def test_ranking_scores_the_candidate_sets_the_planner_sees(tmp_path: Path) -> N
         assert len((out / "sets.jsonl").read_text().splitlines()) == 2
     finally:
         stop_server(server)
+
+
+def test_the_planner_reads_the_field_it_is_asked_for() -> None:
+    """``--reward-field``: the model's reward (whatever its rule), the similarity, or the
+    success probability, which falls back to the similarity where there is no pool."""
+    pooled = TrajectoryScore(
+        reward=0.9, success_probability=0.9, failure_similarities=(0.1,), similarity=0.3
+    )
+    unpooled = TrajectoryScore(
+        reward=0.4, success_probability=None, failure_similarities=(), similarity=0.4
+    )
+    assert [_reward_field(pooled, f) for f in REWARD_FIELDS] == pytest.approx([0.9, 0.3, 0.9])
+    assert [_reward_field(unpooled, f) for f in REWARD_FIELDS] == pytest.approx([0.4] * 3)
+    with pytest.raises(ValueError, match="unknown reward field 'v'"):
+        server_reward(None, "v")  # type: ignore[arg-type]

@@ -18,6 +18,7 @@ from adapt2reward_client import RewardClient
 
 from ..evaluate import Trial, run_trials, table, trials, write_tables
 from ..vmpc import (
+    REWARD_FIELDS,
     PlanConfig,
     PlanningEnv,
     RewardSource,
@@ -57,9 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--reward-field",
-        choices=["reward", "success_probability"],
+        choices=list(REWARD_FIELDS),
         default="reward",
-        help="what the planner maximises (--source server)",
+        help="what the planner maximises (--source server): the model's reward (by its rule), "
+        "the similarity or the success probability",
     )
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument(
