@@ -882,26 +882,18 @@ fn a_success_probability_model_serves_it_as_the_reward_and_says_so() {
     let tmp = tempfile::tempdir().expect("tmp");
     let similarity = tiny_model(&tmp.path().join("similarity"), 12);
     let probability = tiny_model(&tmp.path().join("probability"), 12);
-    let out = std::process::Command::new(common::bin("a2r"))
-        .args([
-            "set-reward",
-            "--reward",
-            "success-probability",
-            "--model-dir",
-        ])
-        .arg(&probability)
-        .output()
-        .expect("run a2r set-reward");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let args = [
+        "set-reward",
+        "--reward",
+        "success-probability",
+        "--model-dir",
+    ];
+    let out = common::run_a2r(
+        args.iter()
+            .map(std::ffi::OsStr::new)
+            .chain([probability.as_os_str()]),
     );
-    assert!(
-        String::from_utf8_lossy(&out.stdout).contains("similarity -> success-probability"),
-        "{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
+    assert!(out.contains("similarity -> success-probability"), "{out}");
     let a = ServerProc::start(&similarity, &["--precision", "f32"]);
     let b = ServerProc::start(&probability, &["--precision", "f32"]);
     let videos: Vec<Video> = (0..3).map(|i| moving_square(12, 40 * i)).collect();

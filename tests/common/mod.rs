@@ -2,6 +2,7 @@
 //! model directories, test videos.
 #![allow(dead_code)]
 
+use std::ffi::OsStr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -33,20 +34,26 @@ pub fn bin(name: &str) -> PathBuf {
 /// A tiny random-weight model directory (mechanics only).
 pub fn tiny_model(dir: &Path, seed: u64) -> PathBuf {
     let out = dir.join(format!("tiny-{seed}"));
-    let st = Command::new(bin("a2r"))
-        .args([
-            "init-model",
-            "--tiny",
-            "--force",
-            "--seed",
-            &seed.to_string(),
-            "--out",
-        ])
-        .arg(&out)
-        .status()
-        .expect("run a2r init-model");
-    assert!(st.success(), "a2r init-model --tiny failed");
+    let seed = seed.to_string();
+    let args = ["init-model", "--tiny", "--force", "--seed", &seed, "--out"];
+    run_a2r(args.iter().map(OsStr::new).chain([out.as_os_str()]));
     out
+}
+
+/// Runs `a2r ARGS` and returns its stdout, failing the test with its stderr if it fails.
+pub fn run_a2r<'a>(args: impl IntoIterator<Item = &'a OsStr>) -> String {
+    let args: Vec<&OsStr> = args.into_iter().collect();
+    let out = Command::new(bin("a2r"))
+        .args(&args)
+        .output()
+        .expect("run a2r");
+    assert!(
+        out.status.success(),
+        "a2r {:?} failed:\n{}",
+        args,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// The committed trained model (`models/adapt2reward-metaworld`: manifest + adapter; its

@@ -679,6 +679,8 @@ fn the_evaluator_reports_the_auc_of_the_models_reward_rule() {
         assert_eq!(y.auc, y.auc_similarity);
         assert_eq!(x.auc_similarity, y.auc);
         assert_eq!(x.auc_success_probability, y.auc_success_probability);
+        // Which instruction a success matches best is judged by the similarity under both.
+        assert_eq!(x.instruction_accuracy, y.instruction_accuracy);
     }
     assert!(
         by_p.groups.iter().any(|g| g.auc != g.auc_similarity),

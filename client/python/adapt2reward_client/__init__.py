@@ -7,6 +7,7 @@
 
 from adapt2reward_client.client import (
     DEFAULT_MAX_MESSAGE_BYTES,
+    SCORE_FIELDS,
     FrameSampling,
     ModelInfo,
     RetryPolicy,
@@ -23,6 +24,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",
+    "SCORE_FIELDS",
     "FrameSampling",
     "ModelInfo",
     "RetryPolicy",

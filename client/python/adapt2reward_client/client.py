@@ -155,6 +155,10 @@ class ModelInfo:
         )
 
 
+#: The scores :meth:`TrajectoryScore.field` reads: what planners and RL loops may maximise.
+SCORE_FIELDS = ("reward", "similarity", "success_probability")
+
+
 @dataclass(frozen=True)
 class TrajectoryScore:
     """The score of one trajectory.
@@ -169,6 +173,17 @@ class TrajectoryScore:
     success_probability: float | None
     failure_similarities: tuple[float, ...]
     similarity: float = 0.0
+
+    def field(self, name: str) -> float:
+        """The score ``name`` (one of ``SCORE_FIELDS``): the reward, the similarity, or the
+        success probability, which is the reward (the similarity, under every rule) where the
+        instruction has no pool."""
+        if name not in SCORE_FIELDS:
+            raise ValueError(f"unknown reward field {name!r}; expected one of {SCORE_FIELDS}")
+        if name == "similarity":
+            return float(self.similarity)
+        p = self.success_probability
+        return float(p) if name == "success_probability" and p is not None else float(self.reward)
 
     @classmethod
     def from_proto(cls, msg: reward_pb2.TrajectoryScore) -> TrajectoryScore:

@@ -20,7 +20,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from adapt2reward_client import RewardClient, TrajectoryScore
+from adapt2reward_client import SCORE_FIELDS, RewardClient
 from adapt2reward_client.sampling import FrameSampling, sample_indices
 
 
@@ -61,14 +61,14 @@ RewardSource = Callable[[str, Sequence[np.ndarray], Sequence[float]], np.ndarray
 
 
 #: What a planner can maximise of the server's scores (``--reward-field``).
-REWARD_FIELDS = ("reward", "similarity", "success_probability")
+REWARD_FIELDS = SCORE_FIELDS
 
 
 def server_reward(client: RewardClient, field: str = "reward") -> RewardSource:
     """Rewards from the reward service (the client splits by the server's limits). `field`:
     ``reward`` (the model's reward, by its rule: ``client.info().reward``), ``similarity`` (v·t)
     or ``success_probability`` (where the instruction has a failure-prompt pool; the similarity
-    otherwise)."""
+    otherwise); see ``TrajectoryScore.field``."""
     if field not in REWARD_FIELDS:
         raise ValueError(f"unknown reward field {field!r}; expected one of {REWARD_FIELDS}")
 
@@ -77,18 +77,9 @@ def server_reward(client: RewardClient, field: str = "reward") -> RewardSource:
     ) -> np.ndarray:
         # The videos already hold only the sampled frames: send them as they are.
         out = client.score(instruction, list(videos), sample=False)
-        return np.array([_reward_field(s, field) for s in out])
+        return np.array([s.field(field) for s in out])
 
     return score
-
-
-def _reward_field(score: TrajectoryScore, field: str) -> float:
-    """``score``'s ``field`` (one of ``REWARD_FIELDS``); the success probability falls back to
-    the similarity where the instruction has no pool."""
-    if field == "reward":
-        return float(score.reward)
-    p = score.success_probability
-    return float(p) if field == "success_probability" and p is not None else float(score.similarity)
 
 
 class StreamingServerReward:
@@ -123,7 +114,7 @@ class StreamingServerReward:
         def read() -> None:
             try:
                 for result in self._client.stream_scores(batches(), sample=False):
-                    out.extend(_reward_field(s, self._field) for s in result.scores)
+                    out.extend(s.field(self._field) for s in result.scores)
             except BaseException as err:  # re-raised on the calling thread
                 failure.append(err)
 

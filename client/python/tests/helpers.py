@@ -28,19 +28,27 @@ _ADDR_RE = re.compile(r"^[0-9.]+:[0-9]+$|^\[[0-9a-fA-F:]+\]:[0-9]+$")
 def init_tiny_model(out: Path, seed: int | None = None, extra: Sequence[str] = ()) -> Path:
     """Write a tiny random-weight model (mechanics only) to ``out`` with ``a2r init-model
     --tiny``, failing the test with the command's output if it does not."""
-    cmd = [str(find_binary("a2r")), "init-model", "--tiny", "--out", str(out)]
+    args = ["init-model", "--tiny", "--out", str(out)]
     if seed is not None:
-        cmd += ["--seed", str(seed)]
-    cmd += list(extra)
+        args += ["--seed", str(seed)]
+    args += list(extra)
+    run_a2r(args)
+    if not out.is_dir():
+        pytest.fail(f"a2r {' '.join(args)} exited 0 but wrote no model to {out}", pytrace=False)
+    return out
+
+
+def run_a2r(args: Sequence[str]) -> str:
+    """Run ``a2r ARGS`` and return its stdout, failing the test with the command's output if it
+    fails."""
+    cmd = [str(find_binary("a2r")), *args]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     if result.returncode != 0:
         pytest.fail(
             f"{' '.join(cmd)} failed with {result.returncode}:\n{result.stdout}\n{result.stderr}",
             pytrace=False,
         )
-    if not out.is_dir():
-        pytest.fail(f"{' '.join(cmd)} exited 0 but wrote no model to {out}", pytrace=False)
-    return out
+    return result.stdout
 
 
 def bin_dir() -> Path:

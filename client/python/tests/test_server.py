@@ -3,14 +3,13 @@
 import math
 import shutil
 import socket
-import subprocess
 import time
 from pathlib import Path
 
 import grpc
 import numpy as np
 import pytest
-from helpers import assert_scores_close, blank_except, find_binary, start_server, stop_server
+from helpers import assert_scores_close, blank_except, run_a2r, start_server, stop_server
 
 from adapt2reward_client import (
     FrameSampling,
@@ -209,13 +208,7 @@ def test_a_success_probability_model_serves_it_as_the_reward(
     are the success probabilities the similarity model computes for the same videos."""
     copy = tmp_path / "model"
     shutil.copytree(model_dir, copy)
-    rule = ["--reward", "success-probability"]
-    subprocess.run(
-        [str(find_binary("a2r")), "set-reward", "--model-dir", str(copy), *rule],
-        check=True,
-        capture_output=True,
-        timeout=60,
-    )
+    run_a2r(["set-reward", "--model-dir", str(copy), "--reward", "success-probability"])
     server = start_server(copy, tmp_path / "server", ["--precision", "f32"])
     try:
         with RewardClient(server.address) as other:

@@ -21,7 +21,6 @@ from adapt2reward_sim.vmpc import (
     PlanConfig,
     RewardSource,
     RolloutPool,
-    _reward_field,
     oracle_reward,
     plan_and_execute,
     proposals,
@@ -223,7 +222,7 @@ def test_the_planner_reads_the_field_it_is_asked_for() -> None:
     unpooled = TrajectoryScore(
         reward=0.4, success_probability=None, failure_similarities=(), similarity=0.4
     )
-    assert [_reward_field(pooled, f) for f in REWARD_FIELDS] == pytest.approx([0.9, 0.3, 0.9])
-    assert [_reward_field(unpooled, f) for f in REWARD_FIELDS] == pytest.approx([0.4] * 3)
+    assert [pooled.field(f) for f in REWARD_FIELDS] == pytest.approx([0.9, 0.3, 0.9])
+    assert [unpooled.field(f) for f in REWARD_FIELDS] == pytest.approx([0.4] * 3)
     with pytest.raises(ValueError, match="unknown reward field 'v'"):
         server_reward(None, "v")  # type: ignore[arg-type]

@@ -237,11 +237,7 @@ def server_rewards(client: RewardClient, field: str) -> RewardFn:
         if any(v is None for v in videos):
             raise RuntimeError("server rewards need rendered frames")
         scores = client.score(instruction, videos, sample=False)  # type: ignore[arg-type]
-        out = []
-        for s in scores:
-            p = s.success_probability
-            out.append(float(p) if field == "success_probability" and p is not None else s.reward)
-        return np.array(out)
+        return np.array([s.field(field) for s in scores])
 
     return fn
 
