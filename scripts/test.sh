@@ -27,6 +27,6 @@ cargo test --release --workspace --lib --bins --tests
 A2R_DNNL_LIBRARY=libdnnl.so.2 cargo test --release -p adapt2reward --lib onednn
 A2R_DNNL_LIBRARY=libdnnl.so.2 cargo test --release -p adapt2reward --test inference_paths
 (cd client/python && ../../.venv/bin/python -m pytest -q tests tests_sim)
-.venv/bin/python -m pytest -q deploy/tests
+.venv/bin/python -m pytest -q deploy/tests scripts/tests
 # The docker-compose evaluation stack, built from the release binaries above (docker/).
 GRPCURL=.venv/bin/grpcurl docker/test-stack.sh

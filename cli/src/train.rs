@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use adapt2reward_train::data::splits::SplitSpec;
 use adapt2reward_train::eval::{evaluate, markdown, EvalConfig};
+use adapt2reward_train::losses::RankingScores;
 use adapt2reward_train::trainer::{fill_cache, train, HumanData, TrainConfig};
 use anyhow::Context;
 use clap::Args;
@@ -69,6 +70,10 @@ pub struct TrainArgs {
     /// Candidate sets per batch for the ranking loss [default: 4].
     #[arg(long)]
     ranking_sets: Option<usize>,
+    /// Which scores the ranking loss orders within a set: both (averaged), similarity or
+    /// success-probability [default: both].
+    #[arg(long)]
+    ranking_scores: Option<RankingScores>,
     /// Frame-token cache shared between runs [default: OUT/cache].
     #[arg(long)]
     cache_dir: Option<PathBuf>,
@@ -205,6 +210,9 @@ pub fn run_train(a: TrainArgs) -> anyhow::Result<()> {
             "--ranking-sets 0: expected at least one set per batch"
         );
         cfg.ranking_sets_per_batch = n;
+    }
+    if let Some(r) = a.ranking_scores {
+        cfg.ranking_scores = r;
     }
     if a.cache_dir.is_some() {
         cfg.cache_dir = a.cache_dir;

@@ -193,6 +193,14 @@ if wanted rank2-ft-a2r-112x84; then
   HARD=$HARD2 BASE86=models/adapt2reward-metaworld hard_ft rank2-ft-a2r-112x84 randomized-hard2 \
     "${EPOCHS_HARD2:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
 fi
+# The same with the ranking loss on the success probability alone (`--ranking-scores
+# success-probability`), the score the default serves since 2026-12-17: does ranking the
+# served score alone keep the drawer's ranking that the averaged loss lost?
+if wanted rank2sp-ft-a2r-112x84; then
+  HARD=$HARD2 BASE86=models/adapt2reward-metaworld hard_ft rank2sp-ft-a2r-112x84 randomized-hard2 \
+    "${EPOCHS_HARD2:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4 \
+    --ranking-scores success-probability
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

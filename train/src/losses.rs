@@ -7,7 +7,11 @@
 //! Each is the mean over its anchors; the paper prints sums of ratios, the loss is the negative
 //! log. Same-task samples other than the pair itself are left out of denominators (they are not
 //! negatives), as in supervised contrastive learning.
+use std::fmt;
+use std::str::FromStr;
+
 use candle_core::{DType, Device, Result, Tensor, D};
+use serde::{Deserialize, Serialize};
 
 /// Large negative added to masked logits.
 const MASKED: f32 = -1e9;
@@ -133,21 +137,72 @@ fn softplus(x: &Tensor) -> Result<Tensor> {
     x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
 }
 
+/// Which scores the ranking loss orders within a candidate set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RankingScores {
+    /// The similarity and, where the task has failure prompts, the log success probability,
+    /// the two losses averaged (what the committed default was fine-tuned with).
+    #[default]
+    Both,
+    /// The similarity v·t alone.
+    Similarity,
+    /// The log success probability alone, where the task has failure prompts (the similarity
+    /// for a task without them): the score a model with the success-probability reward rule
+    /// serves.
+    SuccessProbability,
+}
+
+impl RankingScores {
+    /// The command-line name (`both`, `similarity`, `success-probability`).
+    pub fn name(self) -> &'static str {
+        match self {
+            RankingScores::Both => "both",
+            RankingScores::Similarity => "similarity",
+            RankingScores::SuccessProbability => "success-probability",
+        }
+    }
+}
+
+impl fmt::Display for RankingScores {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for RankingScores {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        [
+            RankingScores::Both,
+            RankingScores::Similarity,
+            RankingScores::SuccessProbability,
+        ]
+        .into_iter()
+        .find(|r| r.name() == s || r.name().replace('-', "_") == s)
+        .ok_or_else(|| {
+            format!("ranking scores {s:?}: expected both, similarity or success-probability")
+        })
+    }
+}
+
 /// Ranking within one candidate set (a planner's candidates from one scene and start state):
-/// RankNet's pairwise logistic loss over every (success, failure) pair of the set, on the
-/// reward v·t in units of τ, and, where the task has failure prompts `failures` [K, D], on the
-/// log success probability log softmax([v·t, v·f₁ … v·f_K] / τ)₀ as well (the two averaged):
-/// mean over pairs of softplus(score(failure) − score(success)). `successes` [S, D] and
-/// `failures_v` [F, D] are the set's L2-normalised video features, `t` [1, D] the task's text.
-/// A planner executes the best-scored candidate of its set, so what it needs is every success
-/// of a set above every failure of the same set, which the contrastive losses, comparing
-/// videos of different scenes, never ask for.
+/// RankNet's pairwise logistic loss over every (success, failure) pair of the set, mean over
+/// pairs of softplus(score(failure) − score(success)), on the scores `which` names: the
+/// reward v·t in units of τ, and/or, where the task has failure prompts `failures` [K, D], the
+/// log success probability log softmax([v·t, v·f₁ … v·f_K] / τ)₀ (both: the two averaged).
+/// `successes` [S, D] and `failures_v` [F, D] are the set's L2-normalised video features, `t`
+/// [1, D] the task's text. A planner executes the best-scored candidate of its set, so what it
+/// needs is every success of a set above every failure of the same set, which the contrastive
+/// losses, comparing videos of different scenes, never ask for.
 pub fn set_ranking_loss(
     successes: &Tensor,
     failures_v: &Tensor,
     t: &Tensor,
     failures: Option<&Tensor>,
     tau: &Tensor,
+    which: RankingScores,
 ) -> Result<Tensor> {
     let scores = |v: &Tensor| -> Result<(Tensor, Option<Tensor>)> {
         let r = v.matmul(&t.t()?)?.broadcast_div(tau)?; // [N, 1]
@@ -166,10 +221,10 @@ pub fn set_ranking_loss(
     let pair = |f: &Tensor, s: &Tensor| -> Result<Tensor> {
         softplus(&f.broadcast_sub(&s.t()?)?)?.mean_all()
     };
-    let on_reward = pair(&rf, &rs)?;
-    match (ps, pf) {
-        (Some(ps), Some(pf)) => (on_reward + pair(&pf, &ps)?)? * 0.5,
-        _ => Ok(on_reward),
+    match (which, ps, pf) {
+        (RankingScores::Both, Some(ps), Some(pf)) => (pair(&rf, &rs)? + pair(&pf, &ps)?)? * 0.5,
+        (RankingScores::SuccessProbability, Some(ps), Some(pf)) => pair(&pf, &ps),
+        _ => pair(&rf, &rs),
     }
 }
 
@@ -283,7 +338,10 @@ mod tests {
         let t = t2(&[at(0.0)]);
         let sp = |x: f64| (1.0 + x.exp()).ln();
         let tau_v = 0.2;
-        let got = scalar(&set_ranking_loss(&s, &f, &t, None, &tau(tau_v as f32)).expect("rank"));
+        let got = scalar(
+            &set_ranking_loss(&s, &f, &t, None, &tau(tau_v as f32), RankingScores::Both)
+                .expect("rank"),
+        );
         let want = (sp((cos(50.0, 0.0) - cos(10.0, 0.0)) / tau_v)
             + sp((cos(50.0, 0.0) - cos(80.0, 0.0)) / tau_v))
             / 2.0;
@@ -296,21 +354,65 @@ mod tests {
             r - (r.exp() + q.exp()).ln()
         };
         let got = scalar(
-            &set_ranking_loss(&s, &f, &t, Some(&prompts), &tau(tau_v as f32)).expect("rank"),
+            &set_ranking_loss(
+                &s,
+                &f,
+                &t,
+                Some(&prompts),
+                &tau(tau_v as f32),
+                RankingScores::Both,
+            )
+            .expect("rank"),
         );
         let on_p = (sp(logp(50.0) - logp(10.0)) + sp(logp(50.0) - logp(80.0))) / 2.0;
         let want2 = (want + on_p) / 2.0;
         assert!((got - want2).abs() < 1e-5, "{got} vs {want2}");
+        // Each score alone; without prompts the success probability falls back to v·t.
+        let one = |which, prompts: Option<&Tensor>| {
+            scalar(&set_ranking_loss(&s, &f, &t, prompts, &tau(tau_v as f32), which).expect("rank"))
+        };
+        let sim = one(RankingScores::Similarity, Some(&prompts));
+        let prob = one(RankingScores::SuccessProbability, Some(&prompts));
+        assert!((sim - want).abs() < 1e-5, "{sim} vs {want}");
+        assert!((prob - on_p).abs() < 1e-5, "{prob} vs {on_p}");
+        assert!(
+            (on_p - want).abs() > 1e-3,
+            "the two scores rank differently here"
+        );
+        let fallback = one(RankingScores::SuccessProbability, None);
+        assert!((fallback - want).abs() < 1e-5, "{fallback} vs {want}");
+        for r in [
+            RankingScores::Both,
+            RankingScores::Similarity,
+            RankingScores::SuccessProbability,
+        ] {
+            assert_eq!(r.name().parse::<RankingScores>(), Ok(r));
+        }
+        assert!("probability".parse::<RankingScores>().is_err());
 
         // A set ranked right by a wide margin costs almost nothing, one ranked wrong a lot;
         // softplus stays finite far out.
         let right = scalar(
-            &set_ranking_loss(&t2(&[at(0.0)]), &t2(&[at(180.0)]), &t, None, &tau(0.01))
-                .expect("right"),
+            &set_ranking_loss(
+                &t2(&[at(0.0)]),
+                &t2(&[at(180.0)]),
+                &t,
+                None,
+                &tau(0.01),
+                RankingScores::Both,
+            )
+            .expect("right"),
         );
         let wrong = scalar(
-            &set_ranking_loss(&t2(&[at(180.0)]), &t2(&[at(0.0)]), &t, None, &tau(0.01))
-                .expect("wrong"),
+            &set_ranking_loss(
+                &t2(&[at(180.0)]),
+                &t2(&[at(0.0)]),
+                &t,
+                None,
+                &tau(0.01),
+                RankingScores::Both,
+            )
+            .expect("wrong"),
         );
         assert!(right < 1e-6, "{right}");
         assert!((wrong - 200.0).abs() < 1e-3, "{wrong}");
@@ -322,8 +424,15 @@ mod tests {
         let s = Var::from_tensor(&t2(&[at(60.0)])).expect("s");
         let f = Var::from_tensor(&t2(&[at(20.0)])).expect("f");
         let t = t2(&[at(0.0)]);
-        let loss =
-            set_ranking_loss(s.as_tensor(), f.as_tensor(), &t, None, &tau(0.1)).expect("rank");
+        let loss = set_ranking_loss(
+            s.as_tensor(),
+            f.as_tensor(),
+            &t,
+            None,
+            &tau(0.1),
+            RankingScores::Both,
+        )
+        .expect("rank");
         let grads = loss.backward().expect("backward");
         // d loss / d (s · t) < 0 and d loss / d (f · t) > 0: along t (the x axis).
         let gs: Vec<Vec<f32>> = grads.get(s.as_tensor()).expect("gs").to_vec2().expect("v");

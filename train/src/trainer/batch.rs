@@ -438,6 +438,7 @@ impl Run {
                 &text,
                 prompts.as_ref(),
                 tau,
+                self.cfg.ranking_scores,
             )?);
             at += ns + nf;
         }

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::augment::{AugmentConfig, AugmentDraw};
 use super::clustering::{align_to_previous, spherical_kmeans, Clustering};
-use super::losses::{bce_loss, cdc_loss, fvlc_loss, set_ranking_loss, vlc_loss};
+use super::losses::{bce_loss, cdc_loss, fvlc_loss, set_ranking_loss, vlc_loss, RankingScores};
 use super::optim::{cosine_with_warmup, AdamW, GroupConfig, ParamGroup};
 use super::token_cache;
 use crate::data::episodes::{EpisodeDataset, Frames};
@@ -127,6 +127,8 @@ pub struct TrainConfig {
     pub losses: LossWeights,
     /// Candidate sets per batch for the ranking loss (`losses.rank` > 0).
     pub ranking_sets_per_batch: usize,
+    /// Which scores the ranking loss orders (both by default).
+    pub ranking_scores: RankingScores,
     pub augment: AugmentConfig,
     pub cluster_iters: usize,
     pub seed: u64,
@@ -166,6 +168,7 @@ impl Default for TrainConfig {
             failure_prompts: true,
             losses: LossWeights::default(),
             ranking_sets_per_batch: 4,
+            ranking_scores: RankingScores::Both,
             augment: AugmentConfig::default(),
             cluster_iters: 50,
             seed: 0,
