@@ -330,6 +330,42 @@ fn the_ranking_loss_learns_to_rank_within_sets() {
     );
 }
 
+/// `ranking_scores` picks what the ranking loss orders: on the same sets and videos the two
+/// scores alone give different losses, and `both` is their mean.
+#[test]
+fn ranking_scores_pick_the_ranked_score() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let _ = tiny_run(tmp.path(), |_| {});
+    into_candidate_sets(tmp.path());
+    let loss_with = |which: RankingScores| -> f64 {
+        let run = tiny_run(tmp.path(), |c| {
+            c.losses = ranking_only();
+            c.ranking_sets_per_batch = 8;
+            c.ranking_scores = which;
+        });
+        assert!(
+            run.sets
+                .iter()
+                .all(|s| run.model.failure_tasks().contains(&s.task)),
+            "every set's task has failure prompts"
+        );
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let tau = run.model.adapter.temperature.squeeze(0).expect("tau");
+        scalar(&run.ranking_loss(&tau, &mut rng).expect("rank").0)
+    };
+    let both = loss_with(RankingScores::Both);
+    let sim = loss_with(RankingScores::Similarity);
+    let prob = loss_with(RankingScores::SuccessProbability);
+    assert!(
+        (sim - prob).abs() > 1e-4,
+        "similarity {sim}, probability {prob}"
+    );
+    assert!(
+        (both - 0.5 * (sim + prob)).abs() < 1e-5,
+        "both {both} against the mean of {sim} and {prob}"
+    );
+}
+
 /// A candidate set is one scene and start state of one task: a set id shared by two tasks is a
 /// data error, named, not a silent merge.
 #[test]
