@@ -201,6 +201,21 @@ if wanted rank2sp-ft-a2r-112x84; then
     "${EPOCHS_HARD2:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4 \
     --ranking-scores success-probability
 fi
+# The second round on the drawer's and faucet's sets alone ($HARD2DF: mine_hard.sh with
+# MODEL=<the default set to the similarity rule> ROUND=1 SETS_DRAWER=40 SETS_OTHER=16 ONLY="close_drawer
+# move_faucet_handle"; the cup sets' CEM mining left out, 45 min on 2 cores), side by side:
+# the averaged ranking loss (rank2df) and the success probability alone (rank2dfsp), otherwise
+# the same.
+HARD2DF=${HARD2DF:-$DATA/hard2-df}
+if wanted rank2df-ft-a2r-112x84; then
+  HARD=$HARD2DF BASE86=models/adapt2reward-metaworld hard_ft rank2df-ft-a2r-112x84 \
+    randomized-hard2df "${EPOCHS_HARD2:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
+fi
+if wanted rank2dfsp-ft-a2r-112x84; then
+  HARD=$HARD2DF BASE86=models/adapt2reward-metaworld hard_ft rank2dfsp-ft-a2r-112x84 \
+    randomized-hard2df "${EPOCHS_HARD2:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4 \
+    --ranking-scores success-probability
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

@@ -336,7 +336,24 @@ fn the_ranking_loss_learns_to_rank_within_sets() {
 fn ranking_scores_pick_the_ranked_score() {
     let tmp = tempfile::tempdir().expect("tmp");
     let _ = tiny_run(tmp.path(), |_| {});
-    into_candidate_sets(tmp.path());
+    // Each task's first set (4 episodes, both outcomes) stays a candidate set; the rest are
+    // ordinary episodes, whose failures give the tasks failure prompts (pools come from the
+    // contrastive data, as in a fine-tune).
+    let sets = into_candidate_sets(tmp.path());
+    assert!(sets
+        .iter()
+        .filter(|(id, _)| id.ends_with("-0"))
+        .all(|(_, o)| o.contains(&true) && o.contains(&false)));
+    edit_records(tmp.path(), |r| {
+        let first = r["metadata"]["candidate_set"]
+            .as_str()
+            .is_some_and(|id| id.ends_with("-0"));
+        if !first {
+            if let Some(m) = r["metadata"].as_object_mut() {
+                m.remove("candidate_set");
+            }
+        }
+    });
     let loss_with = |which: RankingScores| -> f64 {
         let run = tiny_run(tmp.path(), |c| {
             c.losses = ranking_only();
@@ -344,10 +361,10 @@ fn ranking_scores_pick_the_ranked_score() {
             c.ranking_scores = which;
         });
         assert!(
-            run.sets
-                .iter()
-                .all(|s| run.model.failure_tasks().contains(&s.task)),
-            "every set's task has failure prompts"
+            !run.sets.is_empty() && run.sets.iter().all(|s| run.tasks.contains(&s.task)),
+            "every set's task has failure prompts: sets {:?}, pools {:?}",
+            run.sets.iter().map(|s| &s.task).collect::<Vec<_>>(),
+            run.tasks
         );
         let mut rng = rand::rngs::StdRng::seed_from_u64(7);
         let tau = run.model.adapter.temperature.squeeze(0).expect("tau");
