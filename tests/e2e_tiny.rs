@@ -882,17 +882,13 @@ fn a_success_probability_model_serves_it_as_the_reward_and_says_so() {
     let tmp = tempfile::tempdir().expect("tmp");
     let similarity = tiny_model(&tmp.path().join("similarity"), 12);
     let probability = tiny_model(&tmp.path().join("probability"), 12);
-    let args = [
-        "set-reward",
-        "--reward",
-        "success-probability",
-        "--model-dir",
-    ];
-    let out = common::run_a2r(
-        args.iter()
-            .map(std::ffi::OsStr::new)
-            .chain([probability.as_os_str()]),
-    );
+    let out = common::run_a2r([
+        std::ffi::OsStr::new("set-reward"),
+        "--reward".as_ref(),
+        "success-probability".as_ref(),
+        "--model-dir".as_ref(),
+        probability.as_os_str(),
+    ]);
     assert!(out.contains("similarity -> success-probability"), "{out}");
     let a = ServerProc::start(&similarity, &["--precision", "f32"]);
     let b = ServerProc::start(&probability, &["--precision", "f32"]);

@@ -35,14 +35,21 @@ pub fn bin(name: &str) -> PathBuf {
 pub fn tiny_model(dir: &Path, seed: u64) -> PathBuf {
     let out = dir.join(format!("tiny-{seed}"));
     let seed = seed.to_string();
-    let args = ["init-model", "--tiny", "--force", "--seed", &seed, "--out"];
-    run_a2r(args.iter().map(OsStr::new).chain([out.as_os_str()]));
+    run_a2r([
+        OsStr::new("init-model"),
+        "--tiny".as_ref(),
+        "--force".as_ref(),
+        "--seed".as_ref(),
+        seed.as_ref(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
     out
 }
 
 /// Runs `a2r ARGS` and returns its stdout, failing the test with its stderr if it fails.
-pub fn run_a2r<'a>(args: impl IntoIterator<Item = &'a OsStr>) -> String {
-    let args: Vec<&OsStr> = args.into_iter().collect();
+pub fn run_a2r<S: AsRef<OsStr>>(args: impl IntoIterator<Item = S>) -> String {
+    let args: Vec<S> = args.into_iter().collect();
     let out = Command::new(bin("a2r"))
         .args(&args)
         .output()
@@ -50,7 +57,7 @@ pub fn run_a2r<'a>(args: impl IntoIterator<Item = &'a OsStr>) -> String {
     assert!(
         out.status.success(),
         "a2r {:?} failed:\n{}",
-        args,
+        args.iter().map(AsRef::as_ref).collect::<Vec<&OsStr>>(),
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8_lossy(&out.stdout).into_owned()

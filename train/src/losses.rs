@@ -154,6 +154,13 @@ pub enum RankingScores {
 }
 
 impl RankingScores {
+    /// Every choice, in declaration order.
+    pub const ALL: [RankingScores; 3] = [
+        RankingScores::Both,
+        RankingScores::Similarity,
+        RankingScores::SuccessProbability,
+    ];
+
     /// The command-line name (`both`, `similarity`, `success-probability`).
     pub fn name(self) -> &'static str {
         match self {
@@ -173,17 +180,15 @@ impl fmt::Display for RankingScores {
 impl FromStr for RankingScores {
     type Err = String;
 
+    /// Parses the command-line name; the config's snake_case spelling is accepted too.
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        [
-            RankingScores::Both,
-            RankingScores::Similarity,
-            RankingScores::SuccessProbability,
-        ]
-        .into_iter()
-        .find(|r| r.name() == s || r.name().replace('-', "_") == s)
-        .ok_or_else(|| {
-            format!("ranking scores {s:?}: expected both, similarity or success-probability")
-        })
+        let k = s.replace('_', "-");
+        RankingScores::ALL
+            .into_iter()
+            .find(|r| r.name() == k)
+            .ok_or_else(|| {
+                format!("ranking scores {s:?}: expected both, similarity or success-probability")
+            })
     }
 }
 
@@ -204,6 +209,8 @@ pub fn set_ranking_loss(
     tau: &Tensor,
     which: RankingScores,
 ) -> Result<Tensor> {
+    // The similarity alone needs no success probabilities.
+    let failures = failures.filter(|_| which != RankingScores::Similarity);
     let scores = |v: &Tensor| -> Result<(Tensor, Option<Tensor>)> {
         let r = v.matmul(&t.t()?)?.broadcast_div(tau)?; // [N, 1]
         let logp = match failures {
@@ -381,11 +388,7 @@ mod tests {
         );
         let fallback = one(RankingScores::SuccessProbability, None);
         assert!((fallback - want).abs() < 1e-5, "{fallback} vs {want}");
-        for r in [
-            RankingScores::Both,
-            RankingScores::Similarity,
-            RankingScores::SuccessProbability,
-        ] {
+        for r in RankingScores::ALL {
             assert_eq!(r.name().parse::<RankingScores>(), Ok(r));
         }
         assert!("probability".parse::<RankingScores>().is_err());

@@ -431,20 +431,15 @@ fn frozen_encoder_caches_frame_features() {
 
     // `a2r eval` writes its tables and the reward histograms.
     let report = t.join("report");
-    let st = std::process::Command::new(common::bin("a2r"))
-        .args(["eval", "--model-dir"])
-        .arg(&s.model_dir)
-        .arg("--data")
-        .arg(robot)
-        .arg("--out")
-        .arg(&report)
-        .output()
-        .expect("a2r eval");
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    common::run_a2r([
+        std::ffi::OsStr::new("eval"),
+        "--model-dir".as_ref(),
+        s.model_dir.as_os_str(),
+        "--data".as_ref(),
+        robot.as_os_str(),
+        "--out".as_ref(),
+        report.as_os_str(),
+    ]);
     let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
     assert!(md.contains("| task | variant |") && md.contains(TASKS[0]));
     let json: serde_json::Value =
