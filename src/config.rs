@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::reward_rule::RewardRule;
 use crate::sampling::SamplingRule;
+use crate::views::Views;
 
 /// DINOv2-style ViT frame encoder (HF `Dinov2Model` names).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -212,6 +213,11 @@ pub struct ModelConfig {
     /// the rule was a setting) or the success probability.
     #[serde(default, skip_serializing_if = "RewardRule::is_default")]
     pub reward: RewardRule,
+    /// Test-time views the server and the evaluator score each trajectory at, their scores
+    /// averaged (`crate::views`; absent, as in manifests written before it was a setting: the
+    /// whole frame alone).
+    #[serde(default, skip_serializing_if = "Views::is_whole")]
+    pub views: Views,
     /// Shared embedding width of the video and text projections.
     pub embed_dim: usize,
     pub text_pooling: TextPooling,
@@ -244,6 +250,7 @@ impl ModelConfig {
             frames: 4,
             sampling: SamplingRule::SegmentMiddle,
             reward: RewardRule::Similarity,
+            views: Views::WHOLE,
             embed_dim: 256,
             text_pooling: TextPooling::Mean,
             max_text_tokens: 64,
@@ -297,6 +304,7 @@ impl ModelConfig {
             frames: 4,
             sampling: SamplingRule::SegmentMiddle,
             reward: RewardRule::Similarity,
+            views: Views::WHOLE,
             embed_dim: 16,
             text_pooling: TextPooling::Mean,
             max_text_tokens: 96,
@@ -377,6 +385,30 @@ mod tests {
         let cfg: ModelConfig = serde_json::from_value(m["config"].clone()).expect("config");
         assert_eq!(cfg.sampling, SamplingRule::SegmentMiddle);
         assert_eq!(cfg.frames, 4);
+    }
+
+    #[test]
+    fn views_are_kept_out_of_single_view_manifests_and_checked() {
+        let mut cfg = ModelConfig::tiny(10);
+        let v = serde_json::to_value(&cfg).expect("json");
+        assert!(v.get("views").is_none());
+        cfg.views = Views::parse("1,0.7").expect("views");
+        let v = serde_json::to_value(&cfg).expect("json");
+        assert_eq!(v["views"], serde_json::json!([1.0, 0.7]));
+        assert_eq!(
+            serde_json::from_value::<ModelConfig>(v.clone()).expect("back"),
+            cfg
+        );
+        let mut bad = v;
+        bad["views"] = serde_json::json!([1.0, 1.5]);
+        let err = serde_json::from_value::<ModelConfig>(bad).expect_err("out of range");
+        assert!(err.to_string().contains("views[1]"), "{err}");
+        // The committed default scores at the whole frame and its central 70%.
+        let m: serde_json::Value =
+            serde_json::from_str(include_str!("../models/adapt2reward-metaworld/model.json"))
+                .expect("committed model.json");
+        let cfg: ModelConfig = serde_json::from_value(m["config"].clone()).expect("config");
+        assert_eq!(cfg.views.as_slice(), &[1.0, 0.7]);
     }
 
     #[test]

@@ -1,7 +1,9 @@
 //! The one path from a trajectory's frames to the model's input, shared by the server, the
 //! trainer and the evaluator: the model's sampling rule picks T frame indices out of n, each
 //! picked frame is preprocessed (decoded, resized, normalised; optionally augmented) into its
-//! slot of a `[N·T, 3, H, W]` buffer, and the buffer becomes the frame encoder's tensor.
+//! slot of a `[N·T, 3, H, W]` buffer, and the buffer becomes the frame encoder's tensor. A
+//! model with several test-time views (`crate::views`) gets V slots per picked frame, the
+//! frame's views in order: `[N·T·V, 3, H, W]`, trajectory-major, then frame, then view.
 //! Errors name the trajectory frame they are about, so callers can report it.
 use candle_core::{Device, Tensor};
 
@@ -9,6 +11,7 @@ use crate::config::ModelConfig;
 use crate::error::{Error, Result};
 use crate::preprocess::{FrameRef, Preprocessor};
 use crate::sampling::{sample_indices, SamplingRule};
+use crate::views::Views;
 
 /// A frame that could not become model input: `frame` is its index in the trajectory.
 #[derive(Debug, thiserror::Error)]
@@ -26,17 +29,24 @@ impl FrameError {
     }
 }
 
-/// Builds the frame encoder's input for one model (its T, sampling rule and image size).
+/// Builds the frame encoder's input for one model (its T, sampling rule, image size and
+/// test-time views).
 #[derive(Debug, Clone, Copy)]
 pub struct InputBuilder {
     pre: Preprocessor,
     rule: SamplingRule,
     frames: usize,
+    views: Views,
 }
 
 impl InputBuilder {
-    /// The builder of `cfg`'s model.
+    /// The builder of `cfg`'s model, with its test-time views (the server's and evaluator's).
     pub fn new(cfg: &ModelConfig) -> Self {
+        Self::single_view(cfg).with_views(cfg.views)
+    }
+
+    /// The builder of `cfg`'s model on the whole frame alone (the trainer's).
+    pub fn single_view(cfg: &ModelConfig) -> Self {
         Self::with(
             Preprocessor::new(cfg.image_width, cfg.image_height),
             cfg.sampling,
@@ -44,9 +54,29 @@ impl InputBuilder {
         )
     }
 
-    /// A builder for T = `frames` frames picked by `rule`, preprocessed by `pre`.
+    /// A builder for T = `frames` frames picked by `rule`, preprocessed by `pre`, whole.
     pub fn with(pre: Preprocessor, rule: SamplingRule, frames: usize) -> Self {
-        Self { pre, rule, frames }
+        Self {
+            pre,
+            rule,
+            frames,
+            views: Views::WHOLE,
+        }
+    }
+
+    /// This builder at `views` instead.
+    pub fn with_views(self, views: Views) -> Self {
+        Self { views, ..self }
+    }
+
+    /// The test-time views each picked frame is preprocessed at.
+    pub fn views(&self) -> &Views {
+        &self.views
+    }
+
+    /// Preprocessed frames per trajectory: T · V.
+    pub fn slots(&self) -> usize {
+        self.frames * self.views.len()
     }
 
     pub fn preprocessor(&self) -> &Preprocessor {
@@ -67,9 +97,9 @@ impl InputBuilder {
         self.pre.frame_len()
     }
 
-    /// Values of one trajectory's input (T · 3 · H · W).
+    /// Values of one trajectory's input (T · V · 3 · H · W).
     pub fn trajectory_len(&self) -> usize {
-        self.frames * self.pre.frame_len()
+        self.slots() * self.pre.frame_len()
     }
 
     /// The indices of the frames the model looks at in a trajectory of `n` frames.
@@ -77,26 +107,38 @@ impl InputBuilder {
         sample_indices(self.rule, n, self.frames)
     }
 
-    /// Preprocesses frames `idx` of a trajectory into `out` (`idx.len()` frame slots), reading
-    /// frame i with `frame(i)`.
+    /// Preprocesses frames `idx` of a trajectory into `out` (`idx.len()` · V frame slots: each
+    /// frame's views in order), reading frame i with `frame(i)`.
     pub fn fill<'a>(
         &self,
         idx: &[usize],
         mut frame: impl FnMut(usize) -> Result<FrameRef<'a>>,
         out: &mut [f32],
     ) -> std::result::Result<(), FrameError> {
-        self.fill_with(idx, out, |i, slot| self.pre.frame_into(frame(i)?, slot))
+        let per = self.pre.frame_len() * self.views.len();
+        self.fill_slots(idx, out, per, |i, slots| {
+            self.pre.frame_views_into(frame(i)?, &self.views, slots)
+        })
     }
 
-    /// Writes frames `idx` into `out` with `write(i, slot)` (e.g. an augmentation), checking the
-    /// layout and naming the frame an error is about.
+    /// Writes frames `idx` into `out` with `write(i, slot)` (e.g. an augmentation), one slot per
+    /// frame whatever the views, checking the layout and naming the frame an error is about.
     pub fn fill_with(
         &self,
         idx: &[usize],
         out: &mut [f32],
+        write: impl FnMut(usize, &mut [f32]) -> Result<()>,
+    ) -> std::result::Result<(), FrameError> {
+        self.fill_slots(idx, out, self.pre.frame_len(), write)
+    }
+
+    fn fill_slots(
+        &self,
+        idx: &[usize],
+        out: &mut [f32],
+        per: usize,
         mut write: impl FnMut(usize, &mut [f32]) -> Result<()>,
     ) -> std::result::Result<(), FrameError> {
-        let per = self.pre.frame_len();
         if out.len() != idx.len() * per {
             return Err(FrameError {
                 frame: idx.first().copied().unwrap_or(0),
@@ -113,7 +155,7 @@ impl InputBuilder {
         Ok(())
     }
 
-    /// Preprocesses the model's frames of a trajectory of `n` frames into `out` (T slots).
+    /// Preprocesses the model's frames of a trajectory of `n` frames into `out` (T · V slots).
     pub fn fill_trajectory<'a>(
         &self,
         n: usize,

@@ -15,6 +15,7 @@ pub mod paths;
 pub mod preprocess;
 pub mod reward_rule;
 pub mod sampling;
+pub mod views;
 pub mod weight_average;
 pub mod weights;
 

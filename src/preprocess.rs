@@ -6,6 +6,7 @@ use image::imageops::FilterType;
 use image::{ImageBuffer, ImageFormat, Rgb, RgbImage};
 
 use crate::error::{Error, Result};
+use crate::views::{centre_crop, Views};
 
 /// ImageNet normalisation (DINOv2's).
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -185,10 +186,30 @@ impl Preprocessor {
 
     /// Preprocesses one frame into `out` (length `frame_len()`, layout [3, H, W]).
     pub fn frame_into(&self, frame: FrameRef<'_>, out: &mut [f32]) -> Result<()> {
+        self.frame_views_into(frame, &Views::WHOLE, out)
+    }
+
+    /// Preprocesses one frame at each of `views` (decoded once) into `out`: `views.len()`
+    /// consecutive slots of `frame_len()` values, view k the frame's centred crop at
+    /// `views[k]` (`crate::views::centre_crop`) resized to the model's input.
+    pub fn frame_views_into(
+        &self,
+        frame: FrameRef<'_>,
+        views: &Views,
+        out: &mut [f32],
+    ) -> Result<()> {
+        if out.len() != views.len() * self.frame_len() {
+            return Err(Error::InvalidInput(format!(
+                "output buffer of {} values, expected {} views of {}",
+                out.len(),
+                views.len(),
+                self.frame_len()
+            )));
+        }
         match frame {
             FrameRef::Encoded(bytes) => {
                 let img = decode(bytes)?;
-                self.image_into(&img, out)
+                self.views_into(&img, views, out)
             }
             FrameRef::Raw { width, height, rgb } => {
                 let img: ImageBuffer<Rgb<u8>, &[u8]> = ImageBuffer::from_raw(width, height, rgb)
@@ -199,37 +220,53 @@ impl Preprocessor {
                             rgb.len()
                         ))
                     })?;
-                self.image_into(&img, out)
+                self.views_into(&img, views, out)
             }
         }
     }
 
-    fn image_into<C>(&self, img: &ImageBuffer<Rgb<u8>, C>, out: &mut [f32]) -> Result<()>
+    fn views_into<C>(
+        &self,
+        img: &ImageBuffer<Rgb<u8>, C>,
+        views: &Views,
+        out: &mut [f32],
+    ) -> Result<()>
     where
         C: std::ops::Deref<Target = [u8]>,
     {
-        if out.len() != self.frame_len() {
-            return Err(Error::InvalidInput(format!(
-                "output buffer of {} values, expected {}",
-                out.len(),
-                self.frame_len()
-            )));
-        }
         let (w, h) = (self.width, self.height);
-        let resized;
-        let pixels: &[u8] = if img.width() == w && img.height() == h {
-            img.as_raw()
-        } else {
-            resized = image::imageops::resize(img, w, h, FilterType::Triangle);
-            resized.as_raw()
-        };
-        let plane = (w * h) as usize;
+        for (&zoom, slot) in views
+            .as_slice()
+            .iter()
+            .zip(out.chunks_exact_mut(self.frame_len()))
+        {
+            let (x0, y0, cw, ch) = centre_crop(img.width(), img.height(), zoom);
+            if (cw, ch) != (img.width(), img.height()) {
+                let crop = image::imageops::crop_imm(img, x0, y0, cw, ch);
+                self.normalise_into(
+                    image::imageops::resize(&*crop, w, h, FilterType::Triangle).as_raw(),
+                    slot,
+                );
+            } else if (cw, ch) == (w, h) {
+                self.normalise_into(img.as_raw(), slot);
+            } else {
+                self.normalise_into(
+                    image::imageops::resize(img, w, h, FilterType::Triangle).as_raw(),
+                    slot,
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Normalises RGB8 pixels of the model's input size into `out` ([3, H, W]).
+    fn normalise_into(&self, pixels: &[u8], out: &mut [f32]) {
+        let plane = (self.width * self.height) as usize;
         for (i, px) in pixels.chunks_exact(3).enumerate() {
             for c in 0..3 {
                 out[c * plane + i] = (px[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
             }
         }
-        Ok(())
     }
 }
 
@@ -249,6 +286,43 @@ mod tests {
         max_pixels: 1 << 20,
         max_side: 2048,
     };
+
+    #[test]
+    fn a_view_is_the_centred_crop_resized() {
+        // 20x10 raw frame; the view at 0.5 is its 10x5 centre (x 5..15, y 2..7, rounded half
+        // to even), cut by hand here and preprocessed whole.
+        let (w, h) = (20u32, 10u32);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut centre = Vec::new();
+        for y in 2..7 {
+            let row = (y * w * 3) as usize;
+            centre.extend_from_slice(&rgb[row + 15..row + 45]);
+        }
+        let p = Preprocessor::new(14, 14);
+        let views = Views::parse("1,0.5").expect("views");
+        let mut both = vec![0f32; 2 * p.frame_len()];
+        let frame = FrameRef::Raw {
+            width: w,
+            height: h,
+            rgb: &rgb,
+        };
+        p.frame_views_into(frame, &views, &mut both)
+            .expect("two views");
+        let (mut whole, mut cut) = (vec![0f32; p.frame_len()], vec![0f32; p.frame_len()]);
+        p.frame_into(frame, &mut whole).expect("whole");
+        let cropped = FrameRef::Raw {
+            width: 10,
+            height: 5,
+            rgb: &centre,
+        };
+        p.frame_into(cropped, &mut cut).expect("centre");
+        assert_eq!(&both[..p.frame_len()], &whole[..]);
+        assert_eq!(&both[p.frame_len()..], &cut[..]);
+        assert_ne!(whole, cut);
+        // The buffer must hold every view.
+        let mut short = vec![0f32; p.frame_len()];
+        assert!(p.frame_views_into(frame, &views, &mut short).is_err());
+    }
 
     #[test]
     fn raw_and_png_agree() {

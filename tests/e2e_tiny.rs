@@ -1038,3 +1038,65 @@ fn sigterm_under_load_finishes_in_flight_calls_and_refuses_new_ones() {
     assert!(st.success(), "exit status {st}:\n{}", server.log_text());
     assert!(server.log_text().contains("drained"));
 }
+
+/// Test-time views end to end: `a2r set-views` writes the setting, `GetModelInfo` advertises
+/// it, every picked frame goes through the encoder once per view (the batch metadata counts
+/// them), and the scores are the means of what the model scores at each view alone.
+#[test]
+fn test_time_views_are_served_as_the_mean_of_their_views() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let model = tiny_model(tmp.path(), 13);
+    let copies: Vec<std::path::PathBuf> = ["1,0.6", "1", "0.6"]
+        .iter()
+        .enumerate()
+        .map(|(i, views)| {
+            let dir = tmp.path().join(format!("views-{i}"));
+            std::fs::create_dir_all(&dir).expect("dir");
+            for f in std::fs::read_dir(&model).expect("model dir").flatten() {
+                std::fs::copy(f.path(), dir.join(f.file_name())).expect("copy");
+            }
+            let said = common::run_a2r([
+                "set-views".as_ref(),
+                "--model-dir".as_ref(),
+                dir.as_os_str(),
+                "--views".as_ref(),
+                std::ffi::OsStr::new(views),
+            ]);
+            assert!(said.contains(&format!("-> {views} ")), "{said}");
+            dir
+        })
+        .collect();
+    let videos: Vec<Video> = (0..3).map(|i| moving_square(10, 30 * i)).collect();
+    let scored: Vec<(Vec<f64>, a2r_client::ScoreBatch)> = copies
+        .iter()
+        .map(|dir| {
+            let server = ServerProc::start(dir, &["--precision", "f32"]);
+            rt().block_on(async {
+                let mut c = serving_client(&server.addr).await;
+                let info = c.info().await.expect("info");
+                let batch = c
+                    .score_batch("closing drawer", &videos)
+                    .await
+                    .expect("score");
+                (info.views, batch)
+            })
+        })
+        .collect();
+    assert_eq!(scored[0].0, vec![1.0, 0.6]);
+    assert_eq!(scored[1].0, vec![1.0]);
+    assert_eq!(scored[2].0, vec![0.6]);
+    let t = 4;
+    assert_eq!(scored[0].1.metadata[0].batch_frames, 3 * t * 2);
+    assert_eq!(scored[1].1.metadata[0].batch_frames, 3 * t);
+    let (both, whole, centre) = (
+        &scored[0].1.scores,
+        &scored[1].1.scores,
+        &scored[2].1.scores,
+    );
+    for ((b, w), c) in both.iter().zip(whole).zip(centre) {
+        assert!((w.reward - c.reward).abs() > 1e-4, "the views score alike");
+        assert!((b.reward - (w.reward + c.reward) / 2.0).abs() < 1e-5);
+        let p = |s: &a2r_client::proto::TrajectoryScore| s.success_probability.expect("p");
+        assert!((p(b) - (p(w) + p(c)) / 2.0).abs() < 1e-5);
+    }
+}

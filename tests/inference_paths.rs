@@ -311,3 +311,96 @@ fn a_batch_stops_between_chunks_once_every_caller_is_gone() {
         checks.get()
     );
 }
+
+#[test]
+fn test_time_views_score_each_view_and_average() {
+    use adapt2reward::input::InputBuilder;
+    use adapt2reward::preprocess::FrameRef;
+    use adapt2reward::views::Views;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut model = tiny(tmp.path());
+    model.config.views = Views::parse("1,0.5").expect("views");
+    let t = model.config.frames;
+    // 3 trajectories of 9 raw 40x30 frames with structure off-centre, so the views differ.
+    let (w, h, n) = (40u32, 30u32, 9usize);
+    let videos: Vec<Vec<Vec<u8>>> = (0..3u32)
+        .map(|v| {
+            (0..n as u32)
+                .map(|f| {
+                    (0..w * h * 3)
+                        .map(|i| ((i / 3 % w) * (3 + v) + (i / 3 / w) * (5 + f) + i % 3 * 40) as u8)
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    let fill = |input: &InputBuilder| -> Vec<f32> {
+        let mut buf = input.buffer(videos.len() * input.slots());
+        for (video, slots) in videos
+            .iter()
+            .zip(buf.chunks_exact_mut(input.trajectory_len()))
+        {
+            let raw = |k: usize| {
+                Ok(FrameRef::Raw {
+                    width: w,
+                    height: h,
+                    rgb: &video[k],
+                })
+            };
+            input.fill_trajectory(n, raw, slots).expect("fill");
+        }
+        buf
+    };
+    let both = InputBuilder::new(&model.config);
+    assert_eq!((both.views().len(), both.slots()), (2, 2 * t));
+    let data = fill(&both);
+    let requests = [BatchRequest {
+        instruction: "closing drawer",
+        images: &data,
+    }];
+    let (results, stats) = model.score_batch(&requests, &|_| false).expect("batch");
+    // Every picked frame went through the encoder once per view.
+    assert_eq!(stats.frames, videos.len() * t * 2);
+    let got = results[0].as_ref().expect("scored").as_ref().expect("ok");
+    assert_eq!(got.len(), videos.len());
+    let alone: Vec<Vec<adapt2reward::TrajectoryScore>> = [1.0, 0.5]
+        .iter()
+        .map(|&z| {
+            let one = both.with_views(Views::single(z).expect("view"));
+            let imgs = images(&model, fill(&one));
+            model.score("closing drawer", &imgs).expect("score")
+        })
+        .collect();
+    for (j, g) in got.iter().enumerate() {
+        let (a, b) = (&alone[0][j], &alone[1][j]);
+        assert!(
+            (a.reward - b.reward).abs() > 1e-4,
+            "the views score alike: {}",
+            a.reward
+        );
+        assert!((g.reward - (a.reward + b.reward) / 2.0).abs() < 1e-5);
+        assert!((g.similarity - (a.similarity + b.similarity) / 2.0).abs() < 1e-5);
+        let (pa, pb, pg) = (
+            a.success_probability.expect("p"),
+            b.success_probability.expect("p"),
+            g.success_probability.expect("p"),
+        );
+        assert!((pg - (pa + pb) / 2.0).abs() < 1e-5);
+    }
+    // One view alone is exactly the single-view score.
+    let one = [alone[0][0].clone()];
+    assert_eq!(adapt2reward::TrajectoryScore::mean(&one), alone[0][0]);
+    // A buffer of whole frames but not whole views is refused.
+    let short = vec![0f32; t * 3 * model.config.image_height * model.config.image_width];
+    let requests = [BatchRequest {
+        instruction: "closing drawer",
+        images: &short,
+    }];
+    let (results, _) = model.score_batch(&requests, &|_| false).expect("batch");
+    let err = results[0]
+        .as_ref()
+        .expect("answered")
+        .as_ref()
+        .expect_err("refused");
+    assert!(err.to_string().contains("2 views"), "{err}");
+}

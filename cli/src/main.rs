@@ -121,6 +121,16 @@ enum Cmd {
         #[arg(long)]
         reward: RewardRule,
     },
+    /// Set the test-time views a model scores every trajectory at (its manifest's
+    /// `config.views`): comma-separated central fractions of each frame, 1 the whole frame
+    /// (e.g. `1,0.7`: the whole frame and its centre magnified, the scores averaged; each view
+    /// costs one more frame-encoder pass per frame). `1` alone restores single-view scoring.
+    SetViews {
+        #[arg(long, env = "A2R_MODEL_DIR")]
+        model_dir: PathBuf,
+        #[arg(long, value_parser = adapt2reward::views::Views::parse)]
+        views: adapt2reward::views::Views,
+    },
     /// Time local scoring of N trajectories of T frames (no server).
     Bench {
         #[arg(long, env = "A2R_MODEL_DIR")]
@@ -317,6 +327,19 @@ fn main() -> anyhow::Result<()> {
             println!(
                 "{}: reward {was} -> {reward} (content hash {})",
                 model_dir.display(),
+                m.content_hash()
+            );
+        }
+        Cmd::SetViews { model_dir, views } => {
+            let mut m = adapt2reward::Manifest::read(&model_dir)?;
+            let was = m.config.views;
+            m.config.views = views;
+            m.write(&model_dir)?;
+            println!(
+                "{}: views {} -> {} (content hash {})",
+                model_dir.display(),
+                was.label(),
+                views.label(),
                 m.content_hash()
             );
         }

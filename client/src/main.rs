@@ -87,6 +87,7 @@ fn info_json(i: &a2r_client::proto::ModelInfo) -> serde_json::Value {
         "frames_per_trajectory": i.frames_per_trajectory,
         "sampling": i.sampling().as_str_name(),
         "reward": i.reward().as_str_name(),
+        "views": i.views,
         "image_width": i.image_width,
         "image_height": i.image_height,
         "failure_prompt_instructions": i.failure_prompt_instructions,

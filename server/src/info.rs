@@ -54,6 +54,7 @@ pub fn model_info(loaded: &LoadedInfo, args: &ServerArgs) -> ModelInfo {
         text_encoder: c.text_encoder_name.clone(),
         precision: loaded.precision.to_string(),
         reward: reward_rule(c.reward) as i32,
+        views: c.views.as_slice().to_vec(),
     }
 }
 

@@ -60,7 +60,7 @@ fn prepare(
 ) -> Result<Vec<f32>, Status> {
     use rayon::prelude::*;
     let start = range.start;
-    let mut images = input.buffer(range.len() * input.frames());
+    let mut images = input.buffer(range.len() * input.slots());
     images
         .par_chunks_mut(input.trajectory_len())
         .zip(req.trajectories[range].par_iter())
@@ -169,7 +169,7 @@ impl RewardSvc {
         // Validation first (every limit, before any decoding), then the pieces: piece k + 1 is
         // preprocessed on the blocking pool while piece k waits for or runs on the model.
         let req = Arc::new(req);
-        let ranges = pieces(n, r.input.frames(), self.state.pipeline_frames);
+        let ranges = pieces(n, r.input.slots(), self.state.pipeline_frames);
         let prep = |range: std::ops::Range<usize>, check: bool| {
             let (state, req) = (self.state.clone(), req.clone());
             tokio::task::spawn_blocking(move || {

@@ -8,7 +8,8 @@ use candle_core::Tensor;
 
 use super::reward_model::{scores_from_features, RewardModel, TrajectoryScore};
 
-/// One request of a batch: N trajectories of T preprocessed frames ([N·T, 3, H, W] values).
+/// One request of a batch: N trajectories of T preprocessed frames at the model's V test-time
+/// views ([N·T·V, 3, H, W] values, laid out as `crate::input` fills them).
 pub struct BatchRequest<'a> {
     pub instruction: &'a str,
     pub images: &'a [f32],
@@ -67,7 +68,9 @@ pub fn dedup_frames(frames: &[&[f32]]) -> (Vec<usize>, Vec<usize>) {
 }
 
 impl RewardModel {
-    /// Scores `requests` with one frame-encoder pass over their distinct frames.
+    /// Scores `requests` with one frame-encoder pass over their distinct frames. With V > 1
+    /// test-time views, each trajectory is scored at each view and its scores are the means
+    /// over the views ([`TrajectoryScore::mean`]).
     /// `cancelled(i)` says request i's caller went away: it is left out before the pass, and
     /// the pass stops between chunks once every request is cancelled.
     pub fn score_batch(
@@ -76,7 +79,7 @@ impl RewardModel {
         cancelled: &dyn Fn(usize) -> bool,
     ) -> crate::Result<(BatchResults, BatchStats)> {
         let c = &self.config;
-        let (t, per) = (c.frames, 3 * c.image_height * c.image_width);
+        let (t, v, per) = (c.frames, c.views.len(), 3 * c.image_height * c.image_width);
         let (h, w) = (c.image_height, c.image_width);
         let mut results: BatchResults = (0..requests.len()).map(|_| None).collect();
         let mut live = Vec::new();
@@ -85,9 +88,9 @@ impl RewardModel {
             if cancelled(i) {
                 continue;
             }
-            if r.images.is_empty() || r.images.len() % (t * per) != 0 {
+            if r.images.is_empty() || r.images.len() % (t * v * per) != 0 {
                 results[i] = Some(Err(crate::Error::InvalidInput(format!(
-                    "{} values are not whole trajectories of {t} frames of 3x{h}x{w}",
+                    "{} values are not whole trajectories of {t} frames x {v} views of 3x{h}x{w}",
                     r.images.len()
                 ))));
                 continue;
@@ -120,10 +123,19 @@ impl RewardModel {
             }
             let scored = (|| -> crate::Result<Vec<TrajectoryScore>> {
                 let feats = self.instruction_features(requests[i].instruction)?;
-                let idx: Vec<u32> = index[first..first + n].iter().map(|&u| u as u32).collect();
+                // Frames trajectory-, frame-, then view-major; the encoder's input per
+                // (trajectory, view): its T frames at that view.
+                let slots = &index[first..first + n];
+                let idx: Vec<u32> = (0..n / (t * v))
+                    .flat_map(|j| {
+                        (0..v).flat_map(move |k| (0..t).map(move |f| (j * t + f) * v + k))
+                    })
+                    .map(|s| slots[s] as u32)
+                    .collect();
                 let idx = Tensor::from_vec(idx, n, &device)?;
                 let video = self.video_features(&tokens.index_select(&idx, 0)?)?;
-                Ok(scores_from_features(&video, &feats, tau, rule)?)
+                let per_view = scores_from_features(&video, &feats, tau, rule)?;
+                Ok(per_view.chunks(v).map(TrajectoryScore::mean).collect())
             })();
             results[i] = Some(scored);
         }

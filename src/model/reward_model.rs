@@ -73,6 +73,32 @@ pub struct TrajectoryScore {
     pub failure_similarities: Vec<f32>,
 }
 
+impl TrajectoryScore {
+    /// The score of a trajectory scored at several test-time views: each field's mean over
+    /// `views` (one view: that score unchanged; the success probability only where every view
+    /// has one).
+    pub fn mean(views: &[TrajectoryScore]) -> TrajectoryScore {
+        if let [one] = views {
+            return one.clone();
+        }
+        let n = views.len().max(1) as f32;
+        let avg = |f: &dyn Fn(&TrajectoryScore) -> f32| views.iter().map(f).sum::<f32>() / n;
+        let prompts = views.first().map_or(0, |s| s.failure_similarities.len());
+        TrajectoryScore {
+            reward: avg(&|s| s.reward),
+            similarity: avg(&|s| s.similarity),
+            success_probability: views
+                .iter()
+                .map(|s| s.success_probability)
+                .sum::<Option<f32>>()
+                .map(|p| p / n),
+            failure_similarities: (0..prompts)
+                .map(|k| avg(&|s| s.failure_similarities.get(k).copied().unwrap_or(0.0)))
+                .collect(),
+        }
+    }
+}
+
 /// The loaded model.
 pub struct RewardModel {
     pub config: ModelConfig,
@@ -282,7 +308,8 @@ impl RewardModel {
         l2_normalize(&self.adapter.video_proj.forward(&v)?)
     }
 
-    /// Scores N trajectories of T preprocessed frames each: images [N·T, 3, H, W].
+    /// Scores N trajectories of T preprocessed frames each, at one view: images [N·T, 3, H, W]
+    /// (the model's test-time views are [`RewardModel::score_batch`]'s, which the server uses).
     pub fn score(
         &mut self,
         instruction: &str,

@@ -3,7 +3,7 @@
 //! of successes and of failures, accuracy of picking the right instruction among the dataset's
 //! tasks, and the failure-cluster sizes (failures by their most similar failure prompt).
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -18,6 +18,8 @@ use adapt2reward::manifest::load_model;
 use adapt2reward::model::reward_model::{scores_from_features, TrajectoryScore};
 use adapt2reward::preprocess::FrameRef;
 use adapt2reward::reward_rule::RewardRule;
+use adapt2reward::views::Views;
+use adapt2reward::RewardModel;
 
 /// What to evaluate.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -68,6 +70,9 @@ pub struct EvalReport {
     /// The model's reward rule (which score the AUCs of `auc` and `rewards` are of).
     #[serde(default)]
     pub reward: RewardRule,
+    /// The test-time views the scores are the means over (absent in older reports: whole).
+    #[serde(default, skip_serializing_if = "Views::is_whole")]
+    pub views: Views,
     pub episodes: usize,
     pub groups: Vec<GroupReport>,
     /// Mean of the groups' AUCs.
@@ -96,6 +101,72 @@ pub fn roc_auc(pos: &[f32], neg: &[f32]) -> Option<f64> {
 
 fn mean(v: &[f32]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64)
+}
+
+/// The video features [N, E] of `records` at `input`'s (single) view, their frame tokens read
+/// from and written to `cache` (file suffix `suffix`) where one is given, in chunks.
+fn video_features(
+    model: &mut RewardModel,
+    data: &EpisodeDataset,
+    records: &[EpisodeRecord],
+    input: &InputBuilder,
+    cache: Option<&Path>,
+    suffix: &str,
+) -> Result<Tensor> {
+    let device = model.device().clone();
+    let t = model.config.frames;
+    let mut feats = Vec::with_capacity(records.len());
+    for chunk in records.chunks(16) {
+        let mut tokens = Vec::with_capacity(chunk.len());
+        let mut todo = Vec::new();
+        for (i, r) in chunk.iter().enumerate() {
+            let cached = cache.and_then(|d| {
+                let positions = model.config.temporal.positions_per_frame();
+                token_cache::load(
+                    &token_cache::file(d, &token_cache::episode_key(&r.id), suffix),
+                    positions,
+                )
+            });
+            if cached.is_none() {
+                todo.push(i);
+            }
+            tokens.push(cached);
+        }
+        if !todo.is_empty() {
+            let mut data_f = input.buffer(todo.len() * input.slots());
+            for (&i, slots) in todo
+                .iter()
+                .zip(data_f.chunks_exact_mut(input.trajectory_len()))
+            {
+                let frames = data.load_frames(&chunk[i])?;
+                let raw = |k: usize| {
+                    Ok(FrameRef::Raw {
+                        width: frames.w as u32,
+                        height: frames.h as u32,
+                        rgb: frames.frame(k),
+                    })
+                };
+                input
+                    .fill_trajectory(frames.t, raw, slots)
+                    .map_err(|e| Error::InvalidInput(format!("episode {}: {e}", chunk[i].id)))?;
+            }
+            let images = input.tensor(data_f, &device)?;
+            let computed = model.frame_tokens(&images)?;
+            for (j, &i) in todo.iter().enumerate() {
+                let tk = computed.narrow(0, j * t, t)?;
+                if let Some(d) = cache {
+                    token_cache::store(
+                        &token_cache::file(d, &token_cache::episode_key(&chunk[i].id), suffix),
+                        &tk,
+                    )?;
+                }
+                tokens[i] = Some(tk);
+            }
+        }
+        let tokens: Vec<Tensor> = tokens.into_iter().flatten().collect();
+        feats.push(model.video_features(&Tensor::cat(&tokens, 0)?)?);
+    }
+    Ok(Tensor::cat(&feats, 0)?)
 }
 
 /// Scores every episode of the split with its own instruction (and every dataset instruction
@@ -134,71 +205,56 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
             model.config.temporal.region_grid,
         )
     });
-    // Video features, in chunks.
-    let mut feats = Vec::with_capacity(records.len());
-    for chunk in records.chunks(16) {
-        let mut tokens = Vec::with_capacity(chunk.len());
-        let mut todo = Vec::new();
-        for (i, r) in chunk.iter().enumerate() {
-            let cached = cache.as_ref().and_then(|d| {
-                let positions = model.config.temporal.positions_per_frame();
-                token_cache::load(
-                    &token_cache::file(d, &token_cache::episode_key(&r.id), ""),
-                    positions,
-                )
-            });
-            if cached.is_none() {
-                todo.push(i);
-            }
-            tokens.push(cached);
-        }
-        if !todo.is_empty() {
-            let mut data_f = input.buffer(todo.len() * t);
-            for (&i, slots) in todo
-                .iter()
-                .zip(data_f.chunks_exact_mut(input.trajectory_len()))
-            {
-                let frames = data.load_frames(&chunk[i])?;
-                let raw = |k: usize| {
-                    Ok(FrameRef::Raw {
-                        width: frames.w as u32,
-                        height: frames.h as u32,
-                        rgb: frames.frame(k),
-                    })
-                };
-                input
-                    .fill_trajectory(frames.t, raw, slots)
-                    .map_err(|e| Error::InvalidInput(format!("episode {}: {e}", chunk[i].id)))?;
-            }
-            let images = input.tensor(data_f, &device)?;
-            let computed = model.frame_tokens(&images)?;
-            for (j, &i) in todo.iter().enumerate() {
-                let tk = computed.narrow(0, j * t, t)?;
-                if let Some(d) = &cache {
-                    token_cache::store(
-                        &token_cache::file(d, &token_cache::episode_key(&chunk[i].id), ""),
-                        &tk,
-                    )?;
-                }
-                tokens[i] = Some(tk);
-            }
-        }
-        let tokens: Vec<Tensor> = tokens.into_iter().flatten().collect();
-        feats.push(model.video_features(&Tensor::cat(&tokens, 0)?)?);
-    }
-    let video = Tensor::cat(&feats, 0)?;
+    let tau = model.temperature()?;
+    let reward_rule = model.config.reward;
     let mut tasks: Vec<String> = records.iter().map(|r| normalize(&r.instruction)).collect();
     tasks.sort();
     tasks.dedup();
     // Every episode scored with every task text (the model's own scoring: reward, success
-    // probability, failure-prompt similarities).
-    let tau = model.temperature()?;
-    let rule = model.config.reward;
-    let mut per_task: BTreeMap<String, Vec<TrajectoryScore>> = BTreeMap::new();
-    for task in &tasks {
-        let f = model.instruction_features(task)?;
-        per_task.insert(task.clone(), scores_from_features(&video, &f, tau, rule)?);
+    // probability, failure-prompt similarities), at each of the model's test-time views, the
+    // views' scores averaged as the server does (`TrajectoryScore::mean`).
+    let views = model.config.views;
+    let mut per_view: Vec<BTreeMap<String, Vec<TrajectoryScore>>> = Vec::new();
+    for &zoom in views.as_slice() {
+        let single = Views::single(zoom).map_err(Error::InvalidInput)?;
+        let view_input = input.with_views(single);
+        // The whole frame's tokens keep the cache's old file names; other views get a suffix.
+        let suffix = if zoom == 1.0 {
+            String::new()
+        } else {
+            format!("-zoom{zoom}")
+        };
+        let video = video_features(
+            model,
+            &data,
+            &records,
+            &view_input,
+            cache.as_deref(),
+            &suffix,
+        )?;
+        let mut per_task = BTreeMap::new();
+        for task in &tasks {
+            let f = model.instruction_features(task)?;
+            per_task.insert(
+                task.clone(),
+                scores_from_features(&video, &f, tau, reward_rule)?,
+            );
+        }
+        per_view.push(per_task);
     }
+    let per_task: BTreeMap<String, Vec<TrajectoryScore>> = tasks
+        .iter()
+        .map(|task| {
+            let scores = (0..records.len())
+                .map(|i| {
+                    let v: Vec<TrajectoryScore> =
+                        per_view.iter().map(|m| m[task][i].clone()).collect();
+                    TrajectoryScore::mean(&v)
+                })
+                .collect();
+            (task.clone(), scores)
+        })
+        .collect();
     let mut groups: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
     for (i, r) in records.iter().enumerate() {
         groups
@@ -274,7 +330,8 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     Ok(EvalReport {
         model_id: loaded.manifest.model_id.clone(),
         adapter_trained: loaded.manifest.adapter_trained,
-        reward: rule,
+        reward: reward_rule,
+        views,
         episodes: records.len(),
         mean_auc: (!aucs.is_empty()).then(|| aucs.iter().sum::<f64>() / aucs.len() as f64),
         groups: out,
@@ -289,12 +346,17 @@ fn fmt(v: Option<f64>) -> String {
 /// The report as a markdown table.
 pub fn markdown(r: &EvalReport) -> String {
     let mut s = format!(
-        "model `{}` (adapter trained: {}; reward: {}), {} episodes, mean AUC {}\n\n\
+        "model `{}` (adapter trained: {}; reward: {}{}), {} episodes, mean AUC {}\n\n\
          | task | variant | successes | failures | AUC | AUC (success probability) | AUC (similarity) | mean reward (success) | mean reward (failure) | instruction accuracy | failure clusters |\n\
          | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
         r.model_id,
         r.adapter_trained,
         r.reward,
+        if r.views.is_whole() {
+            String::new()
+        } else {
+            format!("; views {}", r.views.label())
+        },
         r.episodes,
         fmt(r.mean_auc)
     );

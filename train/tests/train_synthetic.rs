@@ -683,3 +683,76 @@ fn the_evaluator_reports_the_auc_of_the_models_reward_rule() {
     );
     assert!(adapt2reward_train::eval::markdown(&by_p).contains("reward: success-probability"));
 }
+
+/// Test-time views in the evaluator: a model with views 1 and 0.6 is scored at both (one cache
+/// file per episode and view, the whole frame's under its old name), its report records the
+/// views and differs from the whole frame's, and a rerun from the warm cache gives the same
+/// report.
+#[test]
+fn the_evaluator_scores_the_models_test_time_views() {
+    use adapt2reward::views::Views;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let tasks: Vec<String> = TASKS.iter().map(|s| s.to_string()).collect();
+    let model = tmp.path().join("model");
+    init_model(&model, BackboneSource::Tiny, &tasks, 3, None).expect("tiny model");
+    let data = write_robot(&tmp.path().join("robot"), 8, 5);
+    let cache = tmp.path().join("cache");
+    let eval = |cache_dir: Option<PathBuf>| {
+        evaluate(&EvalConfig {
+            model_dir: model.clone(),
+            backbones: vec![],
+            data: data.clone(),
+            split: SplitSpec::all(),
+            cache_dir,
+            precision: None,
+        })
+        .expect("evaluate")
+    };
+    let cached_files = || {
+        walk(&cache)
+            .into_iter()
+            .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+            .map(|p| p.file_name().expect("name").to_string_lossy().into_owned())
+            .collect::<Vec<_>>()
+    };
+    let whole = eval(Some(cache.clone()));
+    let episodes = whole.episodes;
+    assert_eq!(cached_files().len(), episodes);
+    let mut m = adapt2reward::Manifest::read(&model).expect("manifest");
+    m.config.views = Views::parse("1,0.6").expect("views");
+    m.write(&model).expect("write manifest");
+    let two = eval(Some(cache.clone()));
+    let files = cached_files();
+    assert_eq!(files.len(), 2 * episodes, "{files:?}");
+    assert_eq!(
+        files.iter().filter(|f| f.contains("-zoom0.6")).count(),
+        episodes
+    );
+    assert_eq!(two.views, m.config.views);
+    assert!(whole.views.is_whole());
+    assert!(adapt2reward_train::eval::markdown(&two).contains("views 1,0.6"));
+    let rewards = |r: &adapt2reward_train::eval::EvalReport| -> Vec<f32> {
+        r.rewards.iter().map(|x| x.3).collect()
+    };
+    assert_ne!(rewards(&two), rewards(&whole), "the views changed nothing");
+    // Without a cache (everything recomputed) the same scores.
+    let fresh = eval(None);
+    for (a, b) in rewards(&fresh).iter().zip(rewards(&two)) {
+        assert!((a - b).abs() < 1e-5, "{a} recomputed vs {b} cached");
+    }
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.extend(walk(&p));
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out
+}

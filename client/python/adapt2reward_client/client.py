@@ -126,6 +126,9 @@ class ModelInfo:
     #: Which score ``TrajectoryScore.reward`` is (``UNSPECIFIED`` from older servers: the
     #: similarity).
     reward: RewardRule = RewardRule.UNSPECIFIED
+    #: Test-time views: the central fractions of each frame (1.0 = whole) every trajectory is
+    #: scored at, its scores the means over them (``(1.0,)`` from older servers).
+    views: tuple[float, ...] = (1.0,)
 
     @classmethod
     def from_proto(cls, msg: reward_pb2.ModelInfo) -> ModelInfo:
@@ -152,6 +155,7 @@ class ModelInfo:
             text_encoder=msg.text_encoder,
             precision=msg.precision,
             reward=reward,
+            views=tuple(float(v) for v in msg.views) or (1.0,),
         )
 
 

@@ -87,6 +87,13 @@ def test_a_rule_newer_than_the_client_reads_as_unspecified():
     assert info.sampling == FrameSampling.SEGMENT_END
 
 
+def test_the_views_are_read_and_default_to_the_whole_frame():
+    info = ModelInfo.from_proto(reward_pb2.ModelInfo(frames_per_trajectory=4, views=[1.0, 0.7]))
+    assert info.views == (1.0, 0.7)
+    # A server that predates the setting sends none: the whole frame alone.
+    assert ModelInfo.from_proto(reward_pb2.ModelInfo(frames_per_trajectory=4)).views == (1.0,)
+
+
 def test_sample_frames():
     video = np.arange(60 * 2 * 3 * 3, dtype=np.uint8).reshape(60, 2, 3, 3)
     out = sample_frames(video, 4)

@@ -29,7 +29,8 @@ from served import fresh_metaworld, served_auc  # noqa: E402
 # fine-tuned with the ranking loss on mined planner candidate sets) through the server in bf16 on
 # 2026-12-16: 1.000, 0.953, 1.000 (the 8x6 model before the ranking fine-tune: 0.781, 0.969,
 # 0.859); since its reward is the success probability (2026-12-17, f32 on an AVX2 machine):
-# 1.000, 0.984, 1.000. The drawer's floor of 0.75 at a new viewpoint: README, Results.
+# 1.000, 0.984, 1.000; scored at views 1 and 0.7 (2026-12-24, f32, AVX2): 0.969, 1.000, 1.000.
+# The drawer's floor of 0.75 at a new viewpoint: README, Results.
 CASES = [
     ("close_drawer", "test2", 0.75),
     ("push_cup_away", "test1", 0.9),
@@ -50,6 +51,7 @@ def test_committed_model_separates_fresh_successes_and_failures(
 ) -> None:
     data = fresh_metaworld(task, variant, tmp_path / "episodes")
     a = served_auc(server.address, get_task(task).instruction, data)
+    print(f"{task} [{variant}]: AUC {a:.3f}")
     assert a >= minimum, f"{task} [{variant}]: AUC {a:.3f} < {minimum}"
 
 
@@ -60,7 +62,8 @@ def test_committed_model_separates_fresh_successes_and_failures(
 # 0.891, 1.000 and 0.875: the fine-tune costs the drawer at -90 degrees, as in the sweep); with
 # the success probability as its reward (2026-12-17, f32, AVX2): 0.969, 0.750, 0.859 and 1.000
 # (the faucet at +120 degrees is the one cell it costs here; over the sweep's 29 cells the rule
-# raises the faucet's mean, README, Results).
+# raises the faucet's mean, README, Results); at views 1 and 0.7 (2026-12-24, f32, AVX2): 0.922,
+# 0.703, 1.000 and 1.000.
 # The held-out azimuth band (+60°) was in no training scene.
 # Seed base 7000: episodes unlike the sweep's (1000) and the training data's.
 CAMERA_CASES = [
@@ -88,6 +91,7 @@ def test_committed_model_generalises_to_unseen_cameras(
     pos = [s.reward for s, r in zip(scores, recs, strict=True) if r.success]
     neg = [s.reward for s, r in zip(scores, recs, strict=True) if not r.success]
     a = sweep.roc_auc(pos, neg)
+    print(f"{task} [{cell}]: AUC {a:.3f}")
     assert a >= minimum, f"{task} [{cell}]: AUC {a:.3f} < {minimum}"
 
 
@@ -99,7 +103,8 @@ def test_committed_model_ranks_the_planners_drawer_candidates(
     the right way round. The 8x6 region-token model before the ranking fine-tune ranked these two
     drawer sets backwards (AUC within the set 0.295 and 0.304, both top-1 failed); the committed
     default (fine-tuned with the ranking loss on mined sets) got 0.710 and 0.656, both top-1
-    successes (bf16, 2026-12-16, docs/results/ranking/)."""
+    successes (bf16, 2026-12-16, docs/results/ranking/); at views 1 and 0.7 0.826 and 0.713,
+    both top-1 successes (f32, AVX2, 2026-12-24)."""
     out = tmp_path / "ranking"
     cmd = [sys.executable, "-m", "adapt2reward_sim.metaworld.ranking", "--addr", server.address]
     cmd += ["--tasks", "close_drawer", "--variants", "test1", "--seeds", "0", "--trials", "2"]
@@ -115,5 +120,6 @@ def test_committed_model_ranks_the_planners_drawer_candidates(
         assert pos and neg, "the set has both outcomes"
         aucs.append(sweep.roc_auc(pos, neg))
         top1.append(s["success"][max(range(len(s["rewards"])), key=s["rewards"].__getitem__)])
+    print(f"drawer sets: AUC within {aucs}, top-1 {top1}")
     assert sum(aucs) / len(aucs) >= 0.55, f"AUC within the drawer sets {aucs}"
     assert any(top1), f"no set's best-scored candidate closed the drawer: {aucs}"

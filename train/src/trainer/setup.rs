@@ -229,7 +229,7 @@ impl Run {
                 mcfg.temporal.region_grid,
             )
         });
-        let input = InputBuilder::new(&mcfg);
+        let input = InputBuilder::single_view(&mcfg);
         Ok(Self {
             cfg,
             model,

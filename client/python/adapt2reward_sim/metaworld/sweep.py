@@ -23,6 +23,9 @@ Three steps, each resumable (rerun the same command to continue):
   (``scores.jsonl``), and writes per task x cell the ROC-AUC of the reward and of the success
   probability: ``auc.csv``, ``auc.md``, ``auc.png`` (a heat map over azimuth x elevation per
   task, and the appearance cells).
+  ``--zoom Z`` sends each frame's central Z fraction instead (test-time magnification).
+- ``combine --data DATA --runs DIR... --out DIR``: a run whose per-episode scores are the means
+  of several scored runs' (e.g. ``--zoom 1`` and ``--zoom 0.7``: multi-scale at test time).
 - ``report --runs DIR... --out OUT``: one table and plot comparing models (one row per model).
 """
 
@@ -297,7 +300,14 @@ def cmd_score(args: argparse.Namespace) -> int:
         if scores_path.is_file():
             for line in scores_path.read_text().splitlines():
                 o = json.loads(line)
-                if o["model_id"] == info.model_id and o["rule"] == rule:
+                # The content hash tells apart one model's settings (its views, its reward
+                # rule); lines written before it was recorded match by model id.
+                if (
+                    o.get("content_hash", info.content_hash) == info.content_hash
+                    and o["model_id"] == info.model_id
+                    and o["rule"] == rule
+                    and o.get("zoom", 1.0) == args.zoom
+                ):
                     scored[o["id"]] = o
         todo = [r for r in ds.records if r.id not in scored]
         print(
@@ -313,13 +323,15 @@ def cmd_score(args: argparse.Namespace) -> int:
             for instr, recs in by_instr.items():
                 for i in range(0, len(recs), args.batch):
                     chunk = recs[i : i + args.batch]
-                    videos = [ds.load_frames(r.id)[pick] for r in chunk]
+                    videos = [centre_crop(ds.load_frames(r.id)[pick], args.zoom) for r in chunk]
                     res = client.score(instr, videos)
                     for r, s in zip(chunk, res, strict=True):
                         o = {
                             "id": r.id,
                             "model_id": info.model_id,
+                            "content_hash": info.content_hash,
                             "rule": rule,
+                            "zoom": args.zoom,
                             "reward": s.reward,
                             "success_probability": s.success_probability,
                         }
@@ -335,10 +347,30 @@ def cmd_score(args: argparse.Namespace) -> int:
                         flush=True,
                     )
     rows = auc_rows(ds, scored)
-    meta = {"model_id": info.model_id, "rule": rule, "label": args.label or info.model_id}
+    meta = {
+        "model_id": info.model_id,
+        "content_hash": info.content_hash,
+        "views": list(info.views),
+        "rule": rule,
+        "zoom": args.zoom,
+        "label": args.label or info.model_id,
+    }
     write_run(rows, meta, out)
     print(summary_line(rows, meta["label"]))
     return 0
+
+
+def centre_crop(frames: np.ndarray, zoom: float) -> np.ndarray:
+    """(n, H, W, 3) frames cut to their central ``zoom`` fraction of each side (``zoom`` = 1:
+    unchanged); the server resizes them to the model's input, so the centre is seen magnified."""
+    if not 0.0 < zoom <= 1.0:
+        raise ValueError(f"zoom must be in (0, 1], got {zoom}")
+    if zoom == 1.0:
+        return frames
+    h, w = frames.shape[1:3]
+    ch, cw = max(1, round(h * zoom)), max(1, round(w * zoom))
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    return np.ascontiguousarray(frames[:, y0 : y0 + ch, x0 : x0 + cw])
 
 
 def auc_rows(ds: Any, scored: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -531,6 +563,51 @@ def heatmap(rows: list[dict[str, Any]], label: str, path: Path) -> None:
 # ------------------------------------------------------------------------------ report
 
 
+def read_scores(run: Path) -> dict[str, dict[str, Any]]:
+    """A scored run's per-episode scores (the last line per episode id)."""
+    meta = json.loads((run / "run.json").read_text())
+    out: dict[str, dict[str, Any]] = {}
+    for line in (run / "scores.jsonl").read_text().splitlines():
+        o = json.loads(line)
+        if o["model_id"] == meta["model_id"] and o.get("zoom", 1.0) == meta.get("zoom", 1.0):
+            out[o["id"]] = o
+    return out
+
+
+def mean_scores(runs: Sequence[dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Per episode scored in every run: the mean reward and mean success probability."""
+    common = set(runs[0]).intersection(*runs[1:]) if runs else set()
+    out: dict[str, dict[str, Any]] = {}
+    for ep in sorted(common):
+        ps = [r[ep]["success_probability"] for r in runs]
+        out[ep] = {
+            "id": ep,
+            "reward": float(np.mean([r[ep]["reward"] for r in runs])),
+            "success_probability": None if None in ps else float(np.mean(ps)),
+        }
+    return out
+
+
+def cmd_combine(args: argparse.Namespace) -> int:
+    """A run whose scores are the per-episode means of several scored runs (e.g. one model's
+    views at several ``--zoom``s: test-time multi-scale), with its own tables and plot."""
+    ds = EpisodeDataset.open(args.data)
+    metas = [json.loads((run / "run.json").read_text()) for run in args.runs]
+    scored = mean_scores([read_scores(run) for run in args.runs])
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    rows = auc_rows(ds, scored)
+    meta = {
+        "model_id": "+".join(sorted({m["model_id"] for m in metas})),
+        "rule": "+".join(sorted({m["rule"] for m in metas})),
+        "combined": [str(r) for r in args.runs],
+        "label": args.label or " + ".join(m["label"] for m in metas),
+    }
+    write_run(rows, meta, out)
+    print(summary_line(rows, meta["label"]))
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """One row per model: per task the mean and minimum AUC over the camera cells and the cells
     at the target, the held-out band's mean, the appearance cells' mean, and the camera figures
@@ -595,11 +672,23 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--label", default="")
     s.add_argument("--batch", type=int, default=64)
     s.add_argument("--wait", type=float, default=300.0, help="seconds to wait for SERVING")
+    s.add_argument(
+        "--zoom",
+        type=float,
+        default=1.0,
+        help="send each frame's central ZOOM fraction (test-time magnification; default 1: whole)",
+    )
     r = sub.add_parser("report", help="compare scored runs")
     r.add_argument("--runs", type=Path, nargs="+", required=True)
     r.add_argument("--out", type=Path, required=True)
+    m = sub.add_parser("combine", help="average the per-episode scores of several scored runs")
+    m.add_argument("--data", type=Path, required=True)
+    m.add_argument("--runs", type=Path, nargs="+", required=True)
+    m.add_argument("--out", type=Path, required=True)
+    m.add_argument("--label", default="")
     args = ap.parse_args(argv)
-    return {"collect": cmd_collect, "score": cmd_score, "report": cmd_report}[args.cmd](args)
+    cmds = {"collect": cmd_collect, "score": cmd_score, "combine": cmd_combine}
+    return {**cmds, "report": cmd_report}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -136,7 +136,7 @@ class ServerLimits(_message.Message):
     def __init__(self, max_message_bytes: _Optional[int] = ..., max_trajectories_per_request: _Optional[int] = ..., max_frames_per_trajectory: _Optional[int] = ..., max_frames_per_request: _Optional[int] = ..., max_frame_pixels: _Optional[int] = ..., max_frame_side: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("model_id", "content_hash", "adapter_trained", "frames_per_trajectory", "sampling", "image_width", "image_height", "failure_prompt_instructions", "failure_prompts_per_instruction", "limits", "frame_encoder", "text_encoder", "precision", "reward")
+    __slots__ = ("model_id", "content_hash", "adapter_trained", "frames_per_trajectory", "sampling", "image_width", "image_height", "failure_prompt_instructions", "failure_prompts_per_instruction", "limits", "frame_encoder", "text_encoder", "precision", "reward", "views")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     CONTENT_HASH_FIELD_NUMBER: _ClassVar[int]
     ADAPTER_TRAINED_FIELD_NUMBER: _ClassVar[int]
@@ -151,6 +151,7 @@ class ModelInfo(_message.Message):
     TEXT_ENCODER_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     content_hash: str
     adapter_trained: bool
@@ -165,4 +166,5 @@ class ModelInfo(_message.Message):
     text_encoder: str
     precision: str
     reward: RewardRule
-    def __init__(self, model_id: _Optional[str] = ..., content_hash: _Optional[str] = ..., adapter_trained: bool = ..., frames_per_trajectory: _Optional[int] = ..., sampling: _Optional[_Union[FrameSampling, str]] = ..., image_width: _Optional[int] = ..., image_height: _Optional[int] = ..., failure_prompt_instructions: _Optional[_Iterable[str]] = ..., failure_prompts_per_instruction: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., frame_encoder: _Optional[str] = ..., text_encoder: _Optional[str] = ..., precision: _Optional[str] = ..., reward: _Optional[_Union[RewardRule, str]] = ...) -> None: ...
+    views: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, model_id: _Optional[str] = ..., content_hash: _Optional[str] = ..., adapter_trained: bool = ..., frames_per_trajectory: _Optional[int] = ..., sampling: _Optional[_Union[FrameSampling, str]] = ..., image_width: _Optional[int] = ..., image_height: _Optional[int] = ..., failure_prompt_instructions: _Optional[_Iterable[str]] = ..., failure_prompts_per_instruction: _Optional[int] = ..., limits: _Optional[_Union[ServerLimits, _Mapping]] = ..., frame_encoder: _Optional[str] = ..., text_encoder: _Optional[str] = ..., precision: _Optional[str] = ..., reward: _Optional[_Union[RewardRule, str]] = ..., views: _Optional[_Iterable[float]] = ...) -> None: ...
