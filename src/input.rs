@@ -231,6 +231,46 @@ mod tests {
     }
 
     #[test]
+    fn each_picked_frame_is_read_once_and_laid_out_view_by_view() {
+        let views = Views::parse("1,0.5").expect("views");
+        let b = builder().with_views(views);
+        assert_eq!((b.slots(), b.trajectory_len()), (4, 4 * b.frame_len()));
+        let frames: Vec<Vec<u8>> = (0..8u8)
+            .map(|v| (0..8 * 4 * 3).map(|i| v * 30 + i as u8).collect())
+            .collect();
+        let raw = |i: usize| FrameRef::Raw {
+            width: 8,
+            height: 4,
+            rgb: &frames[i],
+        };
+        let mut out = b.buffer(b.slots());
+        let mut asked = Vec::new();
+        b.fill_trajectory(
+            8,
+            |i| {
+                asked.push(i);
+                Ok(raw(i))
+            },
+            &mut out,
+        )
+        .expect("fills");
+        // One read (and decode) per picked frame, whatever the views.
+        assert_eq!(asked, vec![2, 6]);
+        // Slots: frame 2 at each view, then frame 6 at each view.
+        let per = b.frame_len();
+        for (k, &(i, zoom)) in [(2usize, 1.0), (2, 0.5), (6, 1.0), (6, 0.5)]
+            .iter()
+            .enumerate()
+        {
+            let one = builder().with_views(Views::single(zoom).expect("view"));
+            let mut want = one.buffer(1);
+            one.fill(&[i], |j| Ok(raw(j)), &mut want).expect("one view");
+            assert_eq!(&out[k * per..(k + 1) * per], &want[..], "slot {k}");
+        }
+        assert_ne!(&out[..per], &out[per..2 * per], "the views are alike");
+    }
+
+    #[test]
     fn an_error_names_the_trajectory_frame() {
         let b = builder();
         let mut out = b.buffer(2);

@@ -241,20 +241,19 @@ impl Preprocessor {
             .zip(out.chunks_exact_mut(self.frame_len()))
         {
             let (x0, y0, cw, ch) = centre_crop(img.width(), img.height(), zoom);
-            if (cw, ch) != (img.width(), img.height()) {
-                let crop = image::imageops::crop_imm(img, x0, y0, cw, ch);
-                self.normalise_into(
-                    image::imageops::resize(&*crop, w, h, FilterType::Triangle).as_raw(),
-                    slot,
-                );
-            } else if (cw, ch) == (w, h) {
+            let whole = (cw, ch) == (img.width(), img.height());
+            if whole && (cw, ch) == (w, h) {
+                // Already the model's size: no copy.
                 self.normalise_into(img.as_raw(), slot);
-            } else {
-                self.normalise_into(
-                    image::imageops::resize(img, w, h, FilterType::Triangle).as_raw(),
-                    slot,
-                );
+                continue;
             }
+            let resized = if whole {
+                image::imageops::resize(img, w, h, FilterType::Triangle)
+            } else {
+                let crop = image::imageops::crop_imm(img, x0, y0, cw, ch);
+                image::imageops::resize(&*crop, w, h, FilterType::Triangle)
+            };
+            self.normalise_into(resized.as_raw(), slot);
         }
         Ok(())
     }

@@ -59,7 +59,7 @@ impl Views {
         Self::new(&zooms)
     }
 
-    /// One view at `zoom` (unchecked beyond [`Views::new`]'s rules).
+    /// One view at `zoom`, checked as [`Views::new`] checks.
     pub fn single(zoom: f64) -> Result<Self, String> {
         Self::new(&[zoom])
     }

@@ -1071,7 +1071,7 @@ fn test_time_views_are_served_as_the_mean_of_their_views() {
         .iter()
         .map(|dir| {
             let server = ServerProc::start(dir, &["--precision", "f32"]);
-            rt().block_on(async {
+            let (views, batch) = rt().block_on(async {
                 let mut c = serving_client(&server.addr).await;
                 let info = c.info().await.expect("info");
                 let batch = c
@@ -1079,7 +1079,20 @@ fn test_time_views_are_served_as_the_mean_of_their_views() {
                     .await
                     .expect("score");
                 (info.views, batch)
-            })
+            });
+            // The client CLI's `info` shows them too.
+            let out = std::process::Command::new(common::bin("a2r-client"))
+                .args(["--addr", &server.addr, "info"])
+                .output()
+                .expect("a2r-client info");
+            assert!(
+                out.status.success(),
+                "{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let json: serde_json::Value = serde_json::from_slice(&out.stdout).expect("info json");
+            assert_eq!(json["views"], serde_json::json!(views));
+            (views, batch)
         })
         .collect();
     assert_eq!(scored[0].0, vec![1.0, 0.6]);

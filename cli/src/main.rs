@@ -3,7 +3,7 @@
 mod dataset;
 mod train;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use adapt2reward::backbones::fetch::BackboneFiles;
@@ -200,6 +200,23 @@ fn write_default_model(backbones: &std::path::Path, out: &std::path::Path) -> an
     Ok(())
 }
 
+/// Changes one setting of a model's manifest with `edit` (which says what it changed) and
+/// prints that with the model's new content hash.
+fn edit_config(
+    model_dir: &Path,
+    edit: impl FnOnce(&mut adapt2reward::ModelConfig) -> String,
+) -> anyhow::Result<()> {
+    let mut m = adapt2reward::Manifest::read(model_dir)?;
+    let what = edit(&mut m.config);
+    m.write(model_dir)?;
+    println!(
+        "{}: {what} (content hash {})",
+        model_dir.display(),
+        m.content_hash()
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     // Before any thread starts (adapt2reward::model::onednn::openmp): a short OpenMP spin.
     adapt2reward::model::onednn::openmp::default_spin();
@@ -319,30 +336,14 @@ fn main() -> anyhow::Result<()> {
                 m.files.adapter.sha256
             );
         }
-        Cmd::SetReward { model_dir, reward } => {
-            let mut m = adapt2reward::Manifest::read(&model_dir)?;
-            let was = m.config.reward;
-            m.config.reward = reward;
-            m.write(&model_dir)?;
-            println!(
-                "{}: reward {was} -> {reward} (content hash {})",
-                model_dir.display(),
-                m.content_hash()
-            );
-        }
-        Cmd::SetViews { model_dir, views } => {
-            let mut m = adapt2reward::Manifest::read(&model_dir)?;
-            let was = m.config.views;
-            m.config.views = views;
-            m.write(&model_dir)?;
-            println!(
-                "{}: views {} -> {} (content hash {})",
-                model_dir.display(),
-                was.label(),
-                views.label(),
-                m.content_hash()
-            );
-        }
+        Cmd::SetReward { model_dir, reward } => edit_config(&model_dir, |c| {
+            let was = std::mem::replace(&mut c.reward, reward);
+            format!("reward {was} -> {reward}")
+        })?,
+        Cmd::SetViews { model_dir, views } => edit_config(&model_dir, |c| {
+            let was = std::mem::replace(&mut c.views, views);
+            format!("views {} -> {}", was.label(), views.label())
+        })?,
         Cmd::Bench {
             model_dir,
             trajectories,

@@ -214,47 +214,40 @@ pub fn evaluate(cfg: &EvalConfig) -> Result<EvalReport> {
     // probability, failure-prompt similarities), at each of the model's test-time views, the
     // views' scores averaged as the server does (`TrajectoryScore::mean`).
     let views = model.config.views;
-    let mut per_view: Vec<BTreeMap<String, Vec<TrajectoryScore>>> = Vec::new();
+    let mut videos = Vec::with_capacity(views.len());
     for &zoom in views.as_slice() {
         let single = Views::single(zoom).map_err(Error::InvalidInput)?;
-        let view_input = input.with_views(single);
         // The whole frame's tokens keep the cache's old file names; other views get a suffix.
         let suffix = if zoom == 1.0 {
             String::new()
         } else {
             format!("-zoom{zoom}")
         };
-        let video = video_features(
+        let cache = cache.as_deref();
+        let view_input = input.with_views(single);
+        videos.push(video_features(
             model,
             &data,
             &records,
             &view_input,
-            cache.as_deref(),
+            cache,
             &suffix,
-        )?;
-        let mut per_task = BTreeMap::new();
-        for task in &tasks {
-            let f = model.instruction_features(task)?;
-            per_task.insert(
-                task.clone(),
-                scores_from_features(&video, &f, tau, reward_rule)?,
-            );
-        }
-        per_view.push(per_task);
+        )?);
     }
-    let per_task: BTreeMap<String, Vec<TrajectoryScore>> = tasks
-        .iter()
-        .map(|task| {
-            let scores = (0..records.len())
-                .map(|i| {
-                    let v: Vec<TrajectoryScore> =
-                        per_view.iter().map(|m| m[task][i].clone()).collect();
-                    TrajectoryScore::mean(&v)
-                })
-                .collect();
-            (task.clone(), scores)
-        })
-        .collect();
+    let mut per_task: BTreeMap<String, Vec<TrajectoryScore>> = BTreeMap::new();
+    for task in &tasks {
+        let f = model.instruction_features(task)?;
+        let by_view = videos
+            .iter()
+            .map(|video| scores_from_features(video, &f, tau, reward_rule))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let scores = (0..records.len())
+            .map(|i| {
+                TrajectoryScore::mean(&by_view.iter().map(|s| s[i].clone()).collect::<Vec<_>>())
+            })
+            .collect();
+        per_task.insert(task.clone(), scores);
+    }
     let mut groups: BTreeMap<(String, String), Vec<usize>> = BTreeMap::new();
     for (i, r) in records.iter().enumerate() {
         groups

@@ -649,17 +649,7 @@ fn the_evaluator_reports_the_auc_of_the_models_reward_rule() {
     let model = tmp.path().join("model");
     init_model(&model, BackboneSource::Tiny, &tasks, 3, None).expect("tiny model");
     let data = write_robot(&tmp.path().join("robot"), 8, 5);
-    let eval = || {
-        evaluate(&EvalConfig {
-            model_dir: model.clone(),
-            backbones: vec![],
-            data: data.clone(),
-            split: SplitSpec::all(),
-            cache_dir: None,
-            precision: None,
-        })
-        .expect("evaluate")
-    };
+    let eval = || evaluate_all(&model, &data, None);
     let by_similarity = eval();
     let mut m = adapt2reward::Manifest::read(&model).expect("manifest");
     m.config.reward = RewardRule::SuccessProbability;
@@ -697,22 +687,16 @@ fn the_evaluator_scores_the_models_test_time_views() {
     init_model(&model, BackboneSource::Tiny, &tasks, 3, None).expect("tiny model");
     let data = write_robot(&tmp.path().join("robot"), 8, 5);
     let cache = tmp.path().join("cache");
-    let eval = |cache_dir: Option<PathBuf>| {
-        evaluate(&EvalConfig {
-            model_dir: model.clone(),
-            backbones: vec![],
-            data: data.clone(),
-            split: SplitSpec::all(),
-            cache_dir,
-            precision: None,
-        })
-        .expect("evaluate")
-    };
+    let eval = |cache_dir: Option<PathBuf>| evaluate_all(&model, &data, cache_dir);
+    // The token cache is one directory per encoder setting under the root.
     let cached_files = || {
-        walk(&cache)
+        std::fs::read_dir(&cache)
             .into_iter()
-            .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
-            .map(|p| p.file_name().expect("name").to_string_lossy().into_owned())
+            .flatten()
+            .flatten()
+            .flat_map(|d| std::fs::read_dir(d.path()).into_iter().flatten().flatten())
+            .map(|f| f.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".safetensors"))
             .collect::<Vec<_>>()
     };
     let whole = eval(Some(cache.clone()));
@@ -742,17 +726,19 @@ fn the_evaluator_scores_the_models_test_time_views() {
     }
 }
 
-fn walk(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    if let Ok(rd) = std::fs::read_dir(dir) {
-        for e in rd.flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                out.extend(walk(&p));
-            } else {
-                out.push(p);
-            }
-        }
-    }
-    out
+/// `evaluate` of every episode of `data` with `model`, no precision override.
+fn evaluate_all(
+    model: &Path,
+    data: &Path,
+    cache_dir: Option<PathBuf>,
+) -> adapt2reward_train::eval::EvalReport {
+    evaluate(&EvalConfig {
+        model_dir: model.to_path_buf(),
+        backbones: vec![],
+        data: data.to_path_buf(),
+        split: SplitSpec::all(),
+        cache_dir,
+        precision: None,
+    })
+    .expect("evaluate")
 }

@@ -300,14 +300,7 @@ def cmd_score(args: argparse.Namespace) -> int:
         if scores_path.is_file():
             for line in scores_path.read_text().splitlines():
                 o = json.loads(line)
-                # The content hash tells apart one model's settings (its views, its reward
-                # rule); lines written before it was recorded match by model id.
-                if (
-                    o.get("content_hash", info.content_hash) == info.content_hash
-                    and o["model_id"] == info.model_id
-                    and o["rule"] == rule
-                    and o.get("zoom", 1.0) == args.zoom
-                ):
+                if score_matches(o, info.model_id, info.content_hash, rule, args.zoom):
                     scored[o["id"]] = o
         todo = [r for r in ds.records if r.id not in scored]
         print(
@@ -358,6 +351,21 @@ def cmd_score(args: argparse.Namespace) -> int:
     write_run(rows, meta, out)
     print(summary_line(rows, meta["label"]))
     return 0
+
+
+def score_matches(
+    line: dict[str, Any], model_id: str, content_hash: str | None, rule: str, zoom: float
+) -> bool:
+    """Whether a cached score line (``scores.jsonl``) is this run's: the same model, sampling
+    rule and zoom, and the same content hash (which tells apart one model's settings, e.g. its
+    views) where both the line and the run record one (older lines and runs do not)."""
+    same_hash = content_hash is None or line.get("content_hash", content_hash) == content_hash
+    return (
+        same_hash
+        and line["model_id"] == model_id
+        and line["rule"] == rule
+        and line.get("zoom", 1.0) == zoom
+    )
 
 
 def centre_crop(frames: np.ndarray, zoom: float) -> np.ndarray:
@@ -569,7 +577,8 @@ def read_scores(run: Path) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for line in (run / "scores.jsonl").read_text().splitlines():
         o = json.loads(line)
-        if o["model_id"] == meta["model_id"] and o.get("zoom", 1.0) == meta.get("zoom", 1.0):
+        hash_ = meta.get("content_hash")
+        if score_matches(o, meta["model_id"], hash_, meta["rule"], meta.get("zoom", 1.0)):
             out[o["id"]] = o
     return out
 
