@@ -5,6 +5,8 @@
 //! does and gives f32's rewards to a hundredth of bf16's difference;
 //! one batch over several requests gives each request's own scores, encoding identical frames
 //! once.
+mod common;
+
 use adapt2reward::config::Precision;
 use adapt2reward::init::{init_model, BackboneSource};
 use adapt2reward::model::batch::BatchRequest;
@@ -20,19 +22,27 @@ fn tiny(dir: &std::path::Path) -> RewardModel {
     load_model(&out, &[], &Device::Cpu).expect("load").model
 }
 
+/// The tiny model scoring at test-time `views` (e.g. "1,0.5").
+fn tiny_at_views(dir: &std::path::Path, views: &str) -> RewardModel {
+    let mut model = tiny(dir);
+    model.config.views = adapt2reward::views::Views::parse(views).expect("views");
+    model
+}
+
+/// One request's scores through `score_batch`, alone.
+fn batch_alone(model: &mut RewardModel, images: &[f32]) -> Vec<adapt2reward::TrajectoryScore> {
+    let request = [BatchRequest {
+        instruction: "closing drawer",
+        images,
+    }];
+    let (mut results, _) = model.score_batch(&request, &|_| false).expect("batch");
+    results.remove(0).expect("scored").expect("ok")
+}
+
 /// Deterministic pseudo-random frames in [-1, 1]: [n, 3, H, W] values.
 fn frames(model: &RewardModel, n: usize, seed: u32) -> Vec<f32> {
     let c = &model.config;
-    let len = n * 3 * c.image_height * c.image_width;
-    let mut x = seed.wrapping_mul(2654435761).wrapping_add(1);
-    (0..len)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 17;
-            x ^= x << 5;
-            (x % 2001) as f32 / 1000.0 - 1.0
-        })
-        .collect()
+    common::pseudo_random_values(n * 3 * c.image_height * c.image_width, seed)
 }
 
 fn images(model: &RewardModel, data: Vec<f32>) -> Tensor {
@@ -240,7 +250,10 @@ fn batch_matches_alone(precision: Precision) {
             images: &b,
         },
     ];
+    let passes = model.video_pass_count();
     let (results, stats) = model.score_batch(&requests, &|_| false).expect("batch");
+    // Both requests' trajectories went through the temporal encoder in one pass.
+    assert_eq!(model.video_pass_count() - passes, 1);
     assert_eq!(stats.requests, 2);
     assert_eq!(stats.frames, 5 * t);
     assert_eq!(stats.unique_frames, 5 * t - t - 1);
@@ -313,13 +326,75 @@ fn a_batch_stops_between_chunks_once_every_caller_is_gone() {
 }
 
 #[test]
+fn many_small_requests_share_one_temporal_pass_and_large_ones_run_in_blocks() {
+    use adapt2reward::model::batch::TEMPORAL_BLOCK_ROWS;
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut model = tiny_at_views(tmp.path(), "1,0.5");
+    let t = model.config.frames;
+    let per = 3 * model.config.image_height * model.config.image_width;
+    // 16 requests of one trajectory at two views (each frame's views side by side).
+    let data: Vec<Vec<f32>> = (0..16).map(|k| frames(&model, 2 * t, 10 + k)).collect();
+    let requests: Vec<BatchRequest<'_>> = data
+        .iter()
+        .map(|d| BatchRequest {
+            instruction: "closing drawer",
+            images: d,
+        })
+        .collect();
+    let passes = model.video_pass_count();
+    let (results, _) = model.score_batch(&requests, &|_| false).expect("batch");
+    assert_eq!(
+        model.video_pass_count() - passes,
+        1,
+        "16 requests, one pass"
+    );
+    for (d, r) in data.iter().zip(&results) {
+        let got = r.as_ref().expect("scored").as_ref().expect("ok");
+        let alone = batch_alone(&mut model, d);
+        assert!((got[0].reward - alone[0].reward).abs() < 1e-5);
+    }
+    // One request of more trajectory-views than a block holds runs in ceil(groups / block)
+    // passes, each trajectory with its own score.
+    let positions = model
+        .frame_tokens(&images(&model, frames(&model, 1, 1)))
+        .expect("tokens")
+        .dim(1)
+        .expect("dim");
+    let block = TEMPORAL_BLOCK_ROWS / (t * positions);
+    let n = block; // trajectories: 2n trajectory-views, so two passes
+    let big = frames(&model, n * 2 * t, 99);
+    let passes = model.video_pass_count();
+    let (results, _) = model
+        .score_batch(
+            &[BatchRequest {
+                instruction: "closing drawer",
+                images: &big,
+            }],
+            &|_| false,
+        )
+        .expect("big");
+    assert_eq!(model.video_pass_count() - passes, 2);
+    let got = results[0].as_ref().expect("scored").as_ref().expect("ok");
+    assert_eq!(got.len(), n);
+    for j in [0, n / 2 - 1, n / 2, n - 1] {
+        let one = &big[j * 2 * t * per..(j + 1) * 2 * t * per];
+        let alone = batch_alone(&mut model, one);
+        assert!(
+            (got[j].reward - alone[0].reward).abs() < 1e-5,
+            "trajectory {j}: {} in blocks, {} alone",
+            got[j].reward,
+            alone[0].reward
+        );
+    }
+}
+
+#[test]
 fn test_time_views_score_each_view_and_average() {
     use adapt2reward::input::InputBuilder;
     use adapt2reward::preprocess::FrameRef;
     use adapt2reward::views::Views;
     let tmp = tempfile::tempdir().expect("tmp");
-    let mut model = tiny(tmp.path());
-    model.config.views = Views::parse("1,0.5").expect("views");
+    let mut model = tiny_at_views(tmp.path(), "1,0.5");
     let t = model.config.frames;
     // 3 trajectories of 9 raw 40x30 frames with structure off-centre, so the views differ.
     let (w, h, n) = (40u32, 30u32, 9usize);

@@ -8,6 +8,12 @@ use candle_core::Tensor;
 
 use super::reward_model::{scores_from_features, RewardModel, TrajectoryScore};
 
+/// Token rows (trajectory-views × T frames × token positions) the temporal encoder and video
+/// projection take at once in [`RewardModel::score_batch`]: the default model's 300 × 2-view
+/// request runs in blocks of 40 trajectory-views instead of all 600 at once, and 16 requests
+/// of one rollout each in one block instead of 16.
+pub const TEMPORAL_BLOCK_ROWS: usize = 8192;
+
 /// One request of a batch: N trajectories of T preprocessed frames at the model's V test-time
 /// views ([N·T·V, 3, H, W] values, laid out as `crate::input` fills them).
 pub struct BatchRequest<'a> {
@@ -95,8 +101,16 @@ impl RewardModel {
                 ))));
                 continue;
             }
-            live.push((i, frames.len(), r.images.len() / per));
-            frames.extend(r.images.chunks_exact(per));
+            // The request lays its frames out trajectory-, frame-, then view-major (each
+            // picked frame's views side by side, `crate::input`); the encoder's input per
+            // (trajectory, view) is that view's T frames, so they are listed in that order.
+            let laid: Vec<&[f32]> = r.images.chunks_exact(per).collect();
+            live.push((i, frames.len(), laid.len()));
+            for j in 0..laid.len() / (t * v) {
+                for k in 0..v {
+                    frames.extend((0..t).map(|f| laid[(j * t + f) * v + k]));
+                }
+            }
         }
         let (index, unique) = dedup_frames(&frames);
         let stats = BatchStats {
@@ -107,34 +121,35 @@ impl RewardModel {
         if live.is_empty() {
             return Ok((results, stats));
         }
-        let mut data = Vec::with_capacity(unique.len() * per);
-        for &u in &unique {
-            data.extend_from_slice(frames[u]);
-        }
         let device = self.device().clone();
-        let images = Tensor::from_vec(data, (unique.len(), 3, h, w), &device)?;
+        let distinct: Vec<&[f32]> = unique.iter().map(|&u| frames[u]).collect();
         let all_cancelled = || live.iter().all(|&(i, _, _)| cancelled(i));
-        let tokens = self.frame_tokens_cancellable(&images, &all_cancelled)?;
+        let tokens = self.frame_tokens_of(&distinct, &all_cancelled)?;
+        drop(distinct);
         let tau = self.temperature()?;
         let rule = self.config.reward;
+        // The temporal encoder and video projection run on blocks of trajectory-views taken
+        // across the requests (many small requests make one block: the projection's large
+        // weight is read once per block, not once per request), so what they allocate is
+        // bounded by a block whatever the batch's size. `index` lists the live requests'
+        // frames in order, T per trajectory-view.
+        let group_rows = t * tokens.dim(1)?;
+        let block = (TEMPORAL_BLOCK_ROWS / group_rows).max(1);
+        let mut videos = Vec::with_capacity(index.len().div_ceil(block * t));
+        for part in index.chunks(block * t) {
+            let idx: Vec<u32> = part.iter().map(|&s| s as u32).collect();
+            let idx = Tensor::from_vec(idx, part.len(), &device)?;
+            videos.push(self.video_features(&tokens.index_select(&idx, 0)?)?);
+        }
+        let video = Tensor::cat(&videos, 0)?;
         for &(i, first, n) in &live {
             if cancelled(i) {
                 continue;
             }
             let scored = (|| -> crate::Result<Vec<TrajectoryScore>> {
                 let feats = self.instruction_features(requests[i].instruction)?;
-                // Frames trajectory-, frame-, then view-major; the encoder's input per
-                // (trajectory, view): its T frames at that view.
-                let slots = &index[first..first + n];
-                let idx: Vec<u32> = (0..n / (t * v))
-                    .flat_map(|j| {
-                        (0..v).flat_map(move |k| (0..t).map(move |f| (j * t + f) * v + k))
-                    })
-                    .map(|s| slots[s] as u32)
-                    .collect();
-                let idx = Tensor::from_vec(idx, n, &device)?;
-                let video = self.video_features(&tokens.index_select(&idx, 0)?)?;
-                let per_view = scores_from_features(&video, &feats, tau, rule)?;
+                let own = video.narrow(0, first / t, n / t)?;
+                let per_view = scores_from_features(&own, &feats, tau, rule)?;
                 Ok(per_view.chunks(v).map(TrajectoryScore::mean).collect())
             })();
             results[i] = Some(scored);

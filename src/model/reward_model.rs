@@ -112,6 +112,8 @@ pub struct RewardModel {
     cache: TextCache,
     /// Text-encoder forwards run so far (one per batch of sentences).
     text_forwards: AtomicU64,
+    /// Temporal-encoder and video-projection passes run so far (`video_features` calls).
+    video_passes: AtomicU64,
     device: Device,
     /// Frame-encoder layers run without gradient (all of them outside training).
     pub frozen_frame_layers: usize,
@@ -144,6 +146,7 @@ impl RewardModel {
             task_names,
             cache: TextCache::default(),
             text_forwards: AtomicU64::new(0),
+            video_passes: AtomicU64::new(0),
             device,
         }
     }
@@ -215,6 +218,11 @@ impl RewardModel {
         self.text_forwards.load(Ordering::Relaxed)
     }
 
+    /// Temporal-encoder passes (`video_features` calls) run so far.
+    pub fn video_pass_count(&self) -> u64 {
+        self.video_passes.load(Ordering::Relaxed)
+    }
+
     /// The instruction-feature cache (its size and hit counts).
     pub fn text_cache(&self) -> &TextCache {
         &self.cache
@@ -278,29 +286,67 @@ impl RewardModel {
                 candle_core::bail!("cancelled");
             }
             let len = chunk.min(m - start);
-            let chunk_images = images.narrow(0, start, len)?;
-            let tokens = if self.frozen_frame_layers >= self.frame_encoder.num_layers() {
-                self.frame_encoder.forward(&chunk_images)?
-            } else {
-                let split = self.frozen_frame_layers;
-                let h = self
-                    .frame_encoder
-                    .forward_until(&chunk_images, split)?
-                    .detach();
-                self.frame_encoder.forward_from(&h, split)?
-            };
-            outs.push(pool_frame_tokens_with_regions(
-                &tokens,
-                self.config.patch_grid(),
-                self.config.temporal.region_grid,
-            )?);
+            outs.push(self.encode_chunk(&images.narrow(0, start, len)?)?);
             start += len;
         }
         Tensor::cat(&outs, 0)
     }
 
+    /// Inference only (no gradient reaches the frame encoder): as `frame_tokens_cancellable`
+    /// for frames given as slices of 3·H·W values each, wherever they lie (a batch's
+    /// distinct frames). Only one chunk of frames is copied into a tensor at a time, and each
+    /// chunk's tokens go straight into the one output buffer, so the frames are never copied
+    /// whole and the tokens are not concatenated ([M, P, D] f32).
+    pub fn frame_tokens_of(
+        &self,
+        frames: &[&[f32]],
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Tensor> {
+        let (h, w) = (self.config.image_height, self.config.image_width);
+        let chunk = self.config.max_batch_frames.max(1);
+        let mut out: Vec<f32> = Vec::new();
+        let mut per_frame = (0, 0);
+        for group in frames.chunks(chunk) {
+            if cancelled() {
+                candle_core::bail!("cancelled");
+            }
+            let mut data = Vec::with_capacity(group.len() * 3 * h * w);
+            for f in group {
+                data.extend_from_slice(f);
+            }
+            let images = Tensor::from_vec(data, (group.len(), 3, h, w), self.device())?;
+            let tokens = self.encode_chunk(&images)?;
+            let (_, p, d) = tokens.dims3()?;
+            if out.capacity() == 0 {
+                out.reserve_exact(frames.len() * p * d);
+                per_frame = (p, d);
+            }
+            let tokens = tokens.to_dtype(candle_core::DType::F32)?.flatten_all()?;
+            out.extend_from_slice(&tokens.to_vec1::<f32>()?);
+        }
+        let (p, d) = per_frame;
+        Tensor::from_vec(out, (frames.len(), p, d), self.device())
+    }
+
+    /// One chunk of frames [C, 3, H, W] → pooled tokens [C, P, D].
+    fn encode_chunk(&self, images: &Tensor) -> Result<Tensor> {
+        let tokens = if self.frozen_frame_layers >= self.frame_encoder.num_layers() {
+            self.frame_encoder.forward(images)?
+        } else {
+            let split = self.frozen_frame_layers;
+            let h = self.frame_encoder.forward_until(images, split)?.detach();
+            self.frame_encoder.forward_from(&h, split)?
+        };
+        pool_frame_tokens_with_regions(
+            &tokens,
+            self.config.patch_grid(),
+            self.config.temporal.region_grid,
+        )
+    }
+
     /// Video features [N, E] (L2-normalised) from frame tokens [N·T, P, D].
     pub fn video_features(&self, frame_tokens: &Tensor) -> Result<Tensor> {
+        self.video_passes.fetch_add(1, Ordering::Relaxed);
         let (m, p, d) = frame_tokens.dims3()?;
         let t = self.config.frames;
         let x = frame_tokens.reshape((m / t, t, p, d))?;

@@ -307,3 +307,16 @@ pub async fn serving_client(addr: &str) -> RewardClient {
 pub fn deadline_passed(code: tonic::Code) -> bool {
     matches!(code, tonic::Code::DeadlineExceeded | tonic::Code::Cancelled)
 }
+
+/// Deterministic pseudo-random values in [-1, 1] (xorshift32 from `seed`): stand-in frames.
+pub fn pseudo_random_values(len: usize, seed: u32) -> Vec<f32> {
+    let mut x = seed.wrapping_mul(2654435761).wrapping_add(1);
+    (0..len)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x % 2001) as f32 / 1000.0 - 1.0
+        })
+        .collect()
+}
