@@ -126,6 +126,9 @@ impl RewardModel {
         let all_cancelled = || live.iter().all(|&(i, _, _)| cancelled(i));
         let tokens = self.frame_tokens_of(&distinct, &all_cancelled)?;
         drop(distinct);
+        if all_cancelled() {
+            return Ok((results, stats));
+        }
         let tau = self.temperature()?;
         let rule = self.config.reward;
         // The temporal encoder and video projection run on blocks of trajectory-views taken
