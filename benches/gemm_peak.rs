@@ -5,7 +5,8 @@
 //! and as a share of the peak, and the fused attention kernel alone at the same shape (its time
 //! for the 12 layers as a share of the whole encoder's); last, the default model's temporal
 //! encoder over 300 trajectories' frame tokens at several block sizes (rows per block of its
-//! inference path, alternating) and its video projection. Run: `cargo bench --bench gemm_peak`
+//! inference path, alternating) and its video projection (whole, and in blocks of 40 rows on
+//! the stored weight and on its transposed copy). Run: `cargo bench --bench gemm_peak`
 //! (libdnnl2 installed).
 use std::time::Instant;
 
@@ -306,6 +307,37 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
             "video projection [{n}x{}] -> {}           {s:>8.3} s",
             v.dim(1).expect("dim"),
             model.config.embed_dim
+        );
+        // In blocks of 40 rows (`score_batch`'s temporal blocks at one view): candle's Linear
+        // on the stored [E, K] weight, whose transpose its matmul repacks on every call,
+        // against the contiguous transposed copy `RewardModel::prepare_inference` keeps.
+        let proj = &model.adapter.video_proj;
+        let weight_t = proj
+            .weight()
+            .t()
+            .and_then(|w| w.contiguous())
+            .expect("copy");
+        let in_blocks = |f: &dyn Fn(&Tensor)| {
+            for b in (0..n).step_by(40) {
+                f(&v.narrow(0, b, 40.min(n - b)).expect("block"));
+            }
+        };
+        let stored = median(3, || {
+            in_blocks(&|x| {
+                candle_nn::Module::forward(proj, x).expect("projection");
+            })
+        });
+        let copied = median(3, || {
+            in_blocks(&|x| {
+                let y = x.matmul(&weight_t).expect("projection");
+                if let Some(b) = proj.bias() {
+                    y.broadcast_add(b).expect("bias");
+                }
+            })
+        });
+        println!(
+            "video projection in blocks of 40 rows: stored weight {stored:.3} s, transposed copy {copied:.3} s ({:.2}x)",
+            stored / copied
         );
     }
 }

@@ -114,6 +114,11 @@ pub struct RewardModel {
     text_forwards: AtomicU64,
     /// Temporal-encoder and video-projection passes run so far (`video_features` calls).
     video_passes: AtomicU64,
+    /// Set by [`RewardModel::prepare_inference`]: the video projection's weight transposed
+    /// once into a contiguous [K, E] matrix, and its bias. candle's matmul repacks the stored
+    /// [E, K] weight's transpose (79 MB for the default) on every call: about 80 ms a block of
+    /// 37 rows on the AVX512-BF16 machine, against 12 ms from the contiguous copy.
+    video_proj_inference: Option<(Tensor, Option<Tensor>)>,
     device: Device,
     /// Frame-encoder layers run without gradient (all of them outside training).
     pub frozen_frame_layers: usize,
@@ -147,6 +152,7 @@ impl RewardModel {
             cache: TextCache::default(),
             text_forwards: AtomicU64::new(0),
             video_passes: AtomicU64::new(0),
+            video_proj_inference: None,
             device,
         }
     }
@@ -155,8 +161,9 @@ impl RewardModel {
     /// [`FrameEncoder::prepare_inference`]), and, where oneDNN is here, the temporal encoder
     /// onto its matmuls in the same precision (bf16 inputs, f32 accumulation and residual
     /// stream; with region tokens its 2 layers over every position of every frame are about a
-    /// sixth of a trajectory's FLOPs, a third of its time when they stayed in f32). Never on a
-    /// model being trained.
+    /// sixth of a trajectory's FLOPs, a third of its time when they stayed in f32), and the
+    /// video projection onto a contiguous transposed copy of its weight. Never on a model being
+    /// trained: later changes to the adapter's weights would not reach these copies.
     pub fn prepare_inference(&mut self, precision: crate::config::Precision) -> Result<()> {
         use super::onednn::MatmulType;
         self.frame_encoder.prepare_inference(precision)?;
@@ -169,6 +176,8 @@ impl RewardModel {
             };
             self.adapter.temporal.prepare_inference(ty)?;
         }
+        let proj = &self.adapter.video_proj;
+        self.video_proj_inference = Some((proj.weight().t()?.contiguous()?, proj.bias().cloned()));
         Ok(())
     }
 
@@ -351,7 +360,17 @@ impl RewardModel {
         let t = self.config.frames;
         let x = frame_tokens.reshape((m / t, t, p, d))?;
         let v = self.adapter.temporal.forward(&x)?;
-        l2_normalize(&self.adapter.video_proj.forward(&v)?)
+        let projected = match &self.video_proj_inference {
+            Some((weight_t, bias)) => {
+                let y = v.matmul(weight_t)?;
+                match bias {
+                    Some(b) => y.broadcast_add(b)?,
+                    None => y,
+                }
+            }
+            None => self.adapter.video_proj.forward(&v)?,
+        };
+        l2_normalize(&projected)
     }
 
     /// Scores N trajectories of T preprocessed frames each, at one view: images [N·T, 3, H, W]
