@@ -310,13 +310,8 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
         );
         // In blocks of 40 rows (`score_batch`'s temporal blocks at one view): candle's Linear
         // on the stored [E, K] weight, whose transpose its matmul repacks on every call,
-        // against the contiguous transposed copy `RewardModel::prepare_inference` keeps.
-        let proj = &model.adapter.video_proj;
-        let weight_t = proj
-            .weight()
-            .t()
-            .and_then(|w| w.contiguous())
-            .expect("copy");
+        // against `RewardModel::project_video` on the contiguous transposed copy that
+        // `prepare_inference` keeps.
         let in_blocks = |f: &dyn Fn(&Tensor)| {
             for b in (0..n).step_by(40) {
                 f(&v.narrow(0, b, 40.min(n - b)).expect("block"));
@@ -324,15 +319,12 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
         };
         let stored = median(3, || {
             in_blocks(&|x| {
-                candle_nn::Module::forward(proj, x).expect("projection");
+                candle_nn::Module::forward(&model.adapter.video_proj, x).expect("projection");
             })
         });
         let copied = median(3, || {
             in_blocks(&|x| {
-                let y = x.matmul(&weight_t).expect("projection");
-                if let Some(b) = proj.bias() {
-                    y.broadcast_add(b).expect("bias");
-                }
+                model.project_video(x).expect("projection");
             })
         });
         println!(

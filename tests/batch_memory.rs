@@ -93,17 +93,10 @@ fn a_batch_grows_by_its_tokens_alone() {
     let (rewards, extra_large) = score_counted(&mut model, &images);
 
     let frames = (large - small) * t * v;
-    let one = candle_core::Tensor::zeros(
-        (1, 3, c.image_height, c.image_width),
-        candle_core::DType::F32,
-        &Device::Cpu,
-    )
-    .expect("a frame");
-    let (_, positions, dim) = model
-        .frame_tokens(&one)
-        .expect("tokens")
-        .dims3()
-        .expect("3d");
+    let (positions, dim) = (
+        c.temporal.positions_per_frame(),
+        c.frame_encoder.hidden_size,
+    );
     let per_frame = positions * dim * 4;
     let (token_growth, frame_growth) = (frames * per_frame, (large - small) * traj * 4);
     let growth = extra_large.saturating_sub(extra_small);

@@ -1081,16 +1081,8 @@ fn test_time_views_are_served_as_the_mean_of_their_views() {
                 (info.views, batch)
             });
             // The client CLI's `info` shows them too.
-            let out = std::process::Command::new(common::bin("a2r-client"))
-                .args(["--addr", &server.addr, "info"])
-                .output()
-                .expect("a2r-client info");
-            assert!(
-                out.status.success(),
-                "{}",
-                String::from_utf8_lossy(&out.stderr)
-            );
-            let json: serde_json::Value = serde_json::from_slice(&out.stdout).expect("info json");
+            let out = common::run_bin("a2r-client", ["--addr", &server.addr, "info"]);
+            let json: serde_json::Value = serde_json::from_str(&out).expect("info json");
             assert_eq!(json["views"], serde_json::json!(views));
             (views, batch)
         })

@@ -355,12 +355,7 @@ fn many_small_requests_share_one_temporal_pass_and_large_ones_run_in_blocks() {
     }
     // One request of more trajectory-views than a block holds runs in ceil(groups / block)
     // passes, each trajectory with its own score.
-    let positions = model
-        .frame_tokens(&images(&model, frames(&model, 1, 1)))
-        .expect("tokens")
-        .dim(1)
-        .expect("dim");
-    let block = TEMPORAL_BLOCK_ROWS / (t * positions);
+    let block = TEMPORAL_BLOCK_ROWS / (t * model.config.temporal.positions_per_frame());
     let n = block; // trajectories: 2n trajectory-views, so two passes
     let big = frames(&model, n * 2 * t, 99);
     let passes = model.video_pass_count();
@@ -386,6 +381,30 @@ fn many_small_requests_share_one_temporal_pass_and_large_ones_run_in_blocks() {
             alone[0].reward
         );
     }
+}
+
+#[test]
+fn a_batch_whose_callers_left_during_the_frame_pass_skips_the_temporal_encoder() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut model = tiny(tmp.path());
+    let t = model.config.frames;
+    let data = frames(&model, 2 * t, 5);
+    let requests = [BatchRequest {
+        instruction: "closing drawer",
+        images: &data,
+    }];
+    // Asked once when the batch is gathered and once before the frame pass's one chunk; gone
+    // from the third question on, i.e. once the frames are encoded.
+    let asked = std::cell::Cell::new(0);
+    let cancelled = |_| {
+        asked.set(asked.get() + 1);
+        asked.get() > 2
+    };
+    let passes = model.video_pass_count();
+    let (results, stats) = model.score_batch(&requests, &cancelled).expect("batch");
+    assert_eq!(stats.unique_frames, 2 * t, "the frames were encoded");
+    assert!(results[0].is_none(), "a caller that left gets nothing");
+    assert_eq!(model.video_pass_count(), passes, "no temporal pass");
 }
 
 #[test]

@@ -312,28 +312,21 @@ impl RewardModel {
         cancelled: &dyn Fn() -> bool,
     ) -> Result<Tensor> {
         let (h, w) = (self.config.image_height, self.config.image_width);
-        let chunk = self.config.max_batch_frames.max(1);
-        let mut out: Vec<f32> = Vec::new();
-        let mut per_frame = (0, 0);
-        for group in frames.chunks(chunk) {
+        let (p, d) = (
+            self.config.temporal.positions_per_frame(),
+            self.config.frame_encoder.hidden_size,
+        );
+        let mut out: Vec<f32> = Vec::with_capacity(frames.len() * p * d);
+        for group in frames.chunks(self.config.max_batch_frames.max(1)) {
             if cancelled() {
                 candle_core::bail!("cancelled");
             }
-            let mut data = Vec::with_capacity(group.len() * 3 * h * w);
-            for f in group {
-                data.extend_from_slice(f);
-            }
+            let data: Vec<f32> = group.concat();
             let images = Tensor::from_vec(data, (group.len(), 3, h, w), self.device())?;
             let tokens = self.encode_chunk(&images)?;
-            let (_, p, d) = tokens.dims3()?;
-            if out.capacity() == 0 {
-                out.reserve_exact(frames.len() * p * d);
-                per_frame = (p, d);
-            }
             let tokens = tokens.to_dtype(candle_core::DType::F32)?.flatten_all()?;
             out.extend_from_slice(&tokens.to_vec1::<f32>()?);
         }
-        let (p, d) = per_frame;
         Tensor::from_vec(out, (frames.len(), p, d), self.device())
     }
 
@@ -360,17 +353,18 @@ impl RewardModel {
         let t = self.config.frames;
         let x = frame_tokens.reshape((m / t, t, p, d))?;
         let v = self.adapter.temporal.forward(&x)?;
-        let projected = match &self.video_proj_inference {
-            Some((weight_t, bias)) => {
-                let y = v.matmul(weight_t)?;
-                match bias {
-                    Some(b) => y.broadcast_add(b)?,
-                    None => y,
-                }
-            }
-            None => self.adapter.video_proj.forward(&v)?,
-        };
-        l2_normalize(&projected)
+        l2_normalize(&self.project_video(&v)?)
+    }
+
+    /// The video projection [N, K] → [N, E] (before normalisation): on the contiguous
+    /// transposed weight once [`RewardModel::prepare_inference`] made it, else the adapter's
+    /// `Linear`. Public for `benches/gemm_peak.rs`, which times the two.
+    pub fn project_video(&self, v: &Tensor) -> Result<Tensor> {
+        match &self.video_proj_inference {
+            Some((weight_t, Some(bias))) => v.matmul(weight_t)?.broadcast_add(bias),
+            Some((weight_t, None)) => v.matmul(weight_t),
+            None => self.adapter.video_proj.forward(v),
+        }
     }
 
     /// Scores N trajectories of T preprocessed frames each, at one view: images [N·T, 3, H, W]

@@ -49,14 +49,20 @@ pub fn tiny_model(dir: &Path, seed: u64) -> PathBuf {
 
 /// Runs `a2r ARGS` and returns its stdout, failing the test with its stderr if it fails.
 pub fn run_a2r<S: AsRef<OsStr>>(args: impl IntoIterator<Item = S>) -> String {
+    run_bin("a2r", args)
+}
+
+/// Runs the workspace binary `name` with ARGS and returns its stdout, failing the test with
+/// its stderr if it fails.
+pub fn run_bin<S: AsRef<OsStr>>(name: &str, args: impl IntoIterator<Item = S>) -> String {
     let args: Vec<S> = args.into_iter().collect();
-    let out = Command::new(bin("a2r"))
+    let out = Command::new(bin(name))
         .args(&args)
         .output()
-        .expect("run a2r");
+        .unwrap_or_else(|e| panic!("run {name}: {e}"));
     assert!(
         out.status.success(),
-        "a2r {:?} failed:\n{}",
+        "{name} {:?} failed:\n{}",
         args.iter().map(AsRef::as_ref).collect::<Vec<&OsStr>>(),
         String::from_utf8_lossy(&out.stderr)
     );
