@@ -45,7 +45,6 @@ if [ -z "${SKIP_HELDOUT:-}" ]; then
   done
 fi
 
-w=${SIZE%x*}; h=${SIZE#*x}
 targs=(); for t in "${INSTR[@]}"; do targs+=(--task "$t"); done
 models=()
 # SKIP_COMMITTED=1 leaves the committed models out of the measurements (measured before).
@@ -81,10 +80,12 @@ fit() {
   fi
   models+=("$name=$run/model")
 }
+# SIZE (WxH, default 112x84) is the input size; `SIZE=168x112 train …` sets it for one model.
 train() {
   local name=$1 rule=$2 aug=$3 epochs=$4 grid=${5:-} variants=${6:-randomized}
   local data=${7:-$DATA/randomized}
   wanted "$name" || return 0
+  local w=${SIZE%x*} h=${SIZE#*x}
   local base="$RUNS/base-$SIZE-$rule${grid:+-regions$grid}"
   [ -f "$base/model.json" ] || "$A2R" init-model --out "$base" --image-width "$w" --image-height "$h" \
     --sampling "$rule" ${grid:+--region-grid "$grid"} --model-id "dinov2-s-minilm-$SIZE-untrained"
@@ -95,6 +96,10 @@ train rand-a2r-112x84-aug0-regions segment-middle 0 4 4x3
 train mix-a2r-112x84-aug2-regions segment-middle 2 8 4x3 "randomized train"
 # The same with one region per patch (8x6 at 112x84): the faucet's handle covers few patches.
 train mix-a2r-112x84-aug2-regions8x6 segment-middle 2 8 8x6 "randomized train"
+# A larger input with one region per patch (12x8 at 168x112): as many patches per frame as the
+# default's two views at 112x84 (2 x 8x6), so it costs about the same to serve, and the whole
+# frame at 1.5x the resolution, where the faucet's handle and the cups are a few patches.
+SIZE=168x112 train mix-a2r-168x112-aug2-regions12x8 segment-middle 2 8 12x8 "randomized train"
 # Twice the randomised scenes: $DATA/randomized and a second seed's 1,600 episodes
 # (`DATA=data/metaworld-extra SEED=1 scripts/experiments/collect_randomized.sh`), merged.
 EXTRA=${EXTRA:-data/metaworld-extra}

@@ -12,6 +12,10 @@ apply on top of these crops.
 
     python scripts/experiments/zoom_heldout.py --data data/metaworld/heldout \\
         --addr 127.0.0.1:50191 --zooms 1 0.85 0.7 0.55 --out runs/zoom-heldout
+
+``--combine RUN...`` scores nothing: it averages the cached scores of several such runs (e.g.
+two models served in turn: an ensemble) per (episode, zoom) and writes the same tables for
+the means into ``OUT``.
 """
 
 from __future__ import annotations
@@ -44,9 +48,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--zooms", type=float, nargs="+", default=[1.0, 0.7])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--combine", type=Path, nargs="+", default=None, metavar="RUN")
     args = ap.parse_args(argv)
     ds = EpisodeDataset.open(args.data)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.combine:
+        runs = [_read_scores(run / "scores.jsonl") for run in args.combine]
+        ids = sorted({o["model_id"] for r in runs for o in r.values()})
+        shared = set.intersection(*(set(r) for r in runs))
+        scored = {
+            key: {
+                field: float(np.mean([r[key][field] for r in runs]))
+                for field in ("reward", "success_probability")
+            }
+            for key in shared
+        }
+        return _write_tables(ds, scored, args.zooms, args.out, "+".join(ids))
     path = args.out / "scores.jsonl"
     with RewardClient(args.addr) as client:
         client.wait_for_health(timeout=300.0)
@@ -86,10 +103,30 @@ def main(argv: list[str] | None = None) -> int:
                             f"[zoom {zoom}] {done} scored, {time.time() - t0:.0f} s",
                             file=sys.stderr,
                         )
-    views = [f"zoom{z:g}" for z in args.zooms] + ["mean"]
+    return _write_tables(ds, scored, args.zooms, args.out, model_id)
+
+
+def _read_scores(path: Path) -> dict[tuple[str, float], dict[str, Any]]:
+    """A run's cached scores by (episode, zoom), each with its model id (``model_id``)."""
+    scored: dict[tuple[str, float], dict[str, Any]] = {}
+    for line in path.read_text().splitlines():
+        o = json.loads(line)
+        scored[(o["id"], o["zoom"])] = o
+    return scored
+
+
+def _write_tables(
+    ds: EpisodeDataset,
+    scored: dict[tuple[str, float], Any],
+    zooms: list[float],
+    out: Path,
+    model_id: str,
+) -> int:
+    """``auc.csv`` and ``auc.md`` of the scored episodes, per task x variant and view."""
+    views = [f"zoom{z:g}" for z in zooms] + ["mean"]
     groups: dict[tuple[str, str], list[Any]] = {}
     for r in ds.records:
-        if all((r.id, z) in scored for z in args.zooms):
+        if all((r.id, z) in scored for z in zooms):
             groups.setdefault(
                 (str(r.metadata.get("task_key", r.instruction)), r.variant), []
             ).append(r)
@@ -97,14 +134,14 @@ def main(argv: list[str] | None = None) -> int:
     for (task, variant), recs in sorted(groups.items()):
         row: dict[str, Any] = {"task": task, "variant": variant, "episodes": len(recs)}
         for field, short in (("success_probability", "p"), ("reward", "r")):
-            per_view = [[float(scored[(r.id, z)][field]) for z in args.zooms] for r in recs]
+            per_view = [[float(scored[(r.id, z)][field]) for z in zooms] for r in recs]
             for k, view in enumerate(views):
                 vals = [float(np.mean(v)) if view == "mean" else v[k] for v in per_view]
                 row[f"{short}_{view}"] = _auc(
                     [(r.success, v) for r, v in zip(recs, vals, strict=True)]
                 )
         rows.append(row)
-    with (args.out / "auc.csv").open("w", newline="") as f:
+    with (out / "auc.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
         w.writeheader()
         w.writerows(rows)
@@ -124,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         sel = [r for r in rows if r["variant"] == variant]
         cells = " | ".join(f"{np.nanmean([r[f'p_{v}'] for r in sel]):.3f}" for v in views)
         lines.append(f"| mean | {variant} | {sum(r['episodes'] for r in sel)} | {cells} |")
-    (args.out / "auc.md").write_text("\n".join(lines) + "\n")
+    (out / "auc.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 
