@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from adapt2reward_sim.metaworld.sweep import centre_crop, roc_auc
+from adapt2reward_sim.metaworld.sweep import centre_crop, mean_scores, roc_auc
 
 from adapt2reward_client import RewardClient
 from adapt2reward_client.episodes import EpisodeDataset
@@ -55,15 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.combine:
         runs = [_read_scores(run / "scores.jsonl") for run in args.combine]
         ids = sorted({o["model_id"] for r in runs for o in r.values()})
-        shared = set.intersection(*(set(r) for r in runs))
-        scored = {
-            key: {
-                field: float(np.mean([r[key][field] for r in runs]))
-                for field in ("reward", "success_probability")
-            }
-            for key in shared
-        }
-        return _write_tables(ds, scored, args.zooms, args.out, "+".join(ids))
+        return _write_tables(ds, mean_scores(runs), args.zooms, args.out, "+".join(ids))
     path = args.out / "scores.jsonl"
     with RewardClient(args.addr) as client:
         client.wait_for_health(timeout=300.0)

@@ -41,7 +41,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -58,6 +58,9 @@ from .appearance import (
 from .env import MetaWorldTaskEnv
 from .tasks import TARGET_TASKS, get_task
 from .variants import TRAIN_CAMERA, SceneVariant, random_colours
+
+# A scored run's key: an episode id, or (episode id, zoom).
+K = TypeVar("K", str, tuple[str, float])
 
 AZIMUTHS = (-120, -90, -60, -30, 0, 30, 60, 90, 120)
 ELEVATIONS = (-15, -40, -65)
@@ -583,10 +586,11 @@ def read_scores(run: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def mean_scores(runs: Sequence[dict[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
-    """Per episode scored in every run: the mean reward and mean success probability."""
+def mean_scores(runs: Sequence[dict[K, dict[str, Any]]]) -> dict[K, dict[str, Any]]:
+    """Per episode scored in every run: the mean reward and mean success probability. Keys
+    are the runs' own (episode ids here; (episode id, zoom) in ``zoom_heldout.py``)."""
     common = set(runs[0]).intersection(*runs[1:]) if runs else set()
-    out: dict[str, dict[str, Any]] = {}
+    out: dict[K, dict[str, Any]] = {}
     for ep in sorted(common):
         ps = [r[ep]["success_probability"] for r in runs]
         out[ep] = {
