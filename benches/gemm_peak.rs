@@ -6,7 +6,7 @@
 //! for the 12 layers as a share of the whole encoder's); last, the default model's temporal
 //! encoder over 300 trajectories' frame tokens at several block sizes (rows per block of its
 //! inference path, alternating) and its video projection (whole, and in blocks of 40 rows on
-//! the stored weight and on its transposed copy). Run: `cargo bench --bench gemm_peak`
+//! the weight's stored layout and on the layout `prepare_inference` gives it). Run: `cargo bench --bench gemm_peak`
 //! (libdnnl2 installed).
 use std::time::Instant;
 
@@ -309,9 +309,14 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
             model.config.embed_dim
         );
         // In blocks of 40 rows (`score_batch`'s temporal blocks at one view): candle's Linear
-        // on the stored [E, K] weight, whose transpose its matmul repacks on every call,
-        // against `RewardModel::project_video` on the contiguous transposed copy that
-        // `prepare_inference` keeps.
+        // on the weight as checkpoints store it (a contiguous [E, K] matrix, whose transpose
+        // its matmul repacks on every call), against the layout `prepare_inference` leaves in
+        // the adapter (`transpose_storage`: the transpose of a contiguous [K, E] matrix).
+        let proj = &model.adapter.video_proj;
+        let stored_layout = candle_nn::Linear::new(
+            proj.weight().contiguous().expect("contiguous"),
+            proj.bias().cloned(),
+        );
         let in_blocks = |f: &dyn Fn(&Tensor)| {
             for b in (0..n).step_by(40) {
                 f(&v.narrow(0, b, 40.min(n - b)).expect("block"));
@@ -319,16 +324,16 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
         };
         let stored = median(3, || {
             in_blocks(&|x| {
-                candle_nn::Module::forward(&model.adapter.video_proj, x).expect("projection");
+                candle_nn::Module::forward(&stored_layout, x).expect("projection");
             })
         });
         let copied = median(3, || {
             in_blocks(&|x| {
-                model.project_video(x).expect("projection");
+                candle_nn::Module::forward(proj, x).expect("projection");
             })
         });
         println!(
-            "video projection in blocks of 40 rows: stored weight {stored:.3} s, transposed copy {copied:.3} s ({:.2}x)",
+            "video projection in blocks of 40 rows: stored layout {stored:.3} s, transposed layout {copied:.3} s ({:.2}x)",
             stored / copied
         );
     }

@@ -120,6 +120,31 @@ fn fused_f32_layers_give_the_training_layers_scores() {
 }
 
 #[test]
+fn prepared_video_projection_reads_a_contiguous_transpose_of_the_same_weight() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let reference = tiny(tmp.path());
+    let mut prepared = tiny(tmp.path());
+    prepared.prepare_inference(Precision::F32).expect("f32");
+    // Checkpoints load a contiguous [E, K] weight, whose transpose (what `Linear::forward`
+    // multiplies by) candle's matmul would repack on every call; prepared, that transpose is
+    // contiguous, and the adapter's `Linear` is the only projection the model holds.
+    let stored = reference.adapter.video_proj.weight();
+    let laid_out = prepared.adapter.video_proj.weight();
+    assert!(stored.is_contiguous() && !stored.t().expect("t").is_contiguous());
+    assert!(laid_out.t().expect("t").is_contiguous());
+    assert_eq!(stored.dims(), laid_out.dims());
+    let diff = (stored - laid_out)
+        .expect("diff")
+        .abs()
+        .expect("abs")
+        .max_all()
+        .expect("max")
+        .to_scalar::<f32>()
+        .expect("scalar");
+    assert_eq!(diff, 0.0, "the prepared weight is the stored one");
+}
+
+#[test]
 fn bf16_runs_where_the_cpu_has_bf16_and_stays_close_to_f32() {
     let tmp = tempfile::tempdir().expect("tmp");
     let mut bf16_model = tiny(tmp.path());

@@ -114,11 +114,6 @@ pub struct RewardModel {
     text_forwards: AtomicU64,
     /// Temporal-encoder and video-projection passes run so far (`video_features` calls).
     video_passes: AtomicU64,
-    /// Set by [`RewardModel::prepare_inference`]: the video projection's weight transposed
-    /// once into a contiguous [K, E] matrix, and its bias. candle's matmul repacks the stored
-    /// [E, K] weight's transpose (79 MB for the default) on every call: about 80 ms a block of
-    /// 37 rows on the AVX512-BF16 machine, against 12 ms from the contiguous copy.
-    video_proj_inference: Option<(Tensor, Option<Tensor>)>,
     device: Device,
     /// Frame-encoder layers run without gradient (all of them outside training).
     pub frozen_frame_layers: usize,
@@ -152,7 +147,6 @@ impl RewardModel {
             cache: TextCache::default(),
             text_forwards: AtomicU64::new(0),
             video_passes: AtomicU64::new(0),
-            video_proj_inference: None,
             device,
         }
     }
@@ -162,8 +156,9 @@ impl RewardModel {
     /// onto its matmuls in the same precision (bf16 inputs, f32 accumulation and residual
     /// stream; with region tokens its 2 layers over every position of every frame are about a
     /// sixth of a trajectory's FLOPs, a third of its time when they stayed in f32), and the
-    /// video projection onto a contiguous transposed copy of its weight. Never on a model being
-    /// trained: later changes to the adapter's weights would not reach these copies.
+    /// video projection's weight into the layout its matmul reads (see
+    /// [`transpose_storage`]). Never on a model being trained: later changes to the adapter's
+    /// weights would not reach these copies.
     pub fn prepare_inference(&mut self, precision: crate::config::Precision) -> Result<()> {
         use super::onednn::MatmulType;
         self.frame_encoder.prepare_inference(precision)?;
@@ -176,8 +171,7 @@ impl RewardModel {
             };
             self.adapter.temporal.prepare_inference(ty)?;
         }
-        let proj = &self.adapter.video_proj;
-        self.video_proj_inference = Some((proj.weight().t()?.contiguous()?, proj.bias().cloned()));
+        self.adapter.video_proj = transpose_storage(&self.adapter.video_proj)?;
         Ok(())
     }
 
@@ -353,18 +347,7 @@ impl RewardModel {
         let t = self.config.frames;
         let x = frame_tokens.reshape((m / t, t, p, d))?;
         let v = self.adapter.temporal.forward(&x)?;
-        l2_normalize(&self.project_video(&v)?)
-    }
-
-    /// The video projection [N, K] → [N, E] (before normalisation): on the contiguous
-    /// transposed weight once [`RewardModel::prepare_inference`] made it, else the adapter's
-    /// `Linear`. Public for `benches/gemm_peak.rs`, which times the two.
-    pub fn project_video(&self, v: &Tensor) -> Result<Tensor> {
-        match &self.video_proj_inference {
-            Some((weight_t, Some(bias))) => v.matmul(weight_t)?.broadcast_add(bias),
-            Some((weight_t, None)) => v.matmul(weight_t),
-            None => self.adapter.video_proj.forward(v),
-        }
+        l2_normalize(&self.adapter.video_proj.forward(&v)?)
     }
 
     /// Scores N trajectories of T preprocessed frames each, at one view: images [N·T, 3, H, W]
@@ -395,6 +378,18 @@ impl RewardModel {
             self.config.reward,
         )?)
     }
+}
+
+/// `linear` with its weight stored as the transpose of a contiguous [K, E] matrix: the same
+/// [E, K] weight to every reader, but the `weight.t()` that `Linear::forward` multiplies by is
+/// then contiguous, where from the stored [E, K] layout candle's matmul repacks that transpose
+/// (79 MB for the default's video projection) on every call: about 80 ms a block of 37 rows on
+/// the AVX512-BF16 machine, against 12 ms from this layout (`cargo bench --bench gemm_peak`,
+/// its `video projection` line). The new layout replaces the old one, so the weight is held
+/// once.
+pub fn transpose_storage(linear: &Linear) -> Result<Linear> {
+    let weight = linear.weight().t()?.contiguous()?.t()?;
+    Ok(Linear::new(weight, linear.bias().cloned()))
 }
 
 /// [M, 1 + P, D] → [M, 2, D]: [CLS] and the mean of the patch tokens.
