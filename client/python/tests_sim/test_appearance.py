@@ -175,9 +175,51 @@ def test_sweep_report_counts_cells_at_the_target_by_reward_and_success_probabili
     assert sweep.read_auc_csv(run / "auc.csv")[1]["heldout_band"] is True
     assert sweep.main(["report", "--runs", str(run), "--out", str(tmp_path / "rep")]) == 0
     table = (tmp_path / "rep" / "sweep_summary.md").read_text()
-    assert "| m | closing drawer | 0.850 | 0.700 | 2 | 0.700 | 0.100 | 3 | 0.885 | 0.850 | 1 |" in (
-        table
-    )
+    # Rows without intervals (runs scored before them) count no cell as surely below: n/a.
+    row_md = "| m | closing drawer | 0.850 | 0.700 | 2 | n/a | 0.700 | 0.100 | 3 | 0.885 | 0.850"
+    assert row_md + " | 1 | n/a |" in table
+
+
+def test_sweep_intervals_say_which_cells_are_below_the_target_beyond_their_sampling_error() -> None:
+    # Every pair ordered: the AUC is 1 and exact.
+    assert sweep.auc_interval(list(range(10, 18)), list(range(8))) == (1.0, 1.0)
+    assert all(math.isnan(v) for v in sweep.auc_interval([1.0], [0.0, 2.0]))
+    # Successes and failures interleaved: AUC near 0.5. With 16 + 16 episodes the interval's
+    # upper bound is under the cups' 0.80; with 2 + 2 the same AUC is within sampling error.
+    big = sweep.auc_interval([2.0 * i for i in range(16)], [2.0 * i + 1 for i in range(16)])
+    small = sweep.auc_interval([0.0, 2.0], [1.0, 3.0])
+    assert big[0] < 0.47 < big[1] < 0.80, big
+    assert small[1] > 0.80, small
+    # DeLong's variance against a bootstrap of the same cell (the half-width is 1.96 SE).
+    rng = np.random.default_rng(0)
+    pos, neg = rng.normal(1.0, 1.0, 16), rng.normal(0.0, 1.0, 16)
+    lo, hi = sweep.auc_interval(list(pos), list(neg))
+    boot = [
+        sweep.roc_auc(list(rng.choice(pos, 16)), list(rng.choice(neg, 16))) for _ in range(2000)
+    ]
+    assert abs((hi - lo) / (2 * 1.959964) - float(np.std(boot))) < 0.01
+
+    def row(cell: str, auc: float, hi: float, p_hi: float) -> dict:
+        return {
+            "task": "push_cup_away", "cell": cell, "kind": "camera", "heldout_band": False,
+            "auc_reward": auc, "auc_success_probability": auc, "auc_reward_hi95": hi,
+            "auc_success_probability_hi95": p_hi,
+        }  # fmt: skip
+
+    rows = [row("a", 0.60, 0.79, 0.81), row("b", 0.70, 0.95, 0.70), row("c", 0.95, 1.0, 1.0)]
+    s = sweep.summary(rows)["push_cup_away"]
+    # Two cells under the cups' 0.80, one of them surely by each score.
+    assert (s["at_target"], s["below_target"], s["p_below_target"]) == (1, 1, 1)
+
+
+def test_sweep_first_per_class_keeps_the_smaller_sweeps_episodes() -> None:
+    from types import SimpleNamespace
+
+    recs = [SimpleNamespace(id=f"t-c-{i:06d}", success=i % 3 == 0) for i in range(12)]
+    items = [(r, {"reward": float(i)}) for i, r in enumerate(reversed(recs))]
+    kept = sweep.first_per_class(items, 2)
+    assert [r.id for r, _ in kept] == ["t-c-000000", "t-c-000003", "t-c-000001", "t-c-000002"]
+    assert sweep.first_per_class(items, None) is items
 
 
 def test_sweep_collect_is_balanced_visible_and_resumable(tmp_path: Path) -> None:

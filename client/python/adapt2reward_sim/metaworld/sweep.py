@@ -21,8 +21,9 @@ Three steps, each resumable (rerun the same command to continue):
 - ``score --data DATA --addr HOST:PORT --out DIR``: scores every episode through the server
   (the frames of the served model's sampling rule), caches the scores per episode
   (``scores.jsonl``), and writes per task x cell the ROC-AUC of the reward and of the success
-  probability: ``auc.csv``, ``auc.md``, ``auc.png`` (a heat map over azimuth x elevation per
-  task, and the appearance cells).
+  probability with their 95% intervals (DeLong): ``auc.csv``, ``auc.md``, ``auc.png`` (a heat
+  map over azimuth x elevation per task, and the appearance cells). ``--first N`` counts each
+  cell's first N episodes of each label only (a ``--per-class 16`` sweep holds the 8 + 8 one).
   ``--zoom Z`` sends each frame's central Z fraction instead (test-time magnification).
 - ``combine --data DATA --runs DIR... --out DIR``: a run whose per-episode scores are the means
   of several scored runs' (e.g. ``--zoom 1`` and ``--zoom 0.7``: multi-scale at test time).
@@ -276,6 +277,33 @@ def roc_auc(pos: Sequence[float], neg: Sequence[float]) -> float:
     return float(((p > n).sum() + 0.5 * (p == n).sum()) / (p.size * n.size))
 
 
+def auc_interval(pos: Sequence[float], neg: Sequence[float]) -> tuple[float, float]:
+    """The 95% interval of ``roc_auc(pos, neg)``: DeLong's variance of the AUC (the per-success
+    and per-failure components' variances over their counts), normal approximation, clipped to
+    [0, 1]; (NaN, NaN) with fewer than 2 of either. A cell whose every pair is ordered gets zero
+    width: its upper bound (what ``summary``'s ``below_target`` reads) is exact there."""
+    if len(pos) < 2 or len(neg) < 2:
+        return math.nan, math.nan
+    p = np.asarray(pos, dtype=np.float64)[:, None]
+    n = np.asarray(neg, dtype=np.float64)[None, :]
+    psi = (p > n) + 0.5 * (p == n)
+    auc = float(psi.mean())
+    var = psi.mean(axis=1).var(ddof=1) / p.size + psi.mean(axis=0).var(ddof=1) / n.size
+    half = 1.959964 * math.sqrt(float(var))
+    return max(0.0, auc - half), min(1.0, auc + half)
+
+
+def first_per_class(items: list[tuple[Any, Any]], first: int | None) -> list[tuple[Any, Any]]:
+    """The first ``first`` successes and ``first`` failures of a cell's (record, score) pairs by
+    episode id (the collection's attempt order; all where ``first`` is None): a sweep collected
+    with ``--per-class 16`` holds the 8 + 8 sweep's episodes as its first 8 of each label."""
+    if first is None:
+        return items
+    ordered = sorted(items, key=lambda it: it[0].id)
+    wins = [it for it in ordered if it[0].success][:first]
+    return wins + [it for it in ordered if not it[0].success][:first]
+
+
 def rule_name(info: Any) -> str:
     """The served model's sampling rule, if the sweep's stored frames serve it."""
     name = getattr(info.sampling, "name", str(info.sampling)).lower()
@@ -342,8 +370,9 @@ def cmd_score(args: argparse.Namespace) -> int:
                         file=sys.stderr,
                         flush=True,
                     )
-    rows = auc_rows(ds, scored)
+    rows = auc_rows(ds, scored, args.first)
     meta = {
+        "first": args.first,
         "model_id": info.model_id,
         "content_hash": info.content_hash,
         "views": list(info.views),
@@ -384,8 +413,12 @@ def centre_crop(frames: np.ndarray, zoom: float) -> np.ndarray:
     return np.ascontiguousarray(frames[:, y0 : y0 + ch, x0 : x0 + cw])
 
 
-def auc_rows(ds: Any, scored: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per (task, cell): AUCs of the reward and the success probability, counts."""
+def auc_rows(
+    ds: Any, scored: dict[str, dict[str, Any]], first: int | None = None
+) -> list[dict[str, Any]]:
+    """Per (task, cell): AUCs of the reward and the success probability with their 95%
+    intervals (``auc_interval``), counts; over each cell's first ``first`` episodes of each
+    label where given (``first_per_class``)."""
     by_cell = {c.name: c for c in cells()}
     groups: dict[tuple[str, str], list[tuple[Any, dict[str, Any]]]] = {}
     for r in ds.records:
@@ -394,8 +427,9 @@ def auc_rows(ds: Any, scored: dict[str, dict[str, Any]]) -> list[dict[str, Any]]
                 (r, scored[r.id])
             )
     rows = []
-    for (task, cname), items in sorted(groups.items()):
+    for (task, cname), all_items in sorted(groups.items()):
         c = by_cell[cname]
+        items = first_per_class(all_items, first)
         pos = [s["reward"] for r, s in items if r.success]
         neg = [s["reward"] for r, s in items if not r.success]
         pp = [s["success_probability"] for r, s in items if r.success]
@@ -407,6 +441,8 @@ def auc_rows(ds: Any, scored: dict[str, dict[str, Any]]) -> list[dict[str, Any]]
             if len(r.metadata.get("success_at_stored_frames", [])) == len(STORED_FRAMES)
             and r.metadata["success_at_stored_frames"][6] != r.success
         )
+        lo, hi = auc_interval(pos, neg)
+        p_lo, p_hi = auc_interval(pp, pn) if has_p else (math.nan, math.nan)
         rows.append(
             {
                 "task": task,
@@ -422,6 +458,10 @@ def auc_rows(ds: Any, scored: dict[str, dict[str, Any]]) -> list[dict[str, Any]]
                 "late_changes": late,
                 "auc_reward": roc_auc(pos, neg),
                 "auc_success_probability": roc_auc(pp, pn) if has_p else math.nan,
+                "auc_reward_lo95": lo,
+                "auc_reward_hi95": hi,
+                "auc_success_probability_lo95": p_lo,
+                "auc_success_probability_hi95": p_hi,
                 "mean_reward_success": float(np.mean(pos)) if pos else math.nan,
                 "mean_reward_failure": float(np.mean(neg)) if neg else math.nan,
             }
@@ -456,10 +496,20 @@ def _camera_cell(r: dict[str, Any]) -> bool:
     return r["kind"] in ("camera", "distance")
 
 
+def _below(rows: list[dict[str, Any]], task: str, field: str, target: float) -> float:
+    """Camera cells of ``task`` whose upper 95% bound ``field`` is under ``target`` (NaN where
+    the rows have no bounds: runs scored before the intervals)."""
+    his = [r.get(field, math.nan) for r in rows if r["task"] == task and _camera_cell(r)]
+    his = [h for h in his if not math.isnan(h)]
+    return float(sum(h < target for h in his)) if his else math.nan
+
+
 def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Per task: mean and minimum AUC over the visible camera cells and how many reach the
-    task's target (`TARGET_AUC`), for the reward and (`p_…`) the success probability; the held-out
-    band's mean, the appearance cells' mean (reward)."""
+    task's target (`TARGET_AUC`), and how many are below it beyond their sampling error (the 95%
+    interval's upper bound under the target; NaN for runs written before the intervals), for
+    the reward and (`p_…`) the success probability; the held-out band's mean, the appearance
+    cells' mean (reward)."""
     out: dict[str, dict[str, float]] = {}
     for task in sorted({r["task"] for r in rows}):
         target = TARGET_AUC.get(task, 0.90)
@@ -471,12 +521,14 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             "camera_mean": float(np.mean(cam)) if cam else math.nan,
             "camera_min": float(np.min(cam)) if cam else math.nan,
             "at_target": float(sum(a >= target for a in cam)),
+            "below_target": _below(rows, task, "auc_reward_hi95", target),
             "band_mean": float(np.mean(band)) if band else math.nan,
             "appearance_mean": float(np.mean(app)) if app else math.nan,
             "cells": float(len(cam)),
             "p_camera_mean": float(np.mean(pcam)) if pcam else math.nan,
             "p_camera_min": float(np.min(pcam)) if pcam else math.nan,
             "p_at_target": float(sum(a >= target for a in pcam)),
+            "p_below_target": _below(rows, task, "auc_success_probability_hi95", target),
         }
     return out
 
@@ -489,8 +541,15 @@ def read_auc_csv(path: Path) -> list[dict[str, Any]]:
             row: dict[str, Any] = dict(r)
             for k in ("azimuth_offset", "elevation", "distance", "auc_reward"):
                 row[k] = float(r[k]) if r[k] not in ("", "nan") else math.nan
-            p = r.get("auc_success_probability", "")
-            row["auc_success_probability"] = float(p) if p not in ("", "nan") else math.nan
+            for k in (
+                "auc_success_probability",
+                "auc_reward_lo95",
+                "auc_reward_hi95",
+                "auc_success_probability_lo95",
+                "auc_success_probability_hi95",
+            ):
+                v = r.get(k) or ""
+                row[k] = float(v) if v not in ("", "nan") else math.nan
             row["heldout_band"] = r["heldout_band"] == "True"
             rows.append(row)
     return rows
@@ -516,17 +575,20 @@ def write_run(rows: list[dict[str, Any]], meta: dict[str, Any], out: Path) -> No
         "",
         f"Model `{meta['model_id']}`, sampling rule `{meta['rule']}`. ROC-AUC of the reward "
         "(success probability in brackets) per task and cell; `*` marks cells in the held-out "
-        "azimuth band of the randomised training scenes; n/a: not both labels.",
+        "azimuth band of the randomised training scenes; n/a: not both labels. The interval is "
+        "the reward's AUC's 95% interval (DeLong, normal approximation).",
         "",
-        "| task | cell | az | el | dist | S+F | AUC reward (p) |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
+        "| task | cell | az | el | dist | S+F | AUC reward (p) | 95% interval |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         band = "*" if r["heldout_band"] else ""
         lines.append(
             f"| {r['instruction']} | {r['cell']}{band} | {r['azimuth_offset']:+.0f} | "
             f"{r['elevation']:.0f} | {r['distance']:.1f} | {r['successes']}+{r['failures']} | "
-            f"{_fmt(r['auc_reward'])} ({_fmt(r['auc_success_probability'])}) |"
+            f"{_fmt(r['auc_reward'])} ({_fmt(r['auc_success_probability'])}) | "
+            f"{_fmt(r.get('auc_reward_lo95', math.nan))} to "
+            f"{_fmt(r.get('auc_reward_hi95', math.nan))} |"
         )
     (out / "auc.md").write_text("\n".join(lines) + "\n")
     heatmap(rows, meta["label"], out / "auc.png")
@@ -609,8 +671,9 @@ def cmd_combine(args: argparse.Namespace) -> int:
     scored = mean_scores([read_scores(run) for run in args.runs])
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    rows = auc_rows(ds, scored)
+    rows = auc_rows(ds, scored, args.first)
     meta = {
+        "first": args.first,
         "model_id": "+".join(sorted({m["model_id"] for m in metas})),
         "rule": "+".join(sorted({m["rule"] for m in metas})),
         "combined": [str(r) for r in args.runs],
@@ -634,8 +697,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         s = summary(read_auc_csv(auc)) if auc.is_file() else meta["summary"]
         for task, v in s.items():
             table.append({"model": meta["label"], "task": task, **v})
-    keys = ["model", "task", "camera_mean", "camera_min", "at_target", "band_mean"]
-    keys += ["appearance_mean", "cells", "p_camera_mean", "p_camera_min", "p_at_target"]
+    keys = ["model", "task", "camera_mean", "camera_min", "at_target", "below_target"]
+    keys += ["band_mean", "appearance_mean", "cells", "p_camera_mean", "p_camera_min"]
+    keys += ["p_at_target", "p_below_target"]
     with (out / "sweep_summary.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
@@ -643,20 +707,24 @@ def cmd_report(args: argparse.Namespace) -> int:
     lines = [
         "AUC of the reward over the visible camera cells (mean, minimum, cells at the target: "
         "0.90 for drawer and faucet, 0.80 for the cups), the held-out band and the colours + "
-        "lighting cells; then the camera cells by the success probability.",
+        'lighting cells; then the camera cells by the success probability. "Surely below": '
+        "camera cells whose AUC's 95% interval lies wholly under the target (below it beyond "
+        "the sampling error of the cell's episodes; n/a for runs scored before the intervals).",
         "",
-        "| model | task | cameras: mean AUC | min | at target | held-out band "
-        "| colours + lighting | cells | success prob.: mean | min | at target |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| model | task | cameras: mean AUC | min | at target | surely below | held-out band "
+        "| colours + lighting | cells | success prob.: mean | min | at target | surely below |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+        "| ---: |",
     ]
     for r in table:
         p_at = r.get("p_at_target", math.nan)
         lines.append(
             f"| {r['model']} | {get_task(r['task']).instruction} | {_fmt(r['camera_mean'])} | "
             f"{_fmt(r['camera_min'])} | {_count(r.get('at_target', math.nan))} | "
+            f"{_count(r.get('below_target', math.nan))} | "
             f"{_fmt(r['band_mean'])} | {_fmt(r['appearance_mean'])} | {int(r['cells'])} | "
             f"{_fmt(r.get('p_camera_mean', math.nan))} | {_fmt(r.get('p_camera_min', math.nan))} | "
-            f"{_count(p_at)} |"
+            f"{_count(p_at)} | {_count(r.get('p_below_target', math.nan))} |"
         )
     (out / "sweep_summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -691,6 +759,11 @@ def main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="send each frame's central ZOOM fraction (test-time magnification; default 1: whole)",
     )
+    first_help = (
+        "AUCs over each cell's first N successes and N failures only (e.g. 8 on a sweep collected "
+        "with --per-class 16: the 8 + 8 sweep's episodes; default: all)"
+    )
+    s.add_argument("--first", type=int, default=None, metavar="N", help=first_help)
     r = sub.add_parser("report", help="compare scored runs")
     r.add_argument("--runs", type=Path, nargs="+", required=True)
     r.add_argument("--out", type=Path, required=True)
@@ -699,6 +772,7 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--runs", type=Path, nargs="+", required=True)
     m.add_argument("--out", type=Path, required=True)
     m.add_argument("--label", default="")
+    m.add_argument("--first", type=int, default=None, metavar="N", help=first_help)
     args = ap.parse_args(argv)
     cmds = {"collect": cmd_collect, "score": cmd_score, "combine": cmd_combine}
     return {**cmds, "report": cmd_report}[args.cmd](args)
