@@ -6,8 +6,8 @@
 //! for the 12 layers as a share of the whole encoder's); last, the default model's temporal
 //! encoder over 300 trajectories' frame tokens at several block sizes (rows per block of its
 //! inference path, alternating) and its video projection (whole, and in blocks of 40 rows on
-//! the weight's stored layout and on the layout `prepare_inference` gives it). Run: `cargo bench --bench gemm_peak`
-//! (libdnnl2 installed).
+//! the weight's stored layout and on the layout `prepare_inference` gives it).
+//! Run: `cargo bench --bench gemm_peak` (libdnnl2 installed).
 use std::time::Instant;
 
 use adapt2reward::config::{FrameEncoderConfig, Precision};
@@ -327,14 +327,14 @@ fn temporal_blocks(dev: &Device, types: &[MatmulType]) {
                 candle_nn::Module::forward(&stored_layout, x).expect("projection");
             })
         });
-        let copied = median(3, || {
+        let laid_out = median(3, || {
             in_blocks(&|x| {
                 candle_nn::Module::forward(proj, x).expect("projection");
             })
         });
         println!(
-            "video projection in blocks of 40 rows: stored layout {stored:.3} s, transposed layout {copied:.3} s ({:.2}x)",
-            stored / copied
+            "video projection in blocks of 40 rows: stored layout {stored:.3} s, transposed layout {laid_out:.3} s ({:.2}x)",
+            stored / laid_out
         );
     }
 }

@@ -126,8 +126,8 @@ fn prepared_video_projection_reads_a_contiguous_transpose_of_the_same_weight() {
     let mut prepared = tiny(tmp.path());
     prepared.prepare_inference(Precision::F32).expect("f32");
     // Checkpoints load a contiguous [E, K] weight, whose transpose (what `Linear::forward`
-    // multiplies by) candle's matmul would repack on every call; prepared, that transpose is
-    // contiguous, and the adapter's `Linear` is the only projection the model holds.
+    // multiplies by) candle's matmul would repack on every call; prepared, the adapter's own
+    // `Linear` holds the same values laid out so that transpose is contiguous.
     let stored = reference.adapter.video_proj.weight();
     let laid_out = prepared.adapter.video_proj.weight();
     assert!(stored.is_contiguous() && !stored.t().expect("t").is_contiguous());

@@ -268,13 +268,18 @@ def cmd_collect(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------ scoring
 
 
+def _pair_wins(pos: Sequence[float], neg: Sequence[float]) -> np.ndarray:
+    """[successes, failures]: 1 where the success scores higher, 0.5 on a tie, else 0."""
+    p = np.asarray(pos, dtype=np.float64)[:, None]
+    n = np.asarray(neg, dtype=np.float64)[None, :]
+    return (p > n) + 0.5 * (p == n)
+
+
 def roc_auc(pos: Sequence[float], neg: Sequence[float]) -> float:
     """P(score of a success > score of a failure), ties counting half; NaN without both."""
     if not pos or not neg:
         return math.nan
-    p = np.asarray(pos, dtype=np.float64)[:, None]
-    n = np.asarray(neg, dtype=np.float64)[None, :]
-    return float(((p > n).sum() + 0.5 * (p == n).sum()) / (p.size * n.size))
+    return float(_pair_wins(pos, neg).mean())
 
 
 def auc_interval(pos: Sequence[float], neg: Sequence[float]) -> tuple[float, float]:
@@ -284,11 +289,9 @@ def auc_interval(pos: Sequence[float], neg: Sequence[float]) -> tuple[float, flo
     width: its upper bound (what ``summary``'s ``below_target`` reads) is exact there."""
     if len(pos) < 2 or len(neg) < 2:
         return math.nan, math.nan
-    p = np.asarray(pos, dtype=np.float64)[:, None]
-    n = np.asarray(neg, dtype=np.float64)[None, :]
-    psi = (p > n) + 0.5 * (p == n)
+    psi = _pair_wins(pos, neg)
     auc = float(psi.mean())
-    var = psi.mean(axis=1).var(ddof=1) / p.size + psi.mean(axis=0).var(ddof=1) / n.size
+    var = psi.mean(axis=1).var(ddof=1) / len(pos) + psi.mean(axis=0).var(ddof=1) / len(neg)
     half = 1.959964 * math.sqrt(float(var))
     return max(0.0, auc - half), min(1.0, auc + half)
 
@@ -480,7 +483,9 @@ def _count(v: float) -> str:
 def _aucs(
     rows: list[dict[str, Any]], task: str, keep: Any, field: str = "auc_reward"
 ) -> list[float]:
-    return [r[field] for r in rows if r["task"] == task and keep(r) and not math.isnan(r[field])]
+    """``field`` of ``task``'s rows that ``keep`` selects, where the row has it (not NaN)."""
+    vals = [r.get(field, math.nan) for r in rows if r["task"] == task and keep(r)]
+    return [v for v in vals if not math.isnan(v)]
 
 
 # Issue 9's sweep targets: the AUC every visible camera cell should reach, per task.
@@ -499,8 +504,7 @@ def _camera_cell(r: dict[str, Any]) -> bool:
 def _below(rows: list[dict[str, Any]], task: str, field: str, target: float) -> float:
     """Camera cells of ``task`` whose upper 95% bound ``field`` is under ``target`` (NaN where
     the rows have no bounds: runs scored before the intervals)."""
-    his = [r.get(field, math.nan) for r in rows if r["task"] == task and _camera_cell(r)]
-    his = [h for h in his if not math.isnan(h)]
+    his = _aucs(rows, task, _camera_cell, field)
     return float(sum(h < target for h in his)) if his else math.nan
 
 
@@ -539,14 +543,11 @@ def read_auc_csv(path: Path) -> list[dict[str, Any]]:
     with path.open(newline="") as f:
         for r in csv.DictReader(f):
             row: dict[str, Any] = dict(r)
-            for k in ("azimuth_offset", "elevation", "distance", "auc_reward"):
-                row[k] = float(r[k]) if r[k] not in ("", "nan") else math.nan
+            # Columns an older run lacks (the success probability, the intervals) read as NaN.
             for k in (
-                "auc_success_probability",
-                "auc_reward_lo95",
-                "auc_reward_hi95",
-                "auc_success_probability_lo95",
-                "auc_success_probability_hi95",
+                *("azimuth_offset", "elevation", "distance", "auc_reward"),
+                *("auc_success_probability", "auc_reward_lo95", "auc_reward_hi95"),
+                *("auc_success_probability_lo95", "auc_success_probability_hi95"),
             ):
                 v = r.get(k) or ""
                 row[k] = float(v) if v not in ("", "nan") else math.nan
