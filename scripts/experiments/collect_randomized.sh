@@ -12,6 +12,9 @@
 # SEED=S (default 0) seeds the randomised episodes (ids `<task>-randomized-s<S>-…`): another
 # seed gives other scenes, e.g. `DATA=data/metaworld-extra SEED=1` for more training data
 # (robust.sh merges it).
+# MARGIN=AZ,EL,DIST widens the randomised cameras' range beyond the sweep's by that much on each
+# side (collect.py --camera-margin; the held-out band still excluded), e.g. MARGIN=20,10,0.1:
+# azimuth ±140°, elevation -75°..-5°, distance 0.7-1.9 m.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 DATA=${DATA:-data/metaworld}
@@ -19,12 +22,14 @@ PY=${PY:-.venv/bin/python}
 N=${N:-200}
 SEED=${SEED:-0}
 TRAIN_CAMERA=${TRAIN_CAMERA:-0}
+MARGIN=${MARGIN:-}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 TASKS=(close_drawer move_faucet_handle push_cup_away push_cup_left_to_right)
 for t in "${TASKS[@]}"; do
   s=$SECONDS
   "$PY" -m adapt2reward_sim.metaworld.collect --task "$t" --randomize --segment-frames 3,8,15 \
-    --successes "$N" --failures "$N" --seed "$SEED" --out "$DATA/randomized" 2>&1 | tail -n 1
+    --successes "$N" --failures "$N" --seed "$SEED" ${MARGIN:+--camera-margin "$MARGIN"} \
+    --out "$DATA/randomized" 2>&1 | tail -n 1
   echo "randomized $t: $((SECONDS - s)) s"
 done
 if [ "$TRAIN_CAMERA" -gt 0 ]; then

@@ -221,6 +221,29 @@ if wanted rank2dfsp-ft-a2r-112x84; then
     randomized-hard2df "${EPOCHS_HARD2:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4 \
     --ranking-scores success-probability
 fi
+# Widened training cameras (issue 9, the sweep's edge cells: ±120°, -15°, -65°): the default
+# fine-tuned from its own adapter on 1,600 new randomised scenes whose cameras reach 20° of
+# azimuth, 10° of elevation and 0.1 m beyond the sweep's range, so that its outermost cells lie
+# inside the training distribution (`DATA=data/metaworld-wide SEED=2 MARGIN=20,10,0.1
+# TRAIN_CAMERA=120 scripts/experiments/collect_randomized.sh`), and the training camera's
+# episodes, EPOCHS_WIDE (default 3) x STEPS steps, the offline losses alone. Beside it the
+# control, in-range: the same run on the same data less the randomised episodes whose camera lies
+# outside the sweep's range (`merge_episodes.py --in-sweep-range`: 787 of the 1,600, all the
+# training camera's), so that what differs is the cameras beyond the range (and the number of
+# distinct scenes), not the steps or the starting point. Its frame tokens are the wide run's.
+WIDE=${WIDE:-data/metaworld-wide}
+if [ -d "$WIDE/randomized" ]; then
+  if wanted inrange-ft-a2r-112x84; then
+    "$PY" scripts/experiments/merge_episodes.py --out "$WIDE/inrange" \
+      --in-sweep-range "$WIDE/randomized" "$WIDE/randomized" | tail -n 1
+  fi
+  for pair in "wide-ft-a2r-112x84=$WIDE/randomized" "inrange-ft-a2r-112x84=$WIDE/inrange"; do
+    name=${pair%%=*}; data=${pair#*=}
+    wanted "$name" || continue
+    fit "$name" "randomized train" "$data" "$AUG" "${EPOCHS_WIDE:-3}" \
+      --base-model models/adapt2reward-metaworld --init-adapter-from-base
+  done
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do

@@ -18,6 +18,7 @@ from adapt2reward_sim.metaworld import collect, sweep
 from adapt2reward_sim.metaworld.appearance import (
     HELDOUT_AZIMUTH_BAND,
     NAMED_LIGHTINGS,
+    CameraMargin,
     azimuth_offset,
     camera_at,
     in_heldout_band,
@@ -66,6 +67,26 @@ def test_random_scenes_are_deterministic_and_never_in_the_heldout_band() -> None
     lo, hi = HELDOUT_AZIMUTH_BAND
     assert min(offsets) < -100 and max(offsets) > 100
     assert any(o < lo for o in offsets) and any(o > hi for o in offsets)
+
+
+def test_a_camera_margin_widens_the_range_and_none_reproduces_the_scenes() -> None:
+    # No margin draws exactly the scenes the committed models were trained on.
+    assert all(random_scene(s, CameraMargin()) == random_scene(s) for s in range(50))
+    margin = CameraMargin.parse("20,10,0.1")
+    assert np.allclose(margin.ranges(), ((-140.0, 140.0), (-75.0, -5.0), (0.7, 1.9)))
+    outside = 0
+    for seed in range(400):
+        cam = random_scene(seed, margin).variant.camera
+        az = azimuth_offset(cam)
+        assert not in_heldout_band(cam), (seed, az)
+        assert -140.0 <= az <= 140.0 and -75.0 <= cam.elevation <= -5.0
+        assert 0.7 - 1e-9 <= cam.distance <= 1.9 + 1e-9
+        outside += abs(az) > 120 or cam.elevation > -15 or cam.elevation < -65
+    # About 0.4 of the widened range lies outside the sweep's own (1/6 of the azimuths,
+    # 0.29 of the elevations): those cameras are drawn.
+    assert 120 < outside < 205, outside
+    with pytest.raises(ValueError, match="AZ,EL,DIST"):
+        CameraMargin.parse("20,10")
 
 
 def test_set_scene_switches_and_undoes_appearance() -> None:

@@ -12,7 +12,10 @@ camera sweep shares with it: lighting, camera-relative task directions, the held
   ``HELDOUT_AZIMUTH_BAND``, colours from ``variants``' generator with scene seeds ≥
   ``TRAIN_COLOUR_SEED_BASE`` (the test variants' schemes, seeds 0-2, are never drawn), random
   lighting and a random object shift on the table. The sweep (``sweep.py``) measures every
-  camera, the held-out band included, on fresh episodes.
+  camera, the held-out band included, on fresh episodes. ``random_scene(seed, margin)`` draws
+  the camera from a range widened by ``CameraMargin`` (the band still excluded), so that the
+  sweep's outermost cells (±120°, -15°, -65°, 0.8 m, 1.8 m) lie inside the training
+  distribution rather than on its edge.
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ AZIMUTH_RANGE: tuple[float, float] = (-120.0, 120.0)
 ELEVATION_RANGE: tuple[float, float] = (-65.0, -15.0)
 DISTANCE_RANGE: tuple[float, float] = (0.8, 1.8)
 LOOKAT_JITTER = 0.05
+ELEVATION_LIMITS: tuple[float, float] = (-80.0, -5.0)
+"""How far a widened elevation range may go: near top-down and near level with the table."""
 TRAIN_COLOUR_SEED_BASE = 10_000
 """Training colour schemes use scene seeds from here on; the test variants use 0, 1, 2."""
 SHIFT_RANGE: tuple[float, float] = (0.10, 0.04)
@@ -118,17 +123,47 @@ def oriented_task(task: TaskSpec, camera: CameraSpec) -> TaskSpec:
     return replace(task, criterion=crit, expert=expert)
 
 
-def random_camera(rng: np.random.Generator) -> CameraSpec:
-    """A camera from the training distribution (outside the held-out band)."""
-    lo, hi = AZIMUTH_RANGE
+@dataclass(frozen=True)
+class CameraMargin:
+    """How far beyond the sweep's range training cameras may be drawn: degrees of azimuth on
+    each side (up to ±180°), degrees of elevation on each side (within ``ELEVATION_LIMITS``),
+    metres of distance on each side. ``CameraMargin()`` is the sweep's range itself."""
+
+    azimuth: float = 0.0
+    elevation: float = 0.0
+    distance: float = 0.0
+
+    @staticmethod
+    def parse(text: str) -> CameraMargin:
+        """``"AZ,EL,DIST"``, e.g. ``"20,10,0.1"``."""
+        parts = [float(v) for v in text.split(",")]
+        if len(parts) != 3 or any(v < 0 or not math.isfinite(v) for v in parts):
+            raise ValueError(f"camera margin {text!r}: want three non-negative numbers AZ,EL,DIST")
+        return CameraMargin(*parts)
+
+    def ranges(self) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
+        """The (azimuth, elevation, distance) ranges widened by this margin."""
+        (alo, ahi), (elo, ehi), (dlo, dhi) = AZIMUTH_RANGE, ELEVATION_RANGE, DISTANCE_RANGE
+        lim_lo, lim_hi = ELEVATION_LIMITS
+        return (
+            (max(alo - self.azimuth, -180.0), min(ahi + self.azimuth, 180.0)),
+            (max(elo - self.elevation, lim_lo), min(ehi + self.elevation, lim_hi)),
+            (max(dlo - self.distance, 0.3), dhi + self.distance),
+        )
+
+
+def random_camera(rng: np.random.Generator, margin: CameraMargin | None = None) -> CameraSpec:
+    """A camera from the training distribution (outside the held-out band), its range widened
+    by ``margin``."""
+    (lo, hi), elevations, distances = (margin or CameraMargin()).ranges()
     blo, bhi = HELDOUT_AZIMUTH_BAND
     width = (hi - lo) - (bhi - blo)
     u = float(rng.uniform(0.0, width))
     az = lo + u if lo + u < blo else bhi + (u - (blo - lo))
     return camera_at(
         az,
-        float(rng.uniform(*ELEVATION_RANGE)),
-        float(rng.uniform(*DISTANCE_RANGE)),
+        float(rng.uniform(*elevations)),
+        float(rng.uniform(*distances)),
         (
             float(rng.uniform(-LOOKAT_JITTER, LOOKAT_JITTER)),
             float(rng.uniform(-LOOKAT_JITTER, LOOKAT_JITTER)),
@@ -172,10 +207,11 @@ class RandomScene:
         }
 
 
-def random_scene(seed: int) -> RandomScene:
-    """The randomised training scene of attempt seed ``seed`` (deterministic)."""
+def random_scene(seed: int, margin: CameraMargin | None = None) -> RandomScene:
+    """The randomised training scene of attempt seed ``seed`` (deterministic), its camera
+    range widened by ``margin`` (None: the sweep's range)."""
     rng = np.random.default_rng([int(seed), 0x5CE])
-    camera = random_camera(rng)
+    camera = random_camera(rng, margin)
     colour_seed: int | None = None
     colours = ColourScheme()
     if rng.uniform() < 0.8:

@@ -31,7 +31,7 @@ from adapt2reward_client.episodes import EpisodeWriter
 
 from .. import collection
 from ..collection import collect_balanced, open_writer, resume
-from .appearance import Lighting, oriented_task, random_scene
+from .appearance import CameraMargin, Lighting, oriented_task, random_scene
 from .env import MetaWorldTaskEnv
 from .tasks import CupPushExpert, TaskSpec, get_task
 from .variants import VARIANTS, SceneVariant
@@ -106,6 +106,9 @@ class FixedScene:
 
     variant: SceneVariant | None
     lighting: Lighting | None = None
+    margin: CameraMargin | None = None
+    """Randomised scenes only (``variant`` None): how far beyond the sweep's range the cameras
+    are drawn."""
 
 
 def _init(
@@ -130,7 +133,7 @@ def _prepare(env: MetaWorldTaskEnv, seed: int) -> dict[str, Any]:
     """Set the attempt's scene (randomised scenes only); returns what to record of it."""
     if _SCENE is None or _SCENE.variant is not None:
         return {}
-    sc = random_scene(seed)
+    sc = random_scene(seed, _SCENE.margin)
     env.set_scene(sc.variant, sc.lighting)
     env.set_task(oriented_task(_ENV_TASK[0], sc.variant.camera))
     return {"scene": sc.describe()}
@@ -340,8 +343,17 @@ def main(argv: list[str] | None = None) -> int:
         help=f"attempt kinds to cycle through, comma-separated (default: the task's own); "
         f"{PLANNER!r} is what a visual-MPC plan proposes",
     )
+    ap.add_argument(
+        "--camera-margin",
+        type=CameraMargin.parse,
+        default=None,
+        help="with --randomize: widen the cameras' range beyond the sweep's by AZ,EL,DIST "
+        "(degrees, degrees, metres on each side), e.g. 20,10,0.1",
+    )
     args = ap.parse_args(argv)
-    scene = FixedScene(None) if args.randomize else None
+    if args.camera_margin is not None and not args.randomize:
+        ap.error("--camera-margin needs --randomize")
+    scene = FixedScene(None, margin=args.camera_margin) if args.randomize else None
     if args.randomize and args.variant == "train":
         args.variant = RANDOMIZED
     return run(args, scene)
