@@ -244,6 +244,17 @@ if [ -d "$WIDE/randomized" ]; then
       --base-model models/adapt2reward-metaworld --init-adapter-from-base
   done
 fi
+# wide-ft ranks the planner's drawer candidates worse than the default (its offline losses
+# undid the ranking fine-tune's work there; docs/results/issue9.md), so: the ranking fine-tune
+# on top of it (rankwide-ft), on drawer and faucet candidate sets mined with wide-ft itself
+# (`MODEL=runs/wide-ft-a2r-112x84/model ONLY="close_drawer move_faucet_handle"
+# OUT=data/metaworld/hard-wide scripts/experiments/mine_hard.sh`: 100 + 40 sets) merged into
+# wide-ft's data, from wide-ft's adapter, EPOCHS_RANKWIDE (default 2) x STEPS steps.
+HARDWIDE=${HARDWIDE:-$DATA/hard-wide}
+if wanted rankwide-ft-a2r-112x84 && [ -d "$HARDWIDE" ]; then
+  DATA=$WIDE HARD=$HARDWIDE BASE86=$RUNS/wide-ft-a2r-112x84/model hard_ft rankwide-ft-a2r-112x84 \
+    randomized-hardwide "${EPOCHS_RANKWIDE:-2}" "" --ranking-loss "${RANK_WEIGHT:-1}" --ranking-sets 4
+fi
 [ -n "${TRAIN_ONLY:-}" ] && exit 0
 
 for m in "${models[@]}"; do
