@@ -248,7 +248,8 @@ fi
 # undid the ranking fine-tune's work there; docs/results/issue9.md), so: the ranking fine-tune
 # on top of it (rankwide-ft), on drawer and faucet candidate sets mined with wide-ft itself
 # (`MODEL=runs/wide-ft-a2r-112x84/model ONLY="close_drawer move_faucet_handle"
-# OUT=data/metaworld/hard-wide scripts/experiments/mine_hard.sh`: 100 + 40 sets) merged into
+# SETS_DRAWER=50 SETS_OTHER=20 OUT=data/metaworld/hard-wide scripts/experiments/mine_hard.sh`:
+# 50 + 20 sets; the default's round had 100 drawer sets and 40 of each other task) merged into
 # wide-ft's data, from wide-ft's adapter, EPOCHS_RANKWIDE (default 2) x STEPS steps.
 HARDWIDE=${HARDWIDE:-$DATA/hard-wide}
 if wanted rankwide-ft-a2r-112x84 && [ -d "$HARDWIDE" ]; then
