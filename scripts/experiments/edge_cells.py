@@ -2,9 +2,10 @@
 """Issue 9: a sweep run against a baseline run, on the sweep's edge cells and on the rest.
 
 The randomised training scenes draw their cameras uniformly over the sweep's own range
-(azimuth offsets ±120°, elevations -65°..-15°, distances 0.8-1.8 m), so the sweep's outermost
-cells lie on the training distribution's edge, where it has half the neighbours an inner cell
-has. A model trained on a widened range should gain there most. This splits the camera cells
+(``appearance.AZIMUTH_RANGE``, ``ELEVATION_RANGE``, ``DISTANCE_RANGE``), so the sweep's
+outermost cells lie on the training distribution's edge. This tells whether a model gains there
+or everywhere (issue 9: a widened training range gained no more on the edge cells than its
+control; docs/results/issue9.md). It splits the camera cells
 of two ``sweep score`` runs (``auc.csv``, the same episodes) into *edge* cells (azimuth ±120°,
 elevation -15° or -65°, or distance 0.8 / 1.8 m) and *inner* cells, and prints, per task and
 over all tasks, each group's mean AUC (by the success probability, or ``--score reward``) in
@@ -24,19 +25,21 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from adapt2reward_sim.metaworld.appearance import AZIMUTH_RANGE, DISTANCE_RANGE, ELEVATION_RANGE
 from adapt2reward_sim.metaworld.sweep import read_auc_csv
-
-EDGE_AZIMUTH = 120.0
-EDGE_ELEVATIONS = (-15.0, -65.0)
-EDGE_DISTANCES = (0.8, 1.8)
 
 
 def is_edge(row: dict[str, Any]) -> bool:
-    """Whether a camera cell lies on the edge of the sweep's (and the training scenes') range."""
-    return (
-        abs(abs(row["azimuth_offset"]) - EDGE_AZIMUTH) < 1e-6
-        or any(abs(row["elevation"] - e) < 1e-6 for e in EDGE_ELEVATIONS)
-        or any(abs(row["distance"] - d) < 1e-6 for d in EDGE_DISTANCES)
+    """Whether a camera cell lies on the edge of the sweep's (and the training scenes') range:
+    at an end of its azimuth, elevation or distance range."""
+    return any(
+        abs(row[k] - end) < 1e-6
+        for k, ends in (
+            ("azimuth_offset", AZIMUTH_RANGE),
+            ("elevation", ELEVATION_RANGE),
+            ("distance", DISTANCE_RANGE),
+        )
+        for end in ends
     )
 
 

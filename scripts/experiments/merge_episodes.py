@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from adapt2reward_sim.metaworld.appearance import AZIMUTH_RANGE, DISTANCE_RANGE, ELEVATION_RANGE
+from adapt2reward_sim.metaworld import appearance
 
 from adapt2reward_client.episodes import EpisodeRecord, merge_datasets
 
@@ -26,14 +26,8 @@ def in_sweep_range(r: EpisodeRecord) -> bool:
     scene = r.metadata.get("scene")
     if not scene:
         return True
-    eps = 1e-6
-    return all(
-        lo - eps <= float(scene[k]) <= hi + eps
-        for k, (lo, hi) in (
-            ("azimuth_offset", AZIMUTH_RANGE),
-            ("elevation", ELEVATION_RANGE),
-            ("distance", DISTANCE_RANGE),
-        )
+    return appearance.in_sweep_range(
+        float(scene["azimuth_offset"]), float(scene["elevation"]), float(scene["distance"])
     )
 
 
@@ -50,7 +44,9 @@ def main(argv: list[str] | None = None) -> int:
     ranged = {p.resolve() for p in args.in_sweep_range}
     missing = (fails | wins | ranged) - {p.resolve() for p in args.sources}
     if missing:
-        ap.error(f"--*-only names sources not listed: {sorted(map(str, missing))}")
+        ap.error(
+            f"--*-only / --in-sweep-range name sources not listed: {sorted(map(str, missing))}"
+        )
 
     def keep(src: Path, r: EpisodeRecord) -> bool:
         src = src.resolve()

@@ -48,6 +48,8 @@ DISTANCE_RANGE: tuple[float, float] = (0.8, 1.8)
 LOOKAT_JITTER = 0.05
 ELEVATION_LIMITS: tuple[float, float] = (-80.0, -5.0)
 """How far a widened elevation range may go: near top-down and near level with the table."""
+DISTANCE_FLOOR = 0.3
+"""The nearest a widened distance range may go (metres from the look-at point)."""
 TRAIN_COLOUR_SEED_BASE = 10_000
 """Training colour schemes use scene seeds from here on; the test variants use 0, 1, 2."""
 SHIFT_RANGE: tuple[float, float] = (0.10, 0.04)
@@ -148,8 +150,22 @@ class CameraMargin:
         return (
             (max(alo - self.azimuth, -180.0), min(ahi + self.azimuth, 180.0)),
             (max(elo - self.elevation, lim_lo), min(ehi + self.elevation, lim_hi)),
-            (max(dlo - self.distance, 0.3), dhi + self.distance),
+            (max(dlo - self.distance, DISTANCE_FLOOR), dhi + self.distance),
         )
+
+
+def in_sweep_range(azimuth_offset: float, elevation: float, distance: float) -> bool:
+    """Whether a camera (its azimuth offset, elevation, distance) lies within the sweep's range,
+    ends included."""
+    eps = 1e-6
+    return all(
+        lo - eps <= v <= hi + eps
+        for v, (lo, hi) in (
+            (azimuth_offset, AZIMUTH_RANGE),
+            (elevation, ELEVATION_RANGE),
+            (distance, DISTANCE_RANGE),
+        )
+    )
 
 
 def random_camera(rng: np.random.Generator, margin: CameraMargin | None = None) -> CameraSpec:
