@@ -44,7 +44,8 @@ pub struct TrainArgs {
     epochs: Option<usize>,
     #[arg(long)]
     steps_per_epoch: Option<usize>,
-    /// Last N frame-encoder blocks to train (0 = frozen, features cached).
+    /// Last N frame-encoder blocks to train (0 = frozen, features cached; N > 0: the hidden
+    /// states before those blocks cached).
     #[arg(long)]
     train_frame_blocks: Option<usize>,
     /// Always train on the frames inference uses, by the base model's sampling rule (no

@@ -244,6 +244,29 @@ if [ -d "$WIDE/randomized" ]; then
       --base-model models/adapt2reward-metaworld --init-adapter-from-base
   done
 fi
+# The frame encoder's last blocks trained (issue 9: "unfreezing DINOv2's last blocks … budget it
+# on the CPU"): wide-ft's run exactly (the same data, starting adapter, steps, seed and cached
+# augmented copies) with the last UNFROZEN_BLOCKS (default 2) DINOv2 blocks trained too, at the
+# paper's learning rate for pretrained modules (lr_pretrained, 5e-6). The cache holds the hidden
+# states before those blocks (token_cache::hidden_dir), so the frozen layers run once per video
+# and copy; the model directory carries its own frame_encoder.safetensors. LR_PRETRAINED=X sets
+# those blocks' learning rate (model `unfrozen<N>-lrp<X>-wide-ft-a2r-112x84`, through a
+# --config file), e.g. 1e-4: at 5e-6 the blocks' weights move by 3-5e-4 of their norm in 300
+# steps. Same seed, so the same (video, copy) draws: a second run finds the cache warm.
+if [ -d "$WIDE/randomized" ]; then
+  ub=${UNFROZEN_BLOCKS:-2}
+  lrp=${LR_PRETRAINED:-}
+  uname="unfrozen$ub${lrp:+-lrp$lrp}-wide-ft-a2r-112x84"
+  if wanted "$uname"; then
+    uargs=(--train-frame-blocks "$ub")
+    if [ -n "$lrp" ]; then
+      echo "{\"lr_pretrained\": $lrp}" > "$RUNS/$uname.config.json"
+      uargs+=(--config "$RUNS/$uname.config.json")
+    fi
+    fit "$uname" "randomized train" "$WIDE/randomized" "$AUG" "${EPOCHS_WIDE:-3}" \
+      --base-model models/adapt2reward-metaworld --init-adapter-from-base "${uargs[@]}"
+  fi
+fi
 # wide-ft ranks the planner's drawer candidates worse than the default (its offline losses
 # undid the ranking fine-tune's work there; docs/results/issue9.md), so: the ranking fine-tune
 # on top of it (rankwide-ft), on drawer and faucet candidate sets mined with wide-ft itself

@@ -324,6 +324,20 @@ impl RewardModel {
         Tensor::from_vec(out, (frames.len(), p, d), self.device())
     }
 
+    /// Pooled tokens [N, P, D] from the frame encoder's hidden state after its first `split`
+    /// layers ([N, 1 + patches, D], as [`FrameEncoder::forward_until`] gives it): the rest of
+    /// the layers (with gradients, where they are variables), the final LayerNorm and the
+    /// pooling. The trainer caches that hidden state when it trains the last blocks, so the
+    /// frozen layers run once per video instead of once per step.
+    pub fn frame_tokens_from_hidden(&self, hidden: &Tensor, split: usize) -> Result<Tensor> {
+        let tokens = self.frame_encoder.forward_from(hidden, split)?;
+        pool_frame_tokens_with_regions(
+            &tokens,
+            self.config.patch_grid(),
+            self.config.temporal.region_grid,
+        )
+    }
+
     /// One chunk of frames [C, 3, H, W] → pooled tokens [C, P, D].
     fn encode_chunk(&self, images: &Tensor) -> Result<Tensor> {
         let tokens = if self.frozen_frame_layers >= self.frame_encoder.num_layers() {

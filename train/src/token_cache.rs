@@ -1,5 +1,6 @@
 //! The on-disk cache of frozen frame-encoder tokens shared by the trainer and the evaluator:
-//! one safetensors file (key `tokens`) per video, named after the video's key.
+//! one safetensors file (key `tokens`) per video, named after the video's key; and, for runs
+//! that train the encoder's last blocks, of the hidden state before them ([`hidden_dir`]).
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -32,6 +33,24 @@ pub fn dir(
         None => String::new(),
     };
     root.join(format!("frame-tokens-{sha}-{width}x{height}{frames}{grid}"))
+}
+
+/// The directory of a cache of hidden states: the frame encoder's output after its first
+/// `split` layers, unpooled ([frames, 1 + patches, D]), which a run that trains the last
+/// blocks caches instead of tokens. Named as [`dir`]'s without a region grid (the hidden state
+/// precedes the pooling), then `-h<split>`.
+pub fn hidden_dir(
+    root: &Path,
+    frame_encoder_sha256: &str,
+    width: usize,
+    height: usize,
+    sampled: Option<(adapt2reward::sampling::SamplingRule, usize)>,
+    split: usize,
+) -> PathBuf {
+    let tokens = dir(root, frame_encoder_sha256, width, height, sampled, None);
+    let mut name = tokens.file_name().unwrap_or_default().to_os_string();
+    name.push(format!("-h{split}"));
+    tokens.with_file_name(name)
 }
 
 /// The cache key of a robot episode (the trainer's and the evaluator's, so that evaluating a
@@ -101,6 +120,22 @@ mod tests {
         assert_eq!(
             names[0],
             Path::new("c/frame-tokens-0123456789ab-112x84-mid4-r4x3")
+        );
+    }
+
+    /// Hidden states after different layers, and tokens, never share a directory.
+    #[test]
+    fn hidden_states_of_each_split_have_their_own_directory() {
+        let sampled = Some((SamplingRule::SegmentMiddle, 4));
+        let h = |split| hidden_dir(Path::new("c"), "0123456789abcdef", 112, 84, sampled, split);
+        assert_eq!(
+            h(10),
+            Path::new("c/frame-tokens-0123456789ab-112x84-mid4-h10")
+        );
+        assert_ne!(h(10), h(11));
+        assert_ne!(
+            h(11),
+            dir(Path::new("c"), "0123456789abcdef", 112, 84, sampled, None)
         );
     }
 }

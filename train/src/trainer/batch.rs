@@ -14,8 +14,9 @@ impl Run {
         }
     }
 
-    /// Frame tokens [n, P, D] of every frame of a video (or of augmented copy `copy` > 0), from
-    /// the disk cache (frozen encoder).
+    /// Frame tokens [n, P, D] (or hidden states before the trained blocks) of every frame of a
+    /// video (or of augmented copy `copy` > 0), from the disk cache, computed and stored there
+    /// first if absent.
     pub(super) fn cached_tokens(&self, v: &Video, dir: &Path, copy: usize) -> Result<Tensor> {
         let (path, aug) = self.cache_entry(v, dir, copy);
         match self.cached_at(&path) {
@@ -24,13 +25,19 @@ impl Run {
         }
     }
 
-    /// The tokens cached at `path`, if it holds tokens for this model's temporal encoder.
+    /// The tokens cached at `path`, if it holds tokens for this model's temporal encoder (or,
+    /// with trained frame blocks, hidden states of the frozen layers before them).
     pub(super) fn cached_at(&self, path: &Path) -> Option<Tensor> {
-        token_cache::load(path, self.model.config.temporal.positions_per_frame())
+        let positions = match &self.prefix {
+            Some((f, _)) => f.tokens_per_image(),
+            None => self.model.config.temporal.positions_per_frame(),
+        };
+        token_cache::load(path, positions)
     }
 
     /// Encodes a video's frames (those the cache holds: all, or the sampled ones without
-    /// temporal jitter) under `aug` with the frozen encoder and stores the tokens at `path`.
+    /// temporal jitter) under `aug` with the frozen encoder (or the frozen layers before the
+    /// trained blocks) and stores the tokens (hidden states) at `path`.
     pub(super) fn encode_to_cache(
         &self,
         frames: &Frames,
@@ -43,7 +50,22 @@ impl Run {
             self.input.indices(frames.t)
         };
         let images = self.preprocess(frames, &idx, aug)?;
-        let tokens = self.model.frame_tokens(&images)?.detach();
+        let tokens = match &self.prefix {
+            Some((f, split)) => {
+                let chunk = self.model.config.max_batch_frames.max(1);
+                let parts = (0..idx.len())
+                    .step_by(chunk)
+                    .map(|s| {
+                        let n = chunk.min(idx.len() - s);
+                        f.forward_until(&images.narrow(0, s, n)?, *split)
+                    })
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                Tensor::cat(&parts, 0)?
+            }
+            None => self.model.frame_tokens(&images)?.detach(),
+        };
+        self.encoded
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         token_cache::store(path, &tokens)?;
         Ok(tokens)
     }
@@ -89,41 +111,30 @@ impl Run {
         self.input.tensor(data, &self.device)
     }
 
-    /// Frame tokens [T, P, D] of the sampled frames of a video.
+    /// Frame tokens [T, P, D] of the sampled frames of a video, from the disk cache: the clean
+    /// tokens or (training, with `cached_augmentations`) one augmented copy drawn at random;
+    /// with trained frame blocks, the cached hidden states through those blocks.
     pub(super) fn video_tokens<R: Rng>(&self, v: &Video, rng: Option<&mut R>) -> Result<Tensor> {
         let t = self.model.config.frames;
-        if let Some(dir) = &self.cache_dir {
-            let mut rng = rng;
-            let copy = match (&mut rng, self.cfg.cached_augmentations) {
-                (Some(r), a) if a > 0 => r.random_range(0..=a),
-                _ => 0,
-            };
-            let all = self.cached_tokens(v, dir, copy)?;
-            if !self.cfg.temporal_jitter {
-                return Ok(all);
-            }
-            let n = all.dim(0)?;
+        let mut rng = rng;
+        let copy = match (&mut rng, self.cfg.cached_augmentations) {
+            (Some(r), a) if a > 0 => r.random_range(0..=a),
+            _ => 0,
+        };
+        let mut x = self.cached_tokens(v, &self.cache_dir, copy)?;
+        if self.cfg.temporal_jitter {
+            let n = x.dim(0)?;
             let idx = match rng {
                 Some(r) => segment_random_indices(n, t, r),
                 None => self.input.indices(n),
             };
             let idx: Vec<u32> = idx.into_iter().map(|i| i as u32).collect();
-            return Ok(all.index_select(&Tensor::new(idx.as_slice(), &self.device)?, 0)?);
+            x = x.index_select(&Tensor::new(idx.as_slice(), &self.device)?, 0)?;
         }
-        let frames = self.load_frames(v)?;
-        let (idx, aug) = match rng {
-            Some(r) => {
-                let idx = if self.cfg.temporal_jitter {
-                    segment_random_indices(frames.t, t, r)
-                } else {
-                    self.input.indices(frames.t)
-                };
-                (idx, Some(AugmentDraw::sample(&self.cfg.augment, r)))
-            }
-            None => (self.input.indices(frames.t), None),
-        };
-        let images = self.preprocess(&frames, &idx, aug)?;
-        Ok(self.model.frame_tokens(&images)?)
+        match &self.prefix {
+            Some((_, split)) => Ok(self.model.frame_tokens_from_hidden(&x, *split)?),
+            None => Ok(x),
+        }
     }
 
     pub(super) fn video_features(&self, tokens: &[Tensor]) -> Result<Tensor> {

@@ -107,15 +107,17 @@ pub struct TrainConfig {
     pub beta1: f64,
     pub beta2: f64,
     pub warmup_ratio: f64,
-    /// Last N frame-encoder blocks to train (0: frozen, features cached on disk).
+    /// Last N frame-encoder blocks to train (0: frozen, features cached on disk; otherwise the
+    /// hidden state before those blocks is cached, computed once by a frozen copy).
     pub train_frame_blocks: usize,
-    /// Where the frozen encoder's frame tokens are cached (default: `out/cache`). Runs on the
-    /// same data, backbone and image size can share one.
+    /// Where the frozen encoder's frame tokens (or the hidden states before the trained blocks)
+    /// are cached (default: `out/cache`). Runs on the same data, backbone and image size can
+    /// share one.
     pub cache_dir: Option<PathBuf>,
     /// Sample one random frame per segment (true) or always the frames inference uses, by the
     /// model's sampling rule (false; the frozen-encoder cache then holds only those T frames).
     pub temporal_jitter: bool,
-    /// With a frozen (cached) encoder: augmented copies of each video to cache as well, drawn
+    /// Augmented copies of each video to cache as well (tokens or hidden states), drawn
     /// once per (video, copy) from `augment`; each training sample picks the clean video or one
     /// copy at random (0: augmentations are not applied to cached features).
     pub cached_augmentations: usize,
@@ -255,7 +257,15 @@ struct Run {
     pooled_text: HashMap<String, Tensor>,
     clusters: BTreeMap<String, Clustering>,
     failure_keys: BTreeMap<String, Vec<String>>,
-    cache_dir: Option<PathBuf>,
+    /// The frame-token cache (hidden states with trained frame blocks).
+    cache_dir: PathBuf,
+    /// With trained frame blocks: a frozen copy of the frame encoder on its f32 inference
+    /// layers and the number of layers it runs (`split`); the cache then holds its hidden
+    /// states, and each step runs only the trained blocks from them.
+    prefix: Option<(FrameEncoder, usize)>,
+    /// How many videos' frames went through a frozen encoder to fill the cache (a count the
+    /// tests read: the frozen layers run once per cached file, never once per step).
+    encoded: std::sync::atomic::AtomicUsize,
     /// The model's one path from frames to input (sampling rule, T, preprocessing).
     input: InputBuilder,
     device: Device,
@@ -397,12 +407,10 @@ pub struct CacheFill {
 /// started afterwards (or alongside another job, e.g. while its candidate sets are still being
 /// mined) finds its tokens on disk and steps at a steady rate from the first step. Resumable:
 /// files already cached are read, not recomputed. `progress(done, total)` after each file.
-/// Fails for a run without a cache (trained frame blocks).
+/// With trained frame blocks the files hold the hidden states before those blocks.
 pub fn fill_cache(cfg: TrainConfig, mut progress: impl FnMut(usize, usize)) -> Result<CacheFill> {
     let run = Run::new(cfg)?;
-    let dir = run.cache_dir.clone().ok_or_else(|| {
-        Error::InvalidInput("fill_cache: this run trains frame blocks and caches no tokens".into())
-    })?;
+    let dir = run.cache_dir.clone();
     let mut videos: Vec<&Video> = run.videos.iter().collect();
     for set in &run.sets {
         videos.extend(set.successes.iter().chain(&set.failures));

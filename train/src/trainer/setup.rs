@@ -109,6 +109,15 @@ impl Run {
         let backbones = BackbonePaths::find(&cfg.base_model, &cfg.backbones, &base.files)?;
         let n_layers = mcfg.frame_encoder.num_hidden_layers;
         let train_blocks = cfg.train_frame_blocks.min(n_layers);
+        // The frozen layers before the trained blocks: a copy on the f32 inference layers
+        // whose hidden states the cache holds (one pass per video, not one per step).
+        let prefix = if train_blocks == 0 {
+            None
+        } else {
+            let mut f = backbones.load_frame_encoder(&mcfg, &device)?;
+            f.prepare_inference(adapt2reward::config::Precision::F32)?;
+            Some((f, n_layers - train_blocks))
+        };
         let (frame_encoder, frame_vars) = if train_blocks == 0 {
             // Frozen whole: its tokens (cached once) come from the f32 inference layers
             // (oneDNN where it is loaded) rather than the training graph; `a2r bench
@@ -219,16 +228,13 @@ impl Run {
             .cache_dir
             .clone()
             .unwrap_or_else(|| cfg.out.join("cache"));
-        let cache_dir = (train_blocks == 0).then(|| {
-            token_cache::dir(
-                &cache_root,
-                &base.files.frame_encoder.sha256,
-                mcfg.image_width,
-                mcfg.image_height,
-                (!cfg.temporal_jitter).then_some((mcfg.sampling, mcfg.frames)),
-                mcfg.temporal.region_grid,
-            )
-        });
+        let sampled = (!cfg.temporal_jitter).then_some((mcfg.sampling, mcfg.frames));
+        let sha = &base.files.frame_encoder.sha256;
+        let (w, h) = (mcfg.image_width, mcfg.image_height);
+        let cache_dir = match &prefix {
+            None => token_cache::dir(&cache_root, sha, w, h, sampled, mcfg.temporal.region_grid),
+            Some((_, split)) => token_cache::hidden_dir(&cache_root, sha, w, h, sampled, *split),
+        };
         let input = InputBuilder::single_view(&mcfg);
         Ok(Self {
             cfg,
@@ -247,6 +253,8 @@ impl Run {
             clusters: BTreeMap::new(),
             failure_keys: BTreeMap::new(),
             cache_dir,
+            prefix,
+            encoded: Default::default(),
             input,
             device,
         })

@@ -513,7 +513,7 @@ fn fill_cache_caches_every_video_and_copy_once() {
         }
     );
     // The run reads what the fill wrote: the same tokens as computing them afresh.
-    let dir = run.cache_dir.clone().expect("cache dir");
+    let dir = run.cache_dir.clone();
     let v = &run.videos[0];
     let (path, aug) = run.cache_entry(v, &dir, 2);
     let cached = run.cached_at(&path).expect("filled");
@@ -540,4 +540,68 @@ fn walk_files(dir: &Path) -> Vec<PathBuf> {
         }
     }
     out
+}
+
+/// With trained frame blocks the cache holds the hidden state before them (its own directory,
+/// `-h<split>`): the frozen layers run once per cached video, never once per step, while every
+/// step's tokens come through the trained blocks, equal to the model's whole forward.
+#[test]
+fn trained_blocks_run_from_cached_hidden_states() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let mut run = tiny_run(tmp.path(), |c| {
+        c.train_frame_blocks = 1;
+        c.temporal_jitter = false;
+        c.warmup_ratio = 0.0;
+    });
+    let n_layers = run.model.frame_encoder.num_layers();
+    let split = n_layers - 1;
+    assert_eq!(run.prefix.as_ref().map(|(_, s)| *s), Some(split));
+    let name = run.cache_dir.file_name().expect("name").to_string_lossy();
+    assert!(name.ends_with(&format!("-h{split}")), "{name}");
+    let encoded = |run: &Run| run.encoded.load(std::sync::atomic::Ordering::Relaxed);
+    // Tokens from the cache equal the whole forward of the model (trained blocks included).
+    let v = run.videos[0].clone();
+    let from_cache = run
+        .video_tokens::<rand::rngs::StdRng>(&v, None)
+        .expect("tokens");
+    let frames = run.load_frames(&v).expect("frames");
+    let idx = run.input.indices(frames.t);
+    let whole = run
+        .model
+        .frame_tokens(&run.preprocess(&frames, &idx, None).expect("input"))
+        .expect("tokens");
+    let d = (&from_cache - &whole).expect("diff").abs().expect("abs");
+    assert!(scalar(&d.max_all().expect("max")) < 1e-4);
+    // Steps draw more videos than there are, yet each is encoded at most once.
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let steps = 4;
+    for s in 0..steps {
+        run.step(0, s, steps, &mut rng).expect("step");
+    }
+    let drawn = steps * (run.cfg.batch_success + run.cfg.batch_failure);
+    assert!(drawn > run.videos.len());
+    let files = walk_files(&run.cache_dir).len();
+    assert_eq!(encoded(&run), files);
+    assert!(
+        files <= run.videos.len(),
+        "{files} files for {} videos",
+        run.videos.len()
+    );
+    // The trained block moved, and the cached hidden states feed the moved block: tokens
+    // differ from the first ones and still equal the whole forward now.
+    let after = run
+        .video_tokens::<rand::rngs::StdRng>(&v, None)
+        .expect("tokens");
+    let max_diff = |a: &Tensor, b: &Tensor| {
+        let d = (a - b).expect("diff").abs().expect("abs");
+        scalar(&d.max_all().expect("max"))
+    };
+    assert!(
+        max_diff(&after, &whole) > 0.0,
+        "the trained block did not move"
+    );
+    let input = run.preprocess(&frames, &idx, None).expect("input");
+    let whole_now = run.model.frame_tokens(&input).expect("tokens");
+    assert!(max_diff(&after, &whole_now) < 1e-4);
+    assert_eq!(encoded(&run), files, "a step re-encoded a cached video");
 }
