@@ -324,31 +324,33 @@ impl RewardModel {
         Tensor::from_vec(out, (frames.len(), p, d), self.device())
     }
 
-    /// Pooled tokens [N, P, D] from the frame encoder's hidden state after its first `split`
-    /// layers ([N, 1 + patches, D], as [`FrameEncoder::forward_until`] gives it): the rest of
-    /// the layers (with gradients, where they are variables), the final LayerNorm and the
-    /// pooling. The trainer caches that hidden state when it trains the last blocks, so the
-    /// frozen layers run once per video instead of once per step.
-    pub fn frame_tokens_from_hidden(&self, hidden: &Tensor, split: usize) -> Result<Tensor> {
-        let tokens = self.frame_encoder.forward_from(hidden, split)?;
-        pool_frame_tokens_with_regions(
-            &tokens,
-            self.config.patch_grid(),
-            self.config.temporal.region_grid,
-        )
+    /// Pooled tokens [N, P, D] from the frame encoder's hidden state after its
+    /// `frozen_frame_layers` frozen layers ([N, 1 + patches, D], as
+    /// [`FrameEncoder::forward_until`] gives it): the trained layers (with gradients), the final
+    /// LayerNorm and the pooling. The trainer caches that hidden state when it trains the last
+    /// blocks, so the frozen layers run once per video instead of once per step.
+    pub fn frame_tokens_from_hidden(&self, hidden: &Tensor) -> Result<Tensor> {
+        let tokens = self
+            .frame_encoder
+            .forward_from(hidden, self.frozen_frame_layers)?;
+        self.pool_tokens(&tokens)
     }
 
     /// One chunk of frames [C, 3, H, W] → pooled tokens [C, P, D].
     fn encode_chunk(&self, images: &Tensor) -> Result<Tensor> {
-        let tokens = if self.frozen_frame_layers >= self.frame_encoder.num_layers() {
-            self.frame_encoder.forward(images)?
-        } else {
-            let split = self.frozen_frame_layers;
-            let h = self.frame_encoder.forward_until(images, split)?.detach();
-            self.frame_encoder.forward_from(&h, split)?
-        };
+        let split = self.frozen_frame_layers;
+        if split >= self.frame_encoder.num_layers() {
+            return self.pool_tokens(&self.frame_encoder.forward(images)?);
+        }
+        let hidden = self.frame_encoder.forward_until(images, split)?.detach();
+        self.frame_tokens_from_hidden(&hidden)
+    }
+
+    /// The frame encoder's output [N, 1 + patches, D] pooled to the temporal encoder's
+    /// positions [N, P, D] ([CLS, mean patch] and the region tokens).
+    fn pool_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
         pool_frame_tokens_with_regions(
-            &tokens,
+            tokens,
             self.config.patch_grid(),
             self.config.temporal.region_grid,
         )

@@ -29,7 +29,7 @@ impl Run {
     /// with trained frame blocks, hidden states of the frozen layers before them).
     pub(super) fn cached_at(&self, path: &Path) -> Option<Tensor> {
         let positions = match &self.prefix {
-            Some((f, _)) => f.tokens_per_image(),
+            Some(f) => f.tokens_per_image(),
             None => self.model.config.temporal.positions_per_frame(),
         };
         token_cache::load(path, positions)
@@ -51,13 +51,16 @@ impl Run {
         };
         let images = self.preprocess(frames, &idx, aug)?;
         let tokens = match &self.prefix {
-            Some((f, split)) => {
-                let chunk = self.model.config.max_batch_frames.max(1);
+            Some(f) => {
+                let (chunk, split) = (
+                    self.model.config.max_batch_frames.max(1),
+                    self.model.frozen_frame_layers,
+                );
                 let parts = (0..idx.len())
                     .step_by(chunk)
                     .map(|s| {
                         let n = chunk.min(idx.len() - s);
-                        f.forward_until(&images.narrow(0, s, n)?, *split)
+                        f.forward_until(&images.narrow(0, s, n)?, split)
                     })
                     .collect::<candle_core::Result<Vec<_>>>()?;
                 Tensor::cat(&parts, 0)?
@@ -114,9 +117,12 @@ impl Run {
     /// Frame tokens [T, P, D] of the sampled frames of a video, from the disk cache: the clean
     /// tokens or (training, with `cached_augmentations`) one augmented copy drawn at random;
     /// with trained frame blocks, the cached hidden states through those blocks.
-    pub(super) fn video_tokens<R: Rng>(&self, v: &Video, rng: Option<&mut R>) -> Result<Tensor> {
+    pub(super) fn video_tokens<R: Rng>(
+        &self,
+        v: &Video,
+        mut rng: Option<&mut R>,
+    ) -> Result<Tensor> {
         let t = self.model.config.frames;
-        let mut rng = rng;
         let copy = match (&mut rng, self.cfg.cached_augmentations) {
             (Some(r), a) if a > 0 => r.random_range(0..=a),
             _ => 0,
@@ -132,7 +138,7 @@ impl Run {
             x = x.index_select(&Tensor::new(idx.as_slice(), &self.device)?, 0)?;
         }
         match &self.prefix {
-            Some((_, split)) => Ok(self.model.frame_tokens_from_hidden(&x, *split)?),
+            Some(_) => Ok(self.model.frame_tokens_from_hidden(&x)?),
             None => Ok(x),
         }
     }

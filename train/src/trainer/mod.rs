@@ -260,9 +260,9 @@ struct Run {
     /// The frame-token cache (hidden states with trained frame blocks).
     cache_dir: PathBuf,
     /// With trained frame blocks: a frozen copy of the frame encoder on its f32 inference
-    /// layers and the number of layers it runs (`split`); the cache then holds its hidden
+    /// layers, which runs the model's `frozen_frame_layers`; the cache then holds its hidden
     /// states, and each step runs only the trained blocks from them.
-    prefix: Option<(FrameEncoder, usize)>,
+    prefix: Option<FrameEncoder>,
     /// How many videos' frames went through a frozen encoder to fill the cache (a count the
     /// tests read: the frozen layers run once per cached file, never once per step).
     encoded: std::sync::atomic::AtomicUsize,

@@ -109,21 +109,25 @@ impl Run {
         let backbones = BackbonePaths::find(&cfg.base_model, &cfg.backbones, &base.files)?;
         let n_layers = mcfg.frame_encoder.num_hidden_layers;
         let train_blocks = cfg.train_frame_blocks.min(n_layers);
-        // The frozen layers before the trained blocks: a copy on the f32 inference layers
-        // whose hidden states the cache holds (one pass per video, not one per step).
+        let split = n_layers - train_blocks;
+        // What fills the cache: the frame encoder on its f32 inference layers (oneDNN where it
+        // is loaded) rather than the training graph; `a2r bench --precision reference,f32`
+        // compares the two (README § Measured).
+        let frozen_f32 = || -> Result<FrameEncoder> {
+            let mut f = backbones.load_frame_encoder(&mcfg, &device)?;
+            f.prepare_inference(adapt2reward::config::Precision::F32)?;
+            Ok(f)
+        };
+        // With trained blocks, a frozen copy runs the layers before them once per video and
+        // copy; the cache holds its hidden states.
         let prefix = if train_blocks == 0 {
             None
         } else {
-            let mut f = backbones.load_frame_encoder(&mcfg, &device)?;
-            f.prepare_inference(adapt2reward::config::Precision::F32)?;
-            Some((f, n_layers - train_blocks))
+            Some(frozen_f32()?)
         };
         let (frame_encoder, frame_vars) = if train_blocks == 0 {
-            // Frozen whole: its tokens (cached once) come from the f32 inference layers
-            // (oneDNN where it is loaded) rather than the training graph; `a2r bench
-            // --precision reference,f32` compares the two (README § Measured).
-            let mut f = backbones.load_frame_encoder(&mcfg, &device)?;
-            f.prepare_inference(adapt2reward::config::Precision::F32)?;
+            // Frozen whole: its tokens are cached once.
+            let f = frozen_f32()?;
             tracing::info!(
                 backend = f.inference_backend().unwrap_or_default(),
                 "frozen frame encoder on the f32 inference layers"
@@ -165,7 +169,7 @@ impl Run {
             tasks.clone(),
             device.clone(),
         );
-        model.frozen_frame_layers = n_layers - train_blocks;
+        model.frozen_frame_layers = split;
 
         // Parameter groups.
         let mut new_vars = Vec::new();
@@ -233,7 +237,7 @@ impl Run {
         let (w, h) = (mcfg.image_width, mcfg.image_height);
         let cache_dir = match &prefix {
             None => token_cache::dir(&cache_root, sha, w, h, sampled, mcfg.temporal.region_grid),
-            Some((_, split)) => token_cache::hidden_dir(&cache_root, sha, w, h, sampled, *split),
+            Some(_) => token_cache::hidden_dir(&cache_root, sha, w, h, sampled, split),
         };
         let input = InputBuilder::single_view(&mcfg);
         Ok(Self {

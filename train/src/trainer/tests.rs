@@ -476,14 +476,7 @@ fn fill_cache_caches_every_video_and_copy_once() {
         .sum();
     assert!(in_sets > 0 && !run.videos.is_empty());
     let videos = run.videos.len() + in_sets;
-    let mut cfg = TrainConfig {
-        base_model: tmp.path().join("base"),
-        backbones: vec![],
-        robot_data: tmp.path().join("data"),
-        out: tmp.path().join("run"),
-        batch_human: 0,
-        ..TrainConfig::default()
-    };
+    let mut cfg = fill_config(tmp.path());
     tweak(&mut cfg);
     let files = |d: &Path| {
         walk_files(d)
@@ -527,6 +520,18 @@ fn fill_cache_caches_every_video_and_copy_once() {
     assert_eq!(scalar(&d.max_all().expect("max")), 0.0);
 }
 
+/// `fill_cache`'s config for the model and data `tiny_run` wrote in `dir`.
+fn fill_config(dir: &Path) -> TrainConfig {
+    TrainConfig {
+        base_model: dir.join("base"),
+        backbones: vec![],
+        robot_data: dir.join("data"),
+        out: dir.join("run"),
+        batch_human: 0,
+        ..TrainConfig::default()
+    }
+}
+
 fn walk_files(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     if let Ok(entries) = std::fs::read_dir(dir) {
@@ -555,7 +560,8 @@ fn trained_blocks_run_from_cached_hidden_states() {
     });
     let n_layers = run.model.frame_encoder.num_layers();
     let split = n_layers - 1;
-    assert_eq!(run.prefix.as_ref().map(|(_, s)| *s), Some(split));
+    assert!(run.prefix.is_some());
+    assert_eq!(run.model.frozen_frame_layers, split);
     let name = run.cache_dir.file_name().expect("name").to_string_lossy();
     assert!(name.ends_with(&format!("-h{split}")), "{name}");
     let encoded = |run: &Run| run.encoded.load(std::sync::atomic::Ordering::Relaxed);
@@ -604,4 +610,37 @@ fn trained_blocks_run_from_cached_hidden_states() {
     let whole_now = run.model.frame_tokens(&input).expect("tokens");
     assert!(max_diff(&after, &whole_now) < 1e-4);
     assert_eq!(encoded(&run), files, "a step re-encoded a cached video");
+}
+
+/// `fill_cache` fills a trained-block run's cache too: the hidden states of every video and
+/// copy, once, in the `-h<split>` directory, and the run's steps then encode nothing.
+#[test]
+fn fill_cache_fills_the_hidden_states_of_trained_blocks() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let cache = tmp.path().join("cache");
+    let tweak = |c: &mut TrainConfig| {
+        c.cache_dir = Some(cache.clone());
+        c.train_frame_blocks = 1;
+        c.temporal_jitter = false;
+        c.cached_augmentations = 1;
+    };
+    drop(tiny_run(tmp.path(), |_| {}));
+    let mut cfg = fill_config(tmp.path());
+    tweak(&mut cfg);
+    let fill = fill_cache(cfg, |_, _| {}).expect("fill");
+    let mut run = tiny_run(tmp.path(), tweak);
+    let videos = run.videos.len();
+    assert_eq!(fill.computed + fill.present, videos * 2);
+    let name = run.cache_dir.file_name().expect("name").to_string_lossy();
+    assert!(name.ends_with("-h1"), "{name}");
+    assert_eq!(walk_files(&run.cache_dir).len(), videos * 2);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    for s in 0..3 {
+        run.step(0, s, 3, &mut rng).expect("step");
+    }
+    assert_eq!(
+        run.encoded.load(std::sync::atomic::Ordering::Relaxed),
+        0,
+        "a step encoded a video the fill had cached"
+    );
 }
